@@ -1,0 +1,1 @@
+"""Driving agents: experts, and (in later modules) the learning algorithms."""

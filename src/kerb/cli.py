@@ -1,0 +1,240 @@
+"""The ``kerb`` command line (see DESIGN.md for the contracts of each subcommand)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from kerb.sim.track import TrackError
+
+
+def _print_json(obj: object) -> None:
+    print(json.dumps(obj, indent=2, default=float))
+
+
+# --- tracks -------------------------------------------------------------------------------
+
+
+def cmd_tracks_list(args: argparse.Namespace) -> int:
+    from kerb.sim import layouts, torcs_xml
+
+    rows = []
+    for name in layouts.builtin_names():
+        tr = layouts.resolve_track(name)
+        rows.append(
+            {
+                "name": name,
+                "source": "builtin",
+                "category": tr.category,
+                "length_m": round(tr.length, 1),
+                "width_m": tr.width,
+                "description": layouts.describe(name),
+            }
+        )
+    for name, category, path in torcs_xml.list_torcs_tracks():
+        rows.append({"name": name, "source": "torcs-data", "category": category, "path": str(path)})
+    if args.json:
+        _print_json({"tracks": rows})
+        return 0
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title="kerb tracks")
+    for col in ("name", "source", "category", "length", "description / path"):
+        table.add_column(col)
+    for r in rows:
+        length = f"{r['length_m']:.0f} m" if "length_m" in r else ""
+        table.add_row(r["name"], r["source"], r["category"], length, r.get("description", r.get("path", "")))
+    Console().print(table)
+    if not any(r["source"] == "torcs-data" for r in rows):
+        print("No TORCS track data found (apt-get install torcs-data, or set KERB_TORCS_DATA).")
+    return 0
+
+
+def cmd_tracks_show(args: argparse.Namespace) -> int:
+    from kerb.sim.track import Track
+    from kerb.viz.track_plot import plot_track
+
+    track = Track.load(args.name, seed=args.seed)
+    plot_track(track, args.out)
+    info = {
+        "name": track.name,
+        "length_m": round(track.length, 2),
+        "width_m": track.width,
+        "segments": len(track.segments),
+        "closure_gap_m": round(track.closure_gap, 4),
+        "out": str(args.out),
+    }
+    if args.json:
+        _print_json(info)
+    else:
+        print(f"{track.name}: {track.length:.1f} m, {len(track.segments)} segments -> {args.out}")
+    return 0
+
+
+# --- drive --------------------------------------------------------------------------------
+
+
+def expert_drive(
+    track: str, laps: int, speed_limit_kmh: float, render: Path | None, seed: int = 0
+) -> tuple[dict, object]:
+    """Drive the P-controller for ``laps`` laps from the start line; (summary, record)."""
+    from kerb.agents.experts import PController, PControllerConfig
+    from kerb.drive import drive
+    from kerb.envs.driving_env import DrivingEnv
+
+    env = DrivingEnv(
+        render_mode="rgb_array" if render else None,
+        track=track,
+        start="start_line",
+        max_laps=laps,
+        max_steps=max(15000, int(laps * 400 * 50)),
+        speed_limit_kmh=speed_limit_kmh,
+    )
+    expert = PController(PControllerConfig(speed_limit_kmh=speed_limit_kmh))
+    record = drive(
+        env,
+        lambda _obs, e: expert.act(e.scr_sensors()),
+        seed=seed,
+        record_every=4 if render else 0,
+        speed_limit_kmh=speed_limit_kmh,
+    )
+    if render:
+        from kerb.sim.render import write_gif
+
+        write_gif(record.frames, render, fps=12)
+    return record.summary(), record
+
+
+def cmd_drive(args: argparse.Namespace) -> int:
+    if not args.expert:
+        print("kerb drive: only --expert is available (trained policies: kerb eval DIR)", file=sys.stderr)
+        return 2
+    summary, _ = expert_drive(args.track, args.laps, args.speed_limit, args.render, args.seed)
+    if args.render:
+        summary["render"] = str(args.render)
+    if args.json:
+        _print_json(summary)
+    else:
+        lap_time = summary["lap_time_s"]
+        print(
+            f"{summary['track']}: {summary['laps']} lap(s), last lap {lap_time} s, "
+            f"mean speed {summary['mean_speed_kmh']} km/h (limit {summary['speed_limit_kmh']}), "
+            f"mean |trackPos| {summary['mean_abs_track_pos']}, "
+            f"off track: {summary['off_track']}"
+        )
+        if args.render:
+            print(f"GIF: {args.render}")
+    return 0
+
+
+# --- bench --------------------------------------------------------------------------------
+
+
+def cmd_bench_sim(args: argparse.Namespace) -> int:
+    from kerb.bench import bench_sim
+
+    result = bench_sim(seconds=args.seconds, num_envs=args.num_envs, track=args.track)
+    if args.json:
+        _print_json(result)
+    else:
+        print(f"single env through gymnasium: {result['single_env_steps_per_s']:,.0f} steps/s")
+        print(
+            f"batched world, {result['num_envs']} cars, full SCR sensors: "
+            f"{result['batched_car_steps_per_s']:,.0f} car-steps/s"
+        )
+    return 0
+
+
+# --- demo ---------------------------------------------------------------------------------
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from kerb.viz.track_plot import plot_track
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    gif = out / "expert_drive.gif"
+    png = out / "expert_trajectory.png"
+    print(f"Driving the P-controller expert for one lap of {args.track!r} ...")
+    summary, record = expert_drive(args.track, 1, args.speed_limit, gif)
+    from kerb.sim.track import Track
+
+    plot_track(
+        Track.load(args.track),
+        png,
+        trajectory=record.trajectory,
+        speeds=record.speeds_kmh,
+        title=f"P-controller on {args.track}: {summary['laps']} lap, {summary['lap_time_s']} s",
+    )
+    summary.update({"gif": str(gif), "trajectory_png": str(png)})
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    print(json.dumps(summary, indent=2))
+    print(f"GIF of the drive:   {gif}")
+    print(f"Trajectory plot:    {png}")
+    print(f"Metrics:            {out / 'summary.json'}")
+    return 0
+
+
+# --- parser -------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from kerb.sim.layouts import DEFAULT_TRACK
+
+    parser = argparse.ArgumentParser(prog="kerb", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    tracks = sub.add_parser("tracks", help="list and draw tracks")
+    tsub = tracks.add_subparsers(dest="tracks_command", required=True)
+    tl = tsub.add_parser("list", help="built-in layouts and installed TORCS tracks")
+    tl.add_argument("--json", action="store_true")
+    tl.set_defaults(func=cmd_tracks_list)
+    ts = tsub.add_parser("show", help="draw a track to a PNG")
+    ts.add_argument("name", help="built-in name, 'random', TORCS track name or XML path")
+    ts.add_argument("--out", type=Path, required=True)
+    ts.add_argument("--seed", type=int, default=0, help="seed of a 'random' track")
+    ts.add_argument("--json", action="store_true")
+    ts.set_defaults(func=cmd_tracks_show)
+
+    drv = sub.add_parser("drive", help="drive the P-controller expert")
+    drv.add_argument("--expert", action="store_true", help="drive the P-controller demonstrator")
+    drv.add_argument("--track", default=DEFAULT_TRACK)
+    drv.add_argument("--laps", type=int, default=1)
+    drv.add_argument("--speed-limit", type=float, default=90.0, help="[km/h]")
+    drv.add_argument("--render", type=Path, default=None, help="write a GIF of the drive")
+    drv.add_argument("--seed", type=int, default=0)
+    drv.add_argument("--json", action="store_true")
+    drv.set_defaults(func=cmd_drive)
+
+    bench = sub.add_parser("bench", help="throughput benchmarks")
+    bsub = bench.add_subparsers(dest="bench_command", required=True)
+    bs = bsub.add_parser("sim", help="simulator steps per second")
+    bs.add_argument("--seconds", type=float, default=3.0)
+    bs.add_argument("--num-envs", type=int, default=4096)
+    bs.add_argument("--track", default=DEFAULT_TRACK)
+    bs.add_argument("--json", action="store_true")
+    bs.set_defaults(func=cmd_bench_sim)
+
+    demo = sub.add_parser("demo", help="the main job: see README")
+    demo.add_argument("--out", default="runs/demo")
+    demo.add_argument("--track", default=DEFAULT_TRACK)
+    demo.add_argument("--speed-limit", type=float, default=90.0)
+    demo.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (TrackError, ValueError, FileNotFoundError) as err:
+        print(f"kerb: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,127 @@
+"""Driving a controller for whole laps on the embedded simulator, with the metrics of DESIGN.md."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from kerb.envs.driving_env import DrivingEnv
+
+Controller = Callable[[np.ndarray, DrivingEnv], np.ndarray]
+"""Maps (observation, env) to an action."""
+
+
+@dataclass
+class DriveRecord:
+    """What happened in one drive: metrics plus the trajectory and frames if asked for."""
+
+    track: str
+    track_length_m: float
+    laps: int
+    lap_times_s: list[float]
+    off_track_steps: int
+    steps: int
+    sim_time_s: float
+    wall_time_s: float
+    mean_speed_kmh: float
+    max_speed_kmh: float
+    mean_abs_track_pos: float
+    max_abs_track_pos: float
+    steer_jerk: float
+    terminated: bool
+    truncated: bool
+    speed_limit_kmh: float | None
+    total_reward: float
+    trajectory: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 2)))
+    speeds_kmh: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
+    frames: list[np.ndarray] = field(repr=False, default_factory=list)
+
+    def summary(self) -> dict[str, object]:
+        """The JSON of ``kerb drive``."""
+        return {
+            "track": self.track,
+            "track_length_m": round(self.track_length_m, 2),
+            "laps": self.laps,
+            "lap_time_s": round(self.lap_times_s[-1], 3) if self.lap_times_s else None,
+            "lap_times_s": [round(t, 3) for t in self.lap_times_s],
+            "off_track": self.off_track_steps > 0,
+            "off_track_steps": self.off_track_steps,
+            "mean_speed_kmh": round(self.mean_speed_kmh, 2),
+            "max_speed_kmh": round(self.max_speed_kmh, 2),
+            "speed_limit_kmh": self.speed_limit_kmh,
+            "mean_abs_track_pos": round(self.mean_abs_track_pos, 4),
+            "max_abs_track_pos": round(self.max_abs_track_pos, 4),
+            "steer_jerk": round(self.steer_jerk, 5),
+            "steps": self.steps,
+            "sim_time_s": round(self.sim_time_s, 2),
+            "wall_time_s": round(self.wall_time_s, 3),
+            "terminated": self.terminated,
+            "truncated": self.truncated,
+            "total_reward": round(self.total_reward, 3),
+        }
+
+
+def drive(
+    env: DrivingEnv,
+    controller: Controller,
+    *,
+    seed: int = 0,
+    record_every: int = 0,
+    speed_limit_kmh: float | None = None,
+) -> DriveRecord:
+    """Run one episode of ``env`` with ``controller``; keep every ``record_every``-th frame."""
+    obs, info = env.reset(seed=seed)
+    xs, speeds, track_pos, steers = [], [], [], []
+    frames: list[np.ndarray] = []
+    lap_times: list[float] = []
+    off = 0
+    total = 0.0
+    laps_seen = 0
+    terminated = truncated = False
+    start = time.perf_counter()
+    steps = 0
+    while not (terminated or truncated):
+        action = controller(obs, env)
+        obs, reward, terminated, truncated, info = env.step(action)
+        steps += 1
+        total += reward
+        st = env.world.state[0]
+        xs.append((st[0], st[1]))
+        speeds.append(info["speed_kmh"])
+        track_pos.append(info["track_pos"])
+        steers.append(float(np.asarray(action).ravel()[0]))
+        off += int(info["off_track"])
+        if info["laps"] > laps_seen:
+            laps_seen = info["laps"]
+            lap_times.append(info["lap_time_s"])
+        if record_every and steps % record_every == 0:
+            frames.append(env.render())
+    wall = time.perf_counter() - start
+    speeds_a = np.asarray(speeds)
+    pos_a = np.abs(np.asarray(track_pos))
+    steer_a = np.asarray(steers)
+    return DriveRecord(
+        track=env.track.name,
+        track_length_m=env.track.length,
+        laps=laps_seen,
+        lap_times_s=lap_times,
+        off_track_steps=off,
+        steps=steps,
+        sim_time_s=steps * env.world.config.dt_s,
+        wall_time_s=wall,
+        mean_speed_kmh=float(speeds_a.mean()) if steps else 0.0,
+        max_speed_kmh=float(speeds_a.max()) if steps else 0.0,
+        mean_abs_track_pos=float(pos_a.mean()) if steps else 0.0,
+        max_abs_track_pos=float(pos_a.max()) if steps else 0.0,
+        steer_jerk=float(np.abs(np.diff(steer_a)).mean()) if steps > 1 else 0.0,
+        terminated=bool(terminated),
+        truncated=bool(truncated),
+        speed_limit_kmh=speed_limit_kmh,
+        total_reward=total,
+        trajectory=np.asarray(xs).reshape(-1, 2),
+        speeds_kmh=speeds_a,
+        frames=frames,
+    )

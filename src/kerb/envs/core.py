@@ -1,0 +1,361 @@
+"""The driving task over a batched world: actions in, observations, rewards and episode ends out.
+
+One :class:`DrivingTask` serves both the single Gymnasium env (one group) and the natively
+batched vector env (one group per sub-environment): the logic lives here once.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+import numpy as np
+
+from kerb.envs.observations import ObservationSpec
+from kerb.envs.rewards import RewardSpec
+from kerb.sim import car as car_model
+from kerb.sim import render as sim_render
+from kerb.sim import traffic
+from kerb.sim.layouts import DEFAULT_TRACK
+from kerb.sim.scr_fields import COL
+from kerb.sim.track import Track
+from kerb.sim.world import World, WorldConfig
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    """Options of the kerb driving environments (each is also a keyword of ``gymnasium.make``)."""
+
+    track: str = DEFAULT_TRACK
+    """Built-in layout, ``"random"`` (procedural from the reset seed), TORCS track name or XML path."""
+    obs_keys: str | tuple[str, ...] = "default"
+    """Observation preset (default, paper, traffic, full) or a tuple of SCR sensor names."""
+    reward_weights: tuple[tuple[str, float], ...] = ()
+    """Overrides of the default reward weights, as (term, weight) pairs or a mapping."""
+    gear: str = "auto"
+    """``"auto"`` gearbox, or ``"manual"``: a fourth action component picks the gear (-1..6)."""
+    start: str = "random"
+    """``"random"``: a random point of the track each episode; ``"start_line"``: s = 0."""
+    initial_speed_kmh: float = 0.0
+    """Speed at the start of an episode [km/h] (random starts draw up to this value)."""
+    max_steps: int = 15000
+    """Truncate after this many steps (300 s at 50 Hz)."""
+    max_laps: int | None = 3
+    """Truncate when the car completes this many laps (None: no lap limit)."""
+    no_progress_steps: int = 250
+    """Truncate when the car gains less than ``min_progress_m`` along the track in this many steps."""
+    min_progress_m: float = 2.0
+    """Progress that resets the no-progress counter [m]."""
+    terminate_off_track: bool = True
+    """Terminate when |trackPos| > 1 (the car leaves the road)."""
+    backward_speed_kmh: float = 5.0
+    """Terminate when the speed along the track is below minus this [km/h] (driving backwards)."""
+    speed_limit_kmh: float | None = None
+    """Speed limit for the ``speed_limit`` reward term and the expert [km/h]."""
+    noisy: bool = False
+    """TORCS ``-noisy`` sensor noise."""
+    flicker_p: float = 0.0
+    """Probability that an observation is blanked (all zeros): the POMDP of DRQN's Flickering Pong."""
+    pixels: bool = False
+    """Observations are egocentric bird's-eye images (H, W, 3) uint8 instead of sensor vectors."""
+    image_size: int = 64
+    """Height and width of pixel observations [px]."""
+    num_opponents: int = 0
+    """Scripted opponent cars sharing the track (the traffic task)."""
+    terminate_on_collision: bool = False
+    """Terminate when the ego car touches another car."""
+    track_angles_deg: tuple[float, ...] | None = None
+    """Rangefinder angles [deg, SCR convention]; None: -90..90 every 10 degrees."""
+
+    def __post_init__(self) -> None:
+        if self.gear not in ("auto", "manual"):
+            raise ValueError(f"gear must be 'auto' or 'manual', got {self.gear!r}")
+        if self.start not in ("random", "start_line"):
+            raise ValueError(f"start must be 'random' or 'start_line', got {self.start!r}")
+        if not 0.0 <= self.flicker_p < 1.0:
+            raise ValueError(f"flicker_p must be in [0, 1), got {self.flicker_p}")
+        if self.max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
+        if self.max_laps is not None and self.max_laps < 1:
+            raise ValueError(f"max_laps must be >= 1 or None, got {self.max_laps}")
+        if self.num_opponents < 0 or self.num_opponents > 31:
+            raise ValueError(f"num_opponents must be in 0..31, got {self.num_opponents}")
+        if not 16 <= self.image_size <= 256:
+            raise ValueError(f"image_size must be in 16..256 px, got {self.image_size}")
+        if self.initial_speed_kmh < 0 or self.initial_speed_kmh > 250:
+            raise ValueError(f"initial_speed_kmh must be in [0, 250], got {self.initial_speed_kmh}")
+        if self.speed_limit_kmh is not None and self.speed_limit_kmh <= 0:
+            raise ValueError(f"speed_limit_kmh must be > 0, got {self.speed_limit_kmh}")
+        if not isinstance(self.track, str):
+            raise ValueError(f"track must be a name or a path string, got {self.track!r}")
+
+    @classmethod
+    def from_kwargs(cls, **kwargs: Any) -> TaskConfig:
+        """A config from env keywords, with clear errors for unknown or malformed ones."""
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(kwargs) - names)
+        if unknown:
+            raise TypeError(
+                f"unknown kerb env option(s) {', '.join(unknown)}; options: {', '.join(sorted(names))}"
+            )
+        if "track" in kwargs and kwargs["track"] is not None:
+            kwargs["track"] = str(kwargs["track"])
+        if isinstance(kwargs.get("reward_weights"), Mapping):
+            kwargs["reward_weights"] = tuple(kwargs["reward_weights"].items())
+        if isinstance(kwargs.get("obs_keys"), Sequence) and not isinstance(
+            kwargs.get("obs_keys"), str
+        ):
+            kwargs["obs_keys"] = tuple(kwargs["obs_keys"])
+        if kwargs.get("track_angles_deg") is not None:
+            kwargs["track_angles_deg"] = tuple(float(a) for a in kwargs["track_angles_deg"])
+        return cls(**kwargs)
+
+    def with_overrides(self, **kwargs: Any) -> TaskConfig:
+        return replace(self, **kwargs)
+
+
+@dataclass
+class StepResult:
+    """What one task step returns for every group."""
+
+    reward: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    terms: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+class DrivingTask:
+    """The lane-keeping / traffic task for ``num_envs`` independent groups of one world."""
+
+    def __init__(self, config: TaskConfig, num_envs: int = 1, seed: int | None = None) -> None:
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.config = config
+        self.num_envs = num_envs
+        self.obs_spec = ObservationSpec.from_keys(config.obs_keys)
+        self.reward_spec = RewardSpec.from_weights(dict(config.reward_weights))
+        self.manual_gear = config.gear == "manual"
+        self.action_dim = 4 if self.manual_gear else 3
+        self.action_low = np.array([-1.0, 0.0, 0.0, -1.0][: self.action_dim], dtype=np.float32)
+        self.action_high = np.array([1.0, 1.0, 1.0, 6.0][: self.action_dim], dtype=np.float32)
+        self.cars_per_group = 1 + config.num_opponents
+        self.traffic_config = traffic.TrafficConfig(num_opponents=config.num_opponents)
+        self.ego = np.arange(num_envs, dtype=np.int64) * self.cars_per_group
+        self.ego_view = sim_render.EgoView(height_px=config.image_size, width_px=config.image_size)
+        self.rng = np.random.default_rng(seed)
+        self.track = self._load_track(seed)
+        self.world = self._make_world()
+        g = num_envs
+        self.steps = np.zeros(g, dtype=np.int64)
+        self.no_progress = np.zeros(g, dtype=np.int64)
+        self.progress_mark = np.zeros(g)
+        self.prev_steer = np.zeros(g)
+        self.collisions = np.zeros(g, dtype=np.int64)
+        self.obs_buffer = np.zeros((g, self.obs_spec.size), dtype=np.float32)
+        self.opponent_target_speed = np.zeros(self.world.num_cars)
+        self.opponent_lane = np.zeros(self.world.num_cars, dtype=np.int64)
+
+    # --- set-up -------------------------------------------------------------------------
+
+    def _load_track(self, seed: int | None) -> Track:
+        if self.config.track == "random":
+            track_seed = int(self.rng.integers(2**31)) if seed is None else int(seed)
+            return Track.procedural(track_seed)
+        return Track.load(self.config.track)
+
+    def _make_world(self) -> World:
+        angles = self.config.track_angles_deg
+        wcfg = WorldConfig(noisy=self.config.noisy)
+        if angles is not None:
+            wcfg = replace(wcfg, track_angles_deg=angles)
+        world = World(self.track, self.num_envs, self.cars_per_group, wcfg)
+        if self.manual_gear:
+            world.auto_gear[self.ego] = 0
+        return world
+
+    def reseed(self, seed: int) -> None:
+        """Restart the task's random stream from ``seed`` (and redraw a procedural track)."""
+        self.rng = np.random.default_rng(seed)
+        self.world.rng = np.random.default_rng(self.rng.integers(2**63))
+        if self.config.track == "random":
+            self.track = self._load_track(seed)
+            self.world = self._make_world()
+
+    # --- episodes -----------------------------------------------------------------------
+
+    def reset_envs(self, envs: np.ndarray) -> None:
+        """Start new episodes in the groups ``envs``."""
+        envs = np.asarray(envs, dtype=np.int64)
+        if envs.size == 0:
+            return
+        cfg = self.config
+        n = envs.size
+        length = self.track.length
+        if cfg.start == "random":
+            s = self.rng.uniform(0.0, length, n)
+            half = self.track.width_at(s) / 2.0
+            t = self.rng.uniform(-0.3, 0.3, n) * half
+            yaw = self.rng.uniform(-0.1, 0.1, n)
+            speed = self.rng.uniform(0.0, cfg.initial_speed_kmh / 3.6, n)
+        else:
+            s = np.zeros(n)
+            t = np.zeros(n)
+            yaw = np.zeros(n)
+            speed = np.full(n, cfg.initial_speed_kmh / 3.6)
+        ego = self.ego[envs]
+        self.world.place(ego, s, t, speed, yaw)
+        if cfg.num_opponents:
+            self._spawn_opponents(envs, s)
+        self.steps[envs] = 0
+        self.no_progress[envs] = 0
+        self.progress_mark[envs] = 0.0
+        self.prev_steer[envs] = 0.0
+        self.collisions[envs] = 0
+        self.world.compute_sensors()
+
+    def _spawn_opponents(self, envs: np.ndarray, ego_s: np.ndarray) -> None:
+        cpg = self.cars_per_group
+        group_start = np.arange(0, (envs.size + 1) * cpg, cpg, dtype=np.int64)
+        s, t, speed, lane = traffic.spawn_opponents(
+            self.track.table, self.track.length, group_start, ego_s, self.rng,
+            self.traffic_config,
+        )  # fmt: skip
+        idx = (envs[:, None] * cpg + np.arange(1, cpg)[None, :]).ravel()
+        opp = np.ones(envs.size * cpg, dtype=bool)
+        opp[::cpg] = False
+        self.world.place(idx, s[opp], t[opp], speed[opp])
+        self.opponent_target_speed[idx] = speed[opp]
+        self.opponent_lane[idx] = lane[opp]
+
+    # --- stepping -----------------------------------------------------------------------
+
+    def check_actions(self, actions: np.ndarray) -> np.ndarray:
+        """Actions as float64 (G, action_dim), or a ValueError naming what is wrong."""
+        a = np.asarray(actions, dtype=np.float64)
+        if a.shape != (self.num_envs, self.action_dim):
+            if self.num_envs == 1 and a.shape == (self.action_dim,):
+                a = a.reshape(1, -1)
+            else:
+                raise ValueError(
+                    f"actions must have shape ({self.num_envs}, {self.action_dim}) "
+                    f"[steer, accel, brake{', gear' if self.manual_gear else ''}], got {a.shape}"
+                )
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action contains NaN or inf: {a.tolist()}")
+        tol = 1e-6
+        bad = (a < self.action_low - tol) | (a > self.action_high + tol)
+        if bad.any():
+            names = ["steer", "accel", "brake", "gear"]
+            env_i, comp = np.argwhere(bad)[0]
+            raise ValueError(
+                f"action {names[comp]} = {a[env_i, comp]} is out of range "
+                f"[{self.action_low[comp]}, {self.action_high[comp]}]"
+            )
+        return a
+
+    def step(self, actions: np.ndarray) -> StepResult:
+        """Apply checked actions (G, action_dim) to the ego cars and advance the world."""
+        a = actions
+        w = self.world
+        ego = self.ego
+        w.actions[ego, car_model.A_STEER] = a[:, 0]
+        w.actions[ego, car_model.A_ACCEL] = a[:, 1]
+        w.actions[ego, car_model.A_BRAKE] = a[:, 2]
+        if self.manual_gear:
+            w.actions[ego, car_model.A_GEAR] = np.rint(a[:, 3])
+        if self.config.num_opponents:
+            self._drive_opponents()
+        w.step()
+        return self._outcome(a[:, 0])
+
+    def _drive_opponents(self) -> None:
+        w = self.world
+        st = w.state
+        traffic.opponent_actions(
+            self.track.table, self.track.length, w.group_start, st[:, car_model.X],
+            st[:, car_model.Y], st[:, car_model.YAW], st[:, car_model.VX], w.s, w.t, w.piece,
+            self.opponent_target_speed, self.opponent_lane, self.traffic_config, w.actions,
+        )  # fmt: skip
+
+    def _outcome(self, steer: np.ndarray) -> StepResult:
+        cfg = self.config
+        w = self.world
+        ego = self.ego
+        sensors = w.sensors[ego]
+        self.steps += 1
+        speed = sensors[:, COL["speedX"]] / 3.6
+        angle = sensors[:, COL["angle"]]
+        track_pos = sensors[:, COL["trackPos"]]
+        off_track = np.abs(track_pos) > 1.0
+        backward = speed * np.cos(angle) < -cfg.backward_speed_kmh / 3.6
+        collided = w.collided[ego]
+        self.collisions += collided
+        gained = w.dist_raced[ego] - self.progress_mark
+        moved = gained >= cfg.min_progress_m
+        self.progress_mark = np.where(moved, w.dist_raced[ego], self.progress_mark)
+        self.no_progress = np.where(moved, 0, self.no_progress + 1)
+        reward, terms = self.reward_spec.compute(
+            speed, angle, track_pos, off_track, backward, collided, steer - self.prev_steer,
+            None if cfg.speed_limit_kmh is None else cfg.speed_limit_kmh / 3.6,
+        )  # fmt: skip
+        self.prev_steer = steer.copy()
+        terminated = backward.copy()
+        if cfg.terminate_off_track:
+            terminated |= off_track
+        if cfg.terminate_on_collision:
+            terminated |= collided
+        truncated = (self.steps >= cfg.max_steps) | (self.no_progress >= cfg.no_progress_steps)
+        if cfg.max_laps is not None:
+            truncated |= w.best_laps[ego] >= cfg.max_laps
+        truncated &= ~terminated
+        return StepResult(reward, terminated, truncated, terms)
+
+    # --- observations -------------------------------------------------------------------
+
+    def observe(self) -> np.ndarray:
+        """Observations of every group: (G, D) float32 vectors, or (G, H, W, 3) uint8 images."""
+        if self.config.pixels:
+            obs = self.render_ego()
+        else:
+            obs = self.obs_spec.build(self.world.sensors[self.ego], self.obs_buffer).copy()
+        if self.config.flicker_p > 0.0:
+            blank = self.rng.random(self.num_envs) < self.config.flicker_p
+            obs[blank] = 0
+        return obs
+
+    def render_ego(self) -> np.ndarray:
+        """Egocentric bird's-eye images (G, H, W, 3) uint8 of every ego car."""
+        w = self.world
+        st = w.state
+        out = np.zeros((self.num_envs, self.ego_view.height_px, self.ego_view.width_px, 3), np.uint8)
+        sim_render.render_ego_batch(
+            self.track.table, w.piece, st[:, car_model.X], st[:, car_model.Y],
+            st[:, car_model.YAW], w.group_start, self.ego, self.ego_view, w.params.length_m,
+            w.params.width_m, out,
+        )  # fmt: skip
+        return out
+
+    def info(self, env: int | None = None) -> dict[str, Any]:
+        """Diagnostics per group (arrays over groups, or scalars for one group ``env``)."""
+        w = self.world
+        ego = self.ego
+        sensors = w.sensors[ego]
+        data = {
+            "laps": w.best_laps[ego].copy(),
+            "lap_time_s": w.last_lap_time[ego].copy(),
+            "cur_lap_time_s": w.cur_lap_time[ego].copy(),
+            "dist_raced_m": w.dist_raced[ego].copy(),
+            "dist_from_start_m": w.s[ego].copy(),
+            "track_pos": sensors[:, COL["trackPos"]].copy(),
+            "speed_kmh": sensors[:, COL["speedX"]].copy(),
+            "angle": sensors[:, COL["angle"]].copy(),
+            "off_track": np.abs(sensors[:, COL["trackPos"]]) > 1.0,
+            "collision": w.collided[ego].copy(),
+            "collisions": self.collisions.copy(),
+            "damage": w.damage[ego].copy(),
+            "steps": self.steps.copy(),
+        }
+        if env is None:
+            return data
+        return {k: v[env].item() for k, v in data.items()}

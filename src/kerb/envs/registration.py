@@ -1,0 +1,25 @@
+"""Gymnasium ids of the kerb environments (registered on ``import kerb``)."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+
+ENV_IDS: dict[str, dict[str, object]] = {
+    "kerb/LaneKeeping-v0": {},
+    "kerb/LaneKeepingPixels-v0": {"pixels": True},
+    "kerb/Traffic-v0": {"num_opponents": 5, "obs_keys": "traffic"},
+    "kerb/LaneKeepingFlicker-v0": {"flicker_p": 0.5},
+}
+
+
+def register_envs() -> None:
+    """Register every kerb env id with Gymnasium (idempotent)."""
+    for env_id, kwargs in ENV_IDS.items():
+        if env_id in gym.registry:
+            continue
+        gym.register(
+            id=env_id,
+            entry_point="kerb.envs.driving_env:DrivingEnv",
+            kwargs=dict(kwargs),
+            vector_entry_point="kerb.envs.vector_env:DrivingVectorEnv",
+        )

@@ -1,0 +1,93 @@
+"""A natively batched Gymnasium vector env: one world, one group of cars per sub-environment."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from kerb.envs.core import DrivingTask, TaskConfig
+from kerb.envs.driving_env import action_space, observation_space
+
+
+class DrivingVectorEnv(VectorEnv):
+    """``num_envs`` copies of a kerb driving env stepped together by the simulator's kernels.
+
+    Sub-environments that end are reset in the same step (``AutoresetMode.SAME_STEP``): the
+    returned observation is the new episode's first one, and the ended episode's last
+    observation and info are in ``info["final_obs"]`` / ``info["final_info"]``, with the masks
+    ``info["_final_obs"]`` / ``info["_final_info"]``. A procedural track (``track="random"``) is
+    drawn once per seeded reset and shared by all sub-environments.
+    """
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
+
+    def __init__(self, num_envs: int, **kwargs: Any) -> None:
+        if int(num_envs) != num_envs or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        self.num_envs = int(num_envs)
+        self.config = TaskConfig.from_kwargs(**kwargs)
+        self.task = DrivingTask(self.config, num_envs=self.num_envs)
+        self.single_observation_space = observation_space(self.task)
+        self.single_action_space = action_space(self.task)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.render_mode = None
+        self._all = np.arange(self.num_envs, dtype=np.int64)
+
+    @property
+    def world(self):  # noqa: ANN201
+        return self.task.world
+
+    def scr_sensors(self) -> np.ndarray:
+        """Raw SCR sensor rows (num_envs, 79) of the ego cars."""
+        return self.task.world.sensors[self.task.ego]
+
+    def reset(
+        self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        if isinstance(seed, list | tuple):
+            seed = seed[0] if seed else None
+        super().reset(seed=seed)
+        if seed is not None or not hasattr(self, "_seeded"):
+            self._seeded = True
+            self.task.reseed(int(self.np_random.integers(2**63)))
+        envs = self._all
+        if options and "reset_mask" in options:
+            envs = np.flatnonzero(np.asarray(options["reset_mask"], dtype=bool))
+        self.task.reset_envs(envs)
+        return self.task.observe(), self.task.info()
+
+    def step(
+        self, actions: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        a = self.task.check_actions(actions)
+        res = self.task.step(a)
+        info = self.task.info()
+        info["reward_terms"] = res.terms
+        done = res.terminated | res.truncated
+        if done.any():
+            ended = np.flatnonzero(done)
+            final_obs = self.task.observe()
+            info["final_obs"] = final_obs
+            info["_final_obs"] = done.copy()
+            info["final_info"] = {k: v.copy() for k, v in info.items() if k != "final_obs"}
+            info["_final_info"] = done.copy()
+            self.task.reset_envs(ended)
+            fresh = self.task.info()
+            for k, v in fresh.items():
+                info[k] = np.where(done, v, info[k]) if k in info else v
+        obs = self.task.observe()
+        return obs, res.reward.astype(np.float64), res.terminated, res.truncated, info
+
+
+def make_vec(env_id: str, num_envs: int = 1, **kwargs: Any) -> DrivingVectorEnv:
+    """A natively batched vector env of a registered kerb env id (``kerb/LaneKeeping-v0``, ...)."""
+    spec = gym.spec(env_id)
+    if not spec.id.startswith("kerb/"):
+        raise ValueError(f"kerb.make_vec builds kerb envs only, got {env_id!r}")
+    merged = {**spec.kwargs, **kwargs}
+    return DrivingVectorEnv(num_envs, **merged)
