@@ -73,7 +73,9 @@ class Segment:
 
     @property
     def centre_length(self) -> float:
-        """Centreline length [m]; for arcs arc * (radius + end radius) / 2, as TORCS."""
+        """Centreline length [m]; for arcs arc * (radius + end radius) / 2, the nominal length
+        TORCS_TRACKS.md states. (TORCS itself draws a spiral as equal-length constant-radius
+        steps; :mod:`kerb.sim.torcs_xml` reproduces that exactly when reading TORCS files.)"""
         if self.kind == "str":
             return self.length
         end = self.radius if self.end_radius is None else self.end_radius
