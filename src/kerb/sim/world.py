@@ -206,7 +206,8 @@ class World:
         self.focus_next_time = np.zeros(n)
         self.time_s = 0.0
         self.sensors = np.zeros((n, N_SENSORS), dtype=np.float64)
-        self.track_angles_rad = -np.radians(np.asarray(self.config.track_angles_deg, float))
+        self.track_angles_rad = scr_sensors.client_angles_to_rad(self.config.track_angles_deg)
+        self.sensor_table = scr_sensors.sensor_table(track.table)
         parallel = n >= PARALLEL_MIN_CARS
         self._step_cars = (
             car_model.step_cars_parallel if parallel else car_model.step_cars_serial
@@ -220,6 +221,9 @@ class World:
             scr_sensors.opponent_sensors_parallel
             if parallel
             else scr_sensors.opponent_sensors_serial
+        )
+        self._focus_sensors = (
+            scr_sensors.focus_sensors_parallel if parallel else scr_sensors.focus_sensors_serial
         )
         self._track_out = np.empty((n, 19))
         self._opp_out = np.empty((n, 36))
@@ -322,7 +326,7 @@ class World:
         )  # fmt: skip
         track_pos = self.sensors[:, COL["trackPos"]]
         self._track_sensors(
-            self.track.table, self.piece, x, y, yaw, track_pos, self.track_angles_rad,
+            self.sensor_table, self.piece, x, y, yaw, track_pos, self.track_angles_rad,
             MAX_RANGE_M, self._track_out,
         )  # fmt: skip
         self.sensors[:, SLICES["track"]] = self._track_out
@@ -331,8 +335,8 @@ class World:
             self.sensors[:, SLICES["opponents"]] = self._opp_out
         else:
             self.sensors[:, SLICES["opponents"]] = MAX_RANGE_M
-        scr_sensors.focus_sensors(
-            self.track.table, self.piece, x, y, yaw, track_pos, self.focus_request_deg,
+        self._focus_sensors(
+            self.sensor_table, self.piece, x, y, yaw, track_pos, self.focus_request_deg,
             self.focus_next_time, self.time_s, MAX_RANGE_M, self._focus_out,
         )  # fmt: skip
         self.sensors[:, SLICES["focus"]] = self._focus_out
