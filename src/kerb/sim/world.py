@@ -248,7 +248,7 @@ class World:
         x, y, h = self.track.pose(s, t)
         yaw = h + np.broadcast_to(np.asarray(yaw_offset, dtype=np.float64), idx.shape)
         speed = np.broadcast_to(np.asarray(speed_mps, dtype=np.float64), idx.shape)
-        car_model.place_cars(self.state, self.gear, idx, x, y, yaw, speed)
+        car_model.place_cars(self.state, self.gear, idx, x, y, yaw, speed, params=self.params)
         self.piece[idx] = self.track.piece_at(s)
         self.s[idx] = s
         self.t[idx] = t
