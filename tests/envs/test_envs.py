@@ -1,0 +1,236 @@
+"""The Gymnasium envs: API checks, seeding, errors, the vector env and tiled actions."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import kerb
+from kerb.envs.actions import ActionTiling, TiledActions, TiledVectorActions
+from kerb.envs.registration import ENV_IDS
+
+FAST = {"track": "oval"}
+
+
+@pytest.mark.parametrize("env_id", sorted(ENV_IDS))
+def test_gymnasium_check_env(env_id: str) -> None:
+    env = gym.make(env_id, **FAST)
+    check_env(env.unwrapped, skip_render_check=True)
+    env.close()
+
+
+@pytest.mark.parametrize("env_id", sorted(ENV_IDS))
+def test_sb3_check_env(env_id: str) -> None:
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    env = gym.make(env_id, **FAST)
+    sb3_check_env(env.unwrapped, warn=False)
+    env.close()
+
+
+def rollout(env: gym.Env, seed: int, steps: int = 300) -> np.ndarray:
+    obs, _ = env.reset(seed=seed)
+    env.action_space.seed(seed)
+    out = [obs]
+    for _ in range(steps):
+        obs, _, term, trunc, _ = env.step(env.action_space.sample())
+        out.append(obs)
+        if term or trunc:
+            obs, _ = env.reset()
+            out.append(obs)
+    return np.asarray(out)
+
+
+@pytest.mark.parametrize("env_id", ["kerb/LaneKeeping-v0", "kerb/Traffic-v0"])
+def test_same_seed_same_trajectory(env_id: str) -> None:
+    a = rollout(gym.make(env_id, **FAST), seed=7)
+    b = rollout(gym.make(env_id, **FAST), seed=7)
+    c = rollout(gym.make(env_id, **FAST), seed=8)
+    np.testing.assert_array_equal(a, b)
+    assert a.shape != c.shape or not np.array_equal(a, c)
+
+
+def test_random_track_is_drawn_from_the_reset_seed() -> None:
+    env = gym.make("kerb/LaneKeeping-v0", track="random")
+    env.reset(seed=3)
+    len_a = env.unwrapped.track.length
+    env.reset(seed=3)
+    assert env.unwrapped.track.length == len_a
+    env.reset(seed=4)
+    assert env.unwrapped.track.length != len_a
+
+
+def test_default_observation_is_29_values_scaled() -> None:
+    env = gym.make("kerb/LaneKeeping-v0", **FAST)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (29,)
+    assert obs.dtype == np.float32
+    assert np.all(np.abs(obs) <= 1.5)
+    paper = gym.make("kerb/LaneKeeping-v0", obs_keys="paper", **FAST)
+    assert paper.observation_space.shape == (21,)
+    chosen = gym.make("kerb/LaneKeeping-v0", obs_keys=["speedX", "trackPos"], **FAST)
+    assert chosen.observation_space.shape == (2,)
+
+
+def test_reward_terms_in_info_sum_to_the_reward() -> None:
+    env = gym.make("kerb/LaneKeeping-v0", start="start_line", initial_speed_kmh=60, **FAST)
+    env.reset(seed=0)
+    weights = dict(env.unwrapped.task.reward_spec.weights)
+    for _ in range(20):
+        _, reward, _, _, info = env.step(np.array([0.0, 0.5, 0.0], np.float32))
+        terms = info["reward_terms"]
+        assert set(weights) <= set(terms)
+        assert reward == pytest.approx(sum(weights[k] * terms[k] for k in weights))
+    # Driving straight down the axis at speed: speed_along is v / 100 km/h.
+    assert terms["speed_along"] == pytest.approx(info["speed_kmh"] / 100.0, rel=0.02)
+
+
+def test_off_track_terminates() -> None:
+    env = gym.make("kerb/LaneKeeping-v0", start="start_line", initial_speed_kmh=80, **FAST)
+    env.reset(seed=0)
+    for _ in range(500):
+        _, _, term, trunc, info = env.step(np.array([1.0, 1.0, 0.0], np.float32))
+        if term:
+            break
+    assert term and not trunc
+    assert abs(info["track_pos"]) > 1.0
+    assert info["off_track"]
+
+
+def test_no_progress_truncates() -> None:
+    env = gym.make("kerb/LaneKeeping-v0", start="start_line", no_progress_steps=50, **FAST)
+    env.reset(seed=0)
+    for i in range(60):
+        _, _, term, trunc, _ = env.step(np.array([0.0, 0.0, 1.0], np.float32))
+        if trunc:
+            break
+    assert trunc and not term and i == 49
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"track": "no-such-track"}, "no-such-track"),
+        ({"obs_keys": ["speedX", "nope"]}, "nope"),
+        ({"obs_keys": "bogus"}, "bogus"),
+        ({"gear": "semi"}, "gear"),
+        ({"flicker_p": 1.5}, "flicker_p"),
+        ({"reward_weights": {"fun": 1.0}}, "fun"),
+    ],
+)
+def test_bad_arguments_are_named(kwargs: dict, message: str) -> None:
+    with pytest.raises((ValueError, TypeError), match=message):
+        gym.make("kerb/LaneKeeping-v0", **{**FAST, **kwargs})
+
+
+def test_unknown_option_is_named() -> None:
+    with pytest.raises(TypeError, match="colour"):
+        gym.make("kerb/LaneKeeping-v0", colour="red")
+
+
+@pytest.mark.parametrize(
+    "action, message",
+    [
+        ([0.0, np.nan, 0.0], "NaN"),
+        ([1.5, 0.0, 0.0], "steer"),
+        ([0.0, 0.0, -0.2], "brake"),
+        ([0.0, 0.0], "shape"),
+    ],
+)
+def test_bad_actions_are_named(action: list, message: str) -> None:
+    env = gym.make("kerb/LaneKeeping-v0", **FAST).unwrapped
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=message):
+        env.step(np.asarray(action, np.float32))
+
+
+def test_manual_gear_adds_an_action() -> None:
+    env = gym.make("kerb/LaneKeeping-v0", gear="manual", start="start_line", **FAST)
+    assert env.action_space.shape == (4,)
+    env.reset(seed=0)
+    for _ in range(100):
+        _, _, _, _, info = env.step(np.array([0.0, 1.0, 0.0, -1.0], np.float32))
+    assert env.unwrapped.scr_sensors()[6] == -1  # gear sensor reads reverse
+    assert info["speed_kmh"] < -5.0
+
+
+def test_pixels_are_an_image() -> None:
+    env = gym.make("kerb/LaneKeepingPixels-v0", **FAST)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (64, 64, 3) and obs.dtype == np.uint8
+    assert obs.std() > 10  # road, kerbs and grass, not a blank frame
+
+
+def test_flicker_blanks_about_half_the_observations() -> None:
+    env = gym.make("kerb/LaneKeepingFlicker-v0", start="start_line", **FAST)
+    env.reset(seed=0)
+    blank = 0
+    n = 400
+    for _ in range(n):
+        obs, _, term, trunc, _ = env.step(np.array([0.0, 0.2, 0.0], np.float32))
+        blank += not obs.any()
+        if term or trunc:
+            env.reset()
+    assert 0.42 < blank / n < 0.58
+
+
+def test_traffic_has_opponents_in_view() -> None:
+    env = gym.make("kerb/Traffic-v0", **FAST)
+    env.reset(seed=0)
+    opponents = env.unwrapped.scr_sensors()[8:44]
+    assert opponents.min() < 200.0
+    assert env.unwrapped.world.cars_per_group == 6
+
+
+def test_make_vec_is_batched_and_autoresets_same_step() -> None:
+    venv = kerb.make_vec("kerb/LaneKeeping-v0", 8, start="start_line", initial_speed_kmh=80, **FAST)
+    assert venv.world.num_groups == 8
+    obs, _ = venv.reset(seed=0)
+    assert obs.shape == (8, 29)
+    actions = np.zeros((8, 3), np.float32)
+    actions[:4, 0] = 1.0  # the first four steer off the road
+    actions[:, 1] = 0.5
+    ended = np.zeros(8, bool)
+    for _ in range(400):
+        obs, _, term, trunc, info = venv.step(actions)
+        if term.any():
+            assert info["_final_obs"][term].all()
+            assert np.abs(info["final_info"]["track_pos"][term]).max() > 1.0
+            # The returned observation already belongs to the new episode.
+            assert np.all(info["steps"][term] == 0)
+        ended |= term
+    assert ended[:4].all() and not ended[4:].any()
+
+
+def test_vector_env_matches_single_env() -> None:
+    single = gym.make("kerb/LaneKeeping-v0", start="start_line", **FAST).unwrapped
+    venv = kerb.make_vec("kerb/LaneKeeping-v0", 3, start="start_line", **FAST)
+    o1, _ = single.reset(seed=1)
+    ov, _ = venv.reset(seed=1)
+    np.testing.assert_allclose(ov[0], o1)
+    a = np.array([0.01, 0.5, 0.0], np.float32)
+    for _ in range(150):
+        o1, r1, term, trunc, _ = single.step(a)
+        ov, rv, *_ = venv.step(np.tile(a, (3, 1)))
+        assert not (term or trunc)
+    np.testing.assert_allclose(ov[0], o1, rtol=1e-6, atol=1e-6)
+    assert rv[0] == pytest.approx(r1)
+
+
+def test_tiled_actions() -> None:
+    tiling = ActionTiling(steer=(-0.5, 0.0, 0.5), pedal=(-1.0, 1.0))
+    table = tiling.table
+    assert table.shape == (6, 3)
+    np.testing.assert_array_equal(table[0], [-0.5, 0.0, 1.0])  # left... right steer, full brake
+    np.testing.assert_array_equal(table[5], [0.5, 1.0, 0.0])
+    env = TiledActions(gym.make("kerb/LaneKeeping-v0", **FAST), tiling)
+    assert env.action_space == gym.spaces.Discrete(6)
+    env.reset(seed=0)
+    env.step(4)
+    with pytest.raises(ValueError, match="out of range"):
+        env.step(6)
+    venv = TiledVectorActions(kerb.make_vec("kerb/LaneKeeping-v0", 2, **FAST), tiling)
+    venv.reset(seed=0)
+    venv.step(np.array([1, 5]))
+    manual = ActionTiling(gears=(1, 2))
+    assert manual.table.shape == (manual.n, 4)
