@@ -13,7 +13,8 @@ from typing import Any
 import numpy as np
 
 from kerb.envs.observations import ObservationSpec
-from kerb.envs.rewards import RewardSpec
+from kerb.envs.rewards import TERMS, RewardSpec
+from kerb.envs.step_kernel import first_bad_action, task_outcome
 from kerb.sim import car as car_model
 from kerb.sim import render as sim_render
 from kerb.sim import traffic
@@ -139,6 +140,8 @@ class DrivingTask:
         self.action_dim = 4 if self.manual_gear else 3
         self.action_low = np.array([-1.0, 0.0, 0.0, -1.0][: self.action_dim], dtype=np.float32)
         self.action_high = np.array([1.0, 1.0, 1.0, 6.0][: self.action_dim], dtype=np.float32)
+        self.action_low64 = self.action_low.astype(np.float64)
+        self.action_high64 = self.action_high.astype(np.float64)
         self.cars_per_group = 1 + config.num_opponents
         self.traffic_config = traffic.TrafficConfig(num_opponents=config.num_opponents)
         self.ego = np.arange(num_envs, dtype=np.int64) * self.cars_per_group
@@ -152,6 +155,23 @@ class DrivingTask:
         self.progress_mark = np.zeros(g)
         self.prev_steer = np.zeros(g)
         self.collisions = np.zeros(g, dtype=np.int64)
+        self.terms = np.zeros((g, len(TERMS)))
+        self.reward = np.zeros(g)
+        self.terminated = np.zeros(g, dtype=np.bool_)
+        self.truncated = np.zeros(g, dtype=np.bool_)
+        self.reward_weights = self.reward_spec.vector
+        self._limits = np.array(
+            [
+                np.inf if config.speed_limit_kmh is None else config.speed_limit_kmh / 3.6,
+                config.backward_speed_kmh / 3.6,
+                config.min_progress_m,
+                config.no_progress_steps,
+                config.max_steps,
+                0 if config.max_laps is None else config.max_laps,
+            ],
+            dtype=np.float64,
+        )
+        self._flags = np.array([config.terminate_off_track, config.terminate_on_collision])
         self.obs_buffer = np.zeros((g, self.obs_spec.size), dtype=np.float32)
         self.opponent_target_speed = np.zeros(self.world.num_cars)
         self.opponent_lane = np.zeros(self.world.num_cars, dtype=np.int64)
@@ -241,13 +261,11 @@ class DrivingTask:
                     f"actions must have shape ({self.num_envs}, {self.action_dim}) "
                     f"[steer, accel, brake{', gear' if self.manual_gear else ''}], got {a.shape}"
                 )
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"action contains NaN or inf: {a.tolist()}")
-        tol = 1e-6
-        bad = (a < self.action_low - tol) | (a > self.action_high + tol)
-        if bad.any():
+        code, env_i, comp = first_bad_action(a, self.action_low64, self.action_high64)
+        if code == 1:
+            raise ValueError(f"action contains NaN or inf: {a[env_i].tolist()}")
+        if code == 2:
             names = ["steer", "accel", "brake", "gear"]
-            env_i, comp = np.argwhere(bad)[0]
             raise ValueError(
                 f"action {names[comp]} = {a[env_i, comp]} is out of range "
                 f"[{self.action_low[comp]}, {self.action_high[comp]}]"
@@ -279,37 +297,15 @@ class DrivingTask:
         )  # fmt: skip
 
     def _outcome(self, steer: np.ndarray) -> StepResult:
-        cfg = self.config
         w = self.world
-        ego = self.ego
-        sensors = w.sensors[ego]
-        self.steps += 1
-        speed = sensors[:, COL["speedX"]] / 3.6
-        angle = sensors[:, COL["angle"]]
-        track_pos = sensors[:, COL["trackPos"]]
-        off_track = np.abs(track_pos) > 1.0
-        backward = speed * np.cos(angle) < -cfg.backward_speed_kmh / 3.6
-        collided = w.collided[ego]
-        self.collisions += collided
-        gained = w.dist_raced[ego] - self.progress_mark
-        moved = gained >= cfg.min_progress_m
-        self.progress_mark = np.where(moved, w.dist_raced[ego], self.progress_mark)
-        self.no_progress = np.where(moved, 0, self.no_progress + 1)
-        reward, terms = self.reward_spec.compute(
-            speed, angle, track_pos, off_track, backward, collided, steer - self.prev_steer,
-            None if cfg.speed_limit_kmh is None else cfg.speed_limit_kmh / 3.6,
+        task_outcome(
+            w.sensors, self.ego, w.collided, w.dist_raced, w.best_laps,
+            np.ascontiguousarray(steer, dtype=np.float64), self.prev_steer, self.progress_mark,
+            self.no_progress, self.steps, self.collisions, self.reward_weights, self._limits,
+            self._flags, self.terms, self.reward, self.terminated, self.truncated,
         )  # fmt: skip
-        self.prev_steer = steer.copy()
-        terminated = backward.copy()
-        if cfg.terminate_off_track:
-            terminated |= off_track
-        if cfg.terminate_on_collision:
-            terminated |= collided
-        truncated = (self.steps >= cfg.max_steps) | (self.no_progress >= cfg.no_progress_steps)
-        if cfg.max_laps is not None:
-            truncated |= w.best_laps[ego] >= cfg.max_laps
-        truncated &= ~terminated
-        return StepResult(reward, terminated, truncated, terms)
+        terms = {name: self.terms[:, j] for j, name in enumerate(TERMS)}
+        return StepResult(self.reward, self.terminated, self.truncated, terms)
 
     # --- observations -------------------------------------------------------------------
 
@@ -337,25 +333,41 @@ class DrivingTask:
         return out
 
     def info(self, env: int | None = None) -> dict[str, Any]:
-        """Diagnostics per group (arrays over groups, or scalars for one group ``env``)."""
+        """Diagnostics per group (arrays over groups, or plain scalars for one group ``env``)."""
         w = self.world
+        if env is not None:
+            i = int(self.ego[env])
+            row = w.sensors[i]
+            pos = float(row[COL["trackPos"]])
+            return {
+                "laps": int(w.best_laps[i]),
+                "lap_time_s": float(w.last_lap_time[i]),
+                "cur_lap_time_s": float(w.cur_lap_time[i]),
+                "dist_raced_m": float(w.dist_raced[i]),
+                "dist_from_start_m": float(w.s[i]),
+                "track_pos": pos,
+                "speed_kmh": float(row[COL["speedX"]]),
+                "angle": float(row[COL["angle"]]),
+                "off_track": abs(pos) > 1.0,
+                "collision": bool(w.collided[i]),
+                "collisions": int(self.collisions[env]),
+                "damage": float(w.damage[i]),
+                "steps": int(self.steps[env]),
+            }
         ego = self.ego
         sensors = w.sensors[ego]
-        data = {
-            "laps": w.best_laps[ego].copy(),
-            "lap_time_s": w.last_lap_time[ego].copy(),
-            "cur_lap_time_s": w.cur_lap_time[ego].copy(),
-            "dist_raced_m": w.dist_raced[ego].copy(),
-            "dist_from_start_m": w.s[ego].copy(),
-            "track_pos": sensors[:, COL["trackPos"]].copy(),
-            "speed_kmh": sensors[:, COL["speedX"]].copy(),
-            "angle": sensors[:, COL["angle"]].copy(),
+        return {
+            "laps": w.best_laps[ego],
+            "lap_time_s": w.last_lap_time[ego],
+            "cur_lap_time_s": w.cur_lap_time[ego],
+            "dist_raced_m": w.dist_raced[ego],
+            "dist_from_start_m": w.s[ego],
+            "track_pos": sensors[:, COL["trackPos"]],
+            "speed_kmh": sensors[:, COL["speedX"]],
+            "angle": sensors[:, COL["angle"]],
             "off_track": np.abs(sensors[:, COL["trackPos"]]) > 1.0,
-            "collision": w.collided[ego].copy(),
+            "collision": w.collided[ego],
             "collisions": self.collisions.copy(),
-            "damage": w.damage[ego].copy(),
+            "damage": w.damage[ego],
             "steps": self.steps.copy(),
         }
-        if env is None:
-            return data
-        return {k: v[env].item() for k, v in data.items()}

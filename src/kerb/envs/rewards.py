@@ -51,41 +51,12 @@ class RewardSpec:
             merged[name] = w
         return cls(tuple(merged.items()))
 
-    def compute(
-        self,
-        speed_mps: np.ndarray,
-        angle: np.ndarray,
-        track_pos: np.ndarray,
-        off_track: np.ndarray,
-        backward: np.ndarray,
-        collided: np.ndarray,
-        steer_change: np.ndarray,
-        speed_limit_mps: float | None,
-    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        """(total reward (G,), {term: value (G,)}) before weighting for each term in use."""
-        terms: dict[str, np.ndarray] = {}
-        total = np.zeros(speed_mps.shape, dtype=np.float64)
-        for name, w in self.weights:
-            if name == "speed_along":
-                v = speed_mps * np.cos(angle) / V_REF_MPS
-            elif name == "lateral_speed":
-                v = -np.abs(speed_mps * np.sin(angle)) / V_REF_MPS
-            elif name == "off_centre":
-                v = -np.abs(speed_mps) * np.abs(track_pos) / V_REF_MPS
-            elif name == "off_track":
-                v = -off_track.astype(np.float64)
-            elif name == "backward":
-                v = -backward.astype(np.float64)
-            elif name == "collision":
-                v = -collided.astype(np.float64)
-            elif name == "speed_limit":
-                limit = np.inf if speed_limit_mps is None else speed_limit_mps
-                v = -np.maximum(0.0, speed_mps - limit) / V_REF_MPS
-            elif name == "steer_change":
-                v = -np.abs(steer_change)
-            else:
-                v = np.ones_like(total)
-            terms[name] = v
-            if w != 0.0:
-                total += w * v
-        return total, terms
+    @property
+    def vector(self) -> np.ndarray:
+        """Weights in the order of :data:`TERMS` (float64), for the step kernel."""
+        w = dict(self.weights)
+        return np.asarray([w.get(name, 0.0) for name in TERMS], dtype=np.float64)
+
+
+TERM_INDEX: dict[str, int] = {name: i for i, name in enumerate(TERMS)}
+"""Column of each term in the (G, len(TERMS)) array the step kernel fills."""

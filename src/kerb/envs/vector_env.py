@@ -67,8 +67,11 @@ class DrivingVectorEnv(VectorEnv):
         a = self.task.check_actions(actions)
         res = self.task.step(a)
         info = self.task.info()
-        info["reward_terms"] = res.terms
-        done = res.terminated | res.truncated
+        terminated = res.terminated.copy()
+        truncated = res.truncated.copy()
+        reward = res.reward.copy()
+        info["reward_terms"] = {k: v.copy() for k, v in res.terms.items()}
+        done = terminated | truncated
         if done.any():
             ended = np.flatnonzero(done)
             final_obs = self.task.observe()
@@ -81,7 +84,7 @@ class DrivingVectorEnv(VectorEnv):
             for k, v in fresh.items():
                 info[k] = np.where(done, v, info[k]) if k in info else v
         obs = self.task.observe()
-        return obs, res.reward.astype(np.float64), res.terminated, res.truncated, info
+        return obs, reward, terminated, truncated, info
 
 
 def make_vec(env_id: str, num_envs: int = 1, **kwargs: Any) -> DrivingVectorEnv:

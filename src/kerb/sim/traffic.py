@@ -63,6 +63,8 @@ LANE_KEEP_BAND = 1.0
 """Within this lateral distance of its lane centre [m] the driver aims straight at it."""
 EMERGENCY_TTC = 2.0
 """Time to collision with the car ahead [s] under which a lane change may use all the grip."""
+LANE_HYSTERESIS = 0.3
+"""A lane must be free by this much more lateral room [m] than it takes to block it."""
 CREEP_SPEED = 3.0
 """Speed [m/s] a car is taken to roll at when it pulls out from standstill."""
 CREEP_GAP = 1.0
@@ -483,7 +485,8 @@ def _lane_free(
 
     No car may be in that lane, heading for it, or on the way to it (between the lanes, or
     right beside car ``i`` on that side) within the window ahead (grown by how much faster
-    ``i`` wants to go) and behind (grown by how much faster the other car is); and each car
+    ``i`` wants to go) and behind (grown by how much faster the other car is), counting cars
+    within LANE_HYSTERESIS more of the lane centre than :func:`_find_leader` does; and each car
     ahead overlapping car ``i`` must leave it room to move clear sideways (:func:`_pass_room`,
     times ROOM_CHECK, beyond ``min_gap``)."""
     closing = params[P_OT_CLOSING_TIME]
@@ -495,7 +498,7 @@ def _lane_free(
         ds = _wrap_ds(s[k] - s[i], track_length)
         off = t[k] - t[i]
         reach = span[i] + span[k] + params[P_LAT_MARGIN]
-        in_way = abs(t[k] - t_cand) < reach or (k != g0 and lane[k] == cand)
+        in_way = abs(t[k] - t_cand) < reach + LANE_HYSTERESIS or (k != g0 and lane[k] == cand)
         if not in_way and off * side > 0.0 and abs(off) < abs(side) + reach:
             # On the way over: between the lanes, or right beside.
             in_way = abs(off) >= reach or abs(ds) < beside
