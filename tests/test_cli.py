@@ -38,7 +38,16 @@ def test_tracks_show_unknown_is_a_clear_error(capsys: pytest.CaptureFixture, tmp
 def test_drive_expert_json(capsys: pytest.CaptureFixture, tmp_path) -> None:
     gif = tmp_path / "d.gif"
     code, out, _ = run(
-        capsys, "drive", "--expert", "--track", "oval", "--laps", "1", "--render", str(gif), "--json"
+        capsys,
+        "drive",
+        "--expert",
+        "--track",
+        "oval",
+        "--laps",
+        "1",
+        "--render",
+        str(gif),
+        "--json",
     )
     assert code == 0
     data = json.loads(out)

@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+from kerb.fileio import atomic_write_text
 from kerb.sim.track import TrackError
 
 
@@ -46,7 +47,9 @@ def cmd_tracks_list(args: argparse.Namespace) -> int:
         table.add_column(col)
     for r in rows:
         length = f"{r['length_m']:.0f} m" if "length_m" in r else ""
-        table.add_row(r["name"], r["source"], r["category"], length, r.get("description", r.get("path", "")))
+        table.add_row(
+            r["name"], r["source"], r["category"], length, r.get("description", r.get("path", ""))
+        )
     Console().print(table)
     if not any(r["source"] == "torcs-data" for r in rows):
         print("No TORCS track data found (apt-get install torcs-data, or set KERB_TORCS_DATA).")
@@ -110,7 +113,10 @@ def expert_drive(
 
 def cmd_drive(args: argparse.Namespace) -> int:
     if not args.expert:
-        print("kerb drive: only --expert is available (trained policies: kerb eval DIR)", file=sys.stderr)
+        print(
+            "kerb drive: only --expert is available (trained policies: kerb eval DIR)",
+            file=sys.stderr,
+        )
         return 2
     summary, _ = expert_drive(args.track, args.laps, args.speed_limit, args.render, args.seed)
     if args.render:
@@ -170,7 +176,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         title=f"P-controller on {args.track}: {summary['laps']} lap, {summary['lap_time_s']} s",
     )
     summary.update({"gif": str(gif), "trajectory_png": str(png)})
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
     print(json.dumps(summary, indent=2))
     print(f"GIF of the drive:   {gif}")
     print(f"Trajectory plot:    {png}")

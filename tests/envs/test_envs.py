@@ -100,11 +100,12 @@ def test_off_track_terminates() -> None:
 def test_no_progress_truncates() -> None:
     env = gym.make("kerb/LaneKeeping-v0", start="start_line", no_progress_steps=50, **FAST)
     env.reset(seed=0)
-    for i in range(60):
+    steps = 0
+    for steps in range(1, 61):  # noqa: B007
         _, _, term, trunc, _ = env.step(np.array([0.0, 0.0, 1.0], np.float32))
         if trunc:
             break
-    assert trunc and not term and i == 49
+    assert trunc and not term and steps == 50
 
 
 @pytest.mark.parametrize(

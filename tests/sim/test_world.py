@@ -104,7 +104,9 @@ def test_world_is_deterministic_and_stable_under_random_actions() -> None:
     def run() -> np.ndarray:
         w = World(oval(), num_groups=64, seed=3)
         rng = np.random.default_rng(3)
-        w.place(np.arange(64), rng.uniform(0, 700, 64), rng.uniform(-5, 5, 64), rng.uniform(0, 60, 64))
+        w.place(
+            np.arange(64), rng.uniform(0, 700, 64), rng.uniform(-5, 5, 64), rng.uniform(0, 60, 64)
+        )
         for _ in range(300):
             a = np.stack(
                 [rng.uniform(-1, 1, 64), rng.uniform(0, 1, 64), rng.uniform(0, 1, 64),

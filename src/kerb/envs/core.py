@@ -29,7 +29,7 @@ class TaskConfig:
     """Options of the kerb driving environments (each is also a keyword of ``gymnasium.make``)."""
 
     track: str = DEFAULT_TRACK
-    """Built-in layout, ``"random"`` (procedural from the reset seed), TORCS track name or XML path."""
+    """Built-in layout, ``"random"`` (procedural, from the reset seed), TORCS name or XML path."""
     obs_keys: str | tuple[str, ...] = "default"
     """Observation preset (default, paper, traffic, full) or a tuple of SCR sensor names."""
     reward_weights: tuple[tuple[str, float], ...] = ()
@@ -45,7 +45,7 @@ class TaskConfig:
     max_laps: int | None = 3
     """Truncate when the car completes this many laps (None: no lap limit)."""
     no_progress_steps: int = 250
-    """Truncate when the car gains less than ``min_progress_m`` along the track in this many steps."""
+    """Truncate when the car gains less than ``min_progress_m`` of track in this many steps."""
     min_progress_m: float = 2.0
     """Progress that resets the no-progress counter [m]."""
     terminate_off_track: bool = True
@@ -57,7 +57,7 @@ class TaskConfig:
     noisy: bool = False
     """TORCS ``-noisy`` sensor noise."""
     flicker_p: float = 0.0
-    """Probability that an observation is blanked (all zeros): the POMDP of DRQN's Flickering Pong."""
+    """Probability that an observation is blanked (all zeros), as DRQN's Flickering Pong."""
     pixels: bool = False
     """Observations are egocentric bird's-eye images (H, W, 3) uint8 instead of sensor vectors."""
     image_size: int = 64
@@ -98,7 +98,8 @@ class TaskConfig:
         unknown = sorted(set(kwargs) - names)
         if unknown:
             raise TypeError(
-                f"unknown kerb env option(s) {', '.join(unknown)}; options: {', '.join(sorted(names))}"
+                f"unknown kerb env option(s) {', '.join(unknown)}; "
+                f"options: {', '.join(sorted(names))}"
             )
         if "track" in kwargs and kwargs["track"] is not None:
             kwargs["track"] = str(kwargs["track"])
@@ -324,7 +325,9 @@ class DrivingTask:
         """Egocentric bird's-eye images (G, H, W, 3) uint8 of every ego car."""
         w = self.world
         st = w.state
-        out = np.zeros((self.num_envs, self.ego_view.height_px, self.ego_view.width_px, 3), np.uint8)
+        out = np.zeros(
+            (self.num_envs, self.ego_view.height_px, self.ego_view.width_px, 3), np.uint8
+        )
         sim_render.render_ego_batch(
             self.track.table, w.piece, st[:, car_model.X], st[:, car_model.Y],
             st[:, car_model.YAW], w.group_start, self.ego, self.ego_view, w.params.length_m,

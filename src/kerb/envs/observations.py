@@ -60,7 +60,14 @@ PRESETS: dict[str, tuple[str, ...]] = {
     "paper": ("trackPos", "track", "speedX"),
     # Default plus the opponents sensor (the traffic task).
     "traffic": (
-        "angle", "track", "trackPos", "speedX", "speedY", "speedZ", "wheelSpinVel", "rpm",
+        "angle",
+        "track",
+        "trackPos",
+        "speedX",
+        "speedY",
+        "speedZ",
+        "wheelSpinVel",
+        "rpm",
         "opponents",
     ),  # fmt: skip
     "full": tuple(SLICES),
@@ -79,7 +86,7 @@ class ObservationSpec:
 
     @classmethod
     def from_keys(cls, keys: str | Sequence[str]) -> ObservationSpec:
-        """A preset name (``default``, ``paper``, ``traffic``, ``full``) or a list of sensor names."""
+        """From a preset (``default``, ``paper``, ``traffic``, ``full``) or sensor names."""
         if isinstance(keys, str):
             if keys not in PRESETS:
                 raise ValueError(

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
@@ -36,6 +35,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit, prange
 
+from kerb.fileio import atomic_path
 from kerb.sim._jit import serial_and_parallel
 from kerb.sim.track import CURV, CX, CY, H0, LEN, S0, WIDTH, X0, Y0, Track
 
@@ -850,19 +850,11 @@ def write_gif(
             out.append(img)
         return np.stack(out)
 
-    fd, tmp = tempfile.mkstemp(suffix=".gif", prefix=f".{path.stem}.", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         while True:
             batch = prepared(stride)
             iio.imwrite(tmp, batch, extension=".gif", duration=1000.0 * stride / fps, loop=0)
             if os.path.getsize(tmp) <= max_bytes or batch.shape[0] <= 1:
                 break
             stride *= 2
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
     return path

@@ -61,11 +61,17 @@ class Segment:
             raise TrackError(f"segment {label!r}: unknown type {self.kind!r} (str, lft or rgt)")
         if self.kind == "str":
             if not (math.isfinite(self.length) and self.length > 0.0):
-                raise TrackError(f"segment {label!r}: straight length must be > 0, got {self.length}")
+                raise TrackError(
+                    f"segment {label!r}: straight length must be > 0, got {self.length}"
+                )
         else:
             end = self.radius if self.end_radius is None else self.end_radius
-            if not (math.isfinite(self.radius) and self.radius > 0.0 and math.isfinite(end) and end > 0):
-                raise TrackError(f"segment {label!r}: arc radius must be > 0, got {self.radius}, {end}")
+            if not (
+                math.isfinite(self.radius) and self.radius > 0.0 and math.isfinite(end) and end > 0
+            ):
+                raise TrackError(
+                    f"segment {label!r}: arc radius must be > 0, got {self.radius}, {end}"
+                )
             if not (math.isfinite(self.arc) and 0.0 < self.arc < 2.0 * math.pi + 1e-9):
                 raise TrackError(f"segment {label!r}: arc must be in (0, 2 pi] rad, got {self.arc}")
         if self.width is not None and not (math.isfinite(self.width) and self.width > 0.0):

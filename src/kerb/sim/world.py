@@ -209,9 +209,7 @@ class World:
         self.track_angles_rad = scr_sensors.client_angles_to_rad(self.config.track_angles_deg)
         self.sensor_table = scr_sensors.sensor_table(track.table)
         parallel = n >= PARALLEL_MIN_CARS
-        self._step_cars = (
-            car_model.step_cars_parallel if parallel else car_model.step_cars_serial
-        )
+        self._step_cars = car_model.step_cars_parallel if parallel else car_model.step_cars_serial
         self._track_update = _track_update_parallel if parallel else _track_update_serial
         self._fill_scalars = _fill_scalars_parallel if parallel else _fill_scalars_serial
         self._track_sensors = (
@@ -378,5 +376,3 @@ class World:
     def heading_error(self) -> np.ndarray:
         """SCR ``angle``: track heading minus car yaw [rad]."""
         return self.sensors[:, COL["angle"]]
-
-

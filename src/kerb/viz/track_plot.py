@@ -7,8 +7,6 @@ pyplot state or global backend is touched and this works without a display.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +15,7 @@ from matplotlib.collections import LineCollection, PolyCollection
 from matplotlib.figure import Figure
 from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
 
+from kerb.fileio import atomic_path
 from kerb.sim.track import Track
 
 ROAD_COLOUR = "#9a9a9a"
@@ -40,6 +39,7 @@ def plot_track(
     *,
     trajectory: np.ndarray | None = None,
     speeds: np.ndarray | None = None,
+    speed_label: str = "speed [km/h]",
     title: str | None = None,
     size_in: float = 8.0,
     dpi: int = 100,
@@ -50,9 +50,9 @@ def plot_track(
     The road is filled between its edges, the centreline dashed, the start line drawn across the
     road with an arrow giving the driving direction; axes are in metres with equal aspect and a
     scale bar. ``trajectory`` is an optional (M, 2) array of world positions [m], drawn over the
-    road, coloured by ``speeds`` (M values [m/s]) when they are given. The image is
-    ``size_in * dpi`` pixels square. The file is written atomically (a temporary file in the same
-    directory, then :func:`os.replace`), so a reader never sees a partial PNG.
+    road, coloured by ``speeds`` (M values, labelled ``speed_label``) when they are given. The
+    image is ``size_in * dpi`` pixels square. The file is written atomically, so a reader never
+    sees a partial PNG.
     """
     out = Path(out_path)
     left, right = track.edges(step=step)
@@ -113,7 +113,7 @@ def plot_track(
             lc = LineCollection(pieces, cmap="viridis", linewidths=1.8, zorder=7)
             lc.set_array(0.5 * (v[:-1] + v[1:]))
             ax.add_collection(lc)
-            fig.colorbar(lc, ax=ax, shrink=0.7, label="speed [m/s]")
+            fig.colorbar(lc, ax=ax, shrink=0.7, label=speed_label)
         else:
             ax.plot(traj[:, 0], traj[:, 1], color="#1f4e9c", linewidth=1.5, zorder=7)
 
@@ -142,13 +142,6 @@ def plot_track(
     ax.set_title(title)
     fig.tight_layout()
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fig.savefig(fh, format="png", dpi=dpi)
-        os.replace(tmp_name, out)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, format="png", dpi=dpi)
     return out
