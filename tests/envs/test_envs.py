@@ -235,3 +235,14 @@ def test_tiled_actions() -> None:
     venv.step(np.array([1, 5]))
     manual = ActionTiling(gears=(1, 2))
     assert manual.table.shape == (manual.n, 4)
+
+
+@pytest.mark.parametrize("view, shape", [("chase", (256, 256, 3)), ("scene", (512, 512, 3))])
+def test_rgb_array_render(view: str, shape: tuple) -> None:
+    env = gym.make("kerb/LaneKeeping-v0", render_mode="rgb_array", render_view=view, **FAST)
+    env.reset(seed=0)
+    for _ in range(5):
+        env.step(np.array([0.0, 0.5, 0.0], np.float32))
+    frame = env.render()
+    assert frame.shape == shape and frame.dtype == np.uint8
+    assert (frame == np.array([255, 0, 0], np.uint8)).all(axis=-1).any()  # the ego car is drawn

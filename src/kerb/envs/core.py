@@ -66,12 +66,17 @@ class TaskConfig:
     """Scripted opponent cars sharing the track (the traffic task)."""
     terminate_on_collision: bool = False
     """Terminate when the ego car touches another car."""
+    render_view: str = "chase"
+    """``render()`` frames: ``"chase"`` (a camera following the ego car) or ``"scene"`` (the
+    whole track from above with every car and the ego's trail)."""
     track_angles_deg: tuple[float, ...] | None = None
     """Rangefinder angles [deg, SCR convention]; None: -90..90 every 10 degrees."""
 
     def __post_init__(self) -> None:
         if self.gear not in ("auto", "manual"):
             raise ValueError(f"gear must be 'auto' or 'manual', got {self.gear!r}")
+        if self.render_view not in ("chase", "scene"):
+            raise ValueError(f"render_view must be 'chase' or 'scene', got {self.render_view!r}")
         if self.start not in ("random", "start_line"):
             raise ValueError(f"start must be 'random' or 'start_line', got {self.start!r}")
         if not 0.0 <= self.flicker_p < 1.0:

@@ -43,6 +43,8 @@ class DrivingEnv(gym.Env):
         self.observation_space = observation_space(self.task)
         self.action_space = action_space(self.task)
         self._trail: list[tuple[float, float]] = []
+        self._scene: sim_render.SceneRenderer | None = None
+        self._scene_track = None
 
     @property
     def world(self):  # noqa: ANN201
@@ -94,10 +96,20 @@ class DrivingEnv(gym.Env):
 
 
 def render_scene(env: DrivingEnv) -> np.ndarray:
-    """Chase-camera frame (H, W, 3) uint8 of the ego car and its neighbours."""
+    """A frame (H, W, 3) uint8: the chase camera, or the whole track with every car."""
     w = env.task.world
     st = w.state
+    x, y, yaw = st[:, car_model.X], st[:, car_model.Y], st[:, car_model.YAW]
+    if env.config.render_view == "scene":
+        if env._scene is None or env._scene_track is not env.task.track:
+            env._scene = sim_render.SceneRenderer(env.task.track)
+            env._scene_track = env.task.track
+        trail = np.asarray(env._trail, dtype=np.float64).reshape(-1, 2)
+        return env._scene.draw(
+            x, y, yaw, trail=trail if len(trail) > 1 else None,
+            car_length=w.params.length_m, car_width=w.params.width_m,
+        )  # fmt: skip
     return sim_render.render_chase(
-        env.task.track.table, w.piece, st[:, car_model.X], st[:, car_model.Y],
-        st[:, car_model.YAW], w.group_start, 0, w.params.length_m, w.params.width_m,
+        env.task.track.table, w.piece, x, y, yaw, w.group_start, 0, w.params.length_m,
+        w.params.width_m,
     )  # fmt: skip

@@ -56,6 +56,24 @@ DEFAULT_TRACK_ANGLES_DEG: tuple[float, ...] = tuple(float(a) for a in range(-90,
 """SCR's fallback rangefinder angles [deg]; positive angles point to the car's right."""
 
 GYM_TORCS_TRACK_ANGLES_DEG: tuple[float, ...] = (
-    -45, -19, -12, -7, -4, -2.5, -1.7, -1, -0.5, 0, 0.5, 1, 1.7, 2.5, 4, 7, 12, 19, 45,
+    -45,
+    -19,
+    -12,
+    -7,
+    -4,
+    -2.5,
+    -1.7,
+    -1,
+    -0.5,
+    0,
+    0.5,
+    1,
+    1.7,
+    2.5,
+    4,
+    7,
+    12,
+    19,
+    45,
 )
 """The angles the well-known Python SCR client asks for [deg]."""

@@ -435,14 +435,15 @@ def _pass_lane(lane_i: int, home: int, n_lanes: int) -> int:
 
 @njit(cache=True)
 def _find_leader(
-    i: int, g0: int, g1: int, lane_i: int, t_lo: float, t_hi: float, by_lane: bool,
-    track_length: float, s: np.ndarray, t: np.ndarray, span: np.ndarray, lane: np.ndarray,
-    params: np.ndarray,
+    i: int, g0: int, g1: int, lane_i: int, t_lo: float, t_hi: float, own_span: float,
+    by_lane: bool, track_length: float, s: np.ndarray, t: np.ndarray, span: np.ndarray,
+    lane: np.ndarray, params: np.ndarray,
 ) -> tuple[int, float]:  # fmt: skip
     """(index, centre distance along s [m]) of the nearest car ahead of ``i`` laterally
-    overlapping car ``i`` placed anywhere in [t_lo, t_hi] [m] or, with ``by_lane``, an
-    opponent heading for lane ``lane_i``; (-1, inf) when there is none within the sense
-    range. ``span`` holds the cars' lateral half extents [m]."""
+    overlapping car ``i`` (lateral half extent ``own_span`` [m]) placed anywhere in
+    [t_lo, t_hi] [m] or, with ``by_lane``, an opponent heading for lane ``lane_i``; (-1, inf)
+    when there is none within the sense range. ``span`` holds the cars' lateral half
+    extents [m]."""
     best = -1
     best_ds = np.inf
     for k in range(g0, g1):
@@ -451,7 +452,7 @@ def _find_leader(
         ds = _wrap_ds(s[k] - s[i], track_length)
         if ds <= 0.0 or ds >= params[P_SENSE_RANGE] or ds >= best_ds:
             continue
-        reach = span[i] + span[k] + params[P_LAT_MARGIN]
+        reach = own_span + span[k] + params[P_LAT_MARGIN]
         if (t_lo - reach < t[k] < t_hi + reach) or (by_lane and k != g0 and lane[k] == lane_i):
             best = k
             best_ds = ds
@@ -497,8 +498,10 @@ def _lane_free(
             continue
         ds = _wrap_ds(s[k] - s[i], track_length)
         off = t[k] - t[i]
+        # In the lane: against the car driving straight in it; on the way: as it is now.
+        in_lane = 0.5 * params[P_CAR_WIDTH] + span[k] + params[P_LAT_MARGIN] + LANE_HYSTERESIS
         reach = span[i] + span[k] + params[P_LAT_MARGIN]
-        in_way = abs(t[k] - t_cand) < reach + LANE_HYSTERESIS or (k != g0 and lane[k] == cand)
+        in_way = abs(t[k] - t_cand) < in_lane or (k != g0 and lane[k] == cand)
         if not in_way and off * side > 0.0 and abs(off) < abs(side) + reach:
             # On the way over: between the lanes, or right beside.
             in_way = abs(off) >= reach or abs(ds) < beside
@@ -588,6 +591,7 @@ def _drive_one(
     v = speed[i]
     v_want = target_speed[i]
     width = params[P_CAR_WIDTH]
+    half_car = 0.5 * width
     margin = params[P_OT_MARGIN]
     half_w = 0.5 * table[p0, WIDTH]
     home = home_lane[i]
@@ -616,7 +620,8 @@ def _drive_one(
                 switched = True
         if not switched:
             j, ds = _find_leader(
-                i, g0, g1, lane_i, t_lane, t_lane, True, track_length, s, t, span, lane, params
+                i, g0, g1, lane_i, t_lane, t_lane, half_car, True, track_length, s, t, span,
+                lane, params,
             )  # fmt: skip
             if j >= 0:
                 v_lead = speed[j]
@@ -649,7 +654,8 @@ def _drive_one(
     # is moving away from or around, it may creep up to CREEP_GAP.
     emergency = False
     j, ds = _find_leader(
-        i, g0, g1, lane_i, t_lane, t_lane, True, track_length, s, t, span, lane, params
+        i, g0, g1, lane_i, t_lane, t_lane, half_car, True, track_length, s, t, span, lane,
+        params,
     )  # fmt: skip
     if j >= 0:
         gap = ds - params[P_CAR_LENGTH]
@@ -666,7 +672,8 @@ def _drive_one(
     t_hi = max(t[i], t_lane)
     if t_hi - t_lo > 0.05:
         j, ds = _find_leader(
-            i, g0, g1, lane_i, t_lo, t_hi, False, track_length, s, t, span, lane, params
+            i, g0, g1, lane_i, t_lo, t_hi, span[i], False, track_length, s, t, span, lane,
+            params,
         )  # fmt: skip
         if j >= 0:
             gap = ds - params[P_CAR_LENGTH]

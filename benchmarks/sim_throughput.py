@@ -1,0 +1,75 @@
+"""Simulator throughput: one env through Gymnasium, and batched worlds of growing size.
+
+Every step computes the full SCR sensor set (19 rangefinders, 5 focus rays, 36 opponent sectors
+and the scalars). Run: ``.venv/bin/python benchmarks/sim_throughput.py [--seconds S]``; writes
+``benchmarks/results/sim_throughput.json`` and prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+import kerb  # noqa: F401  (registers the env ids)
+from kerb.bench import bench_batched, bench_single_env
+from kerb.fileio import atomic_write_text
+from kerb.sim.layouts import DEFAULT_TRACK
+from kerb.sim.track import Track
+from kerb.sim.world import World
+
+
+def traffic_world(seconds: float, track: str, groups: int, cars_per_group: int) -> dict:
+    """Car-steps/s of a world with groups of several cars (opponent sensing and collisions)."""
+    world = World(Track.load(track), num_groups=groups, cars_per_group=cars_per_group, seed=0)
+    rng = np.random.default_rng(0)
+    n = world.num_cars
+    base = rng.uniform(0, world.track.length, groups).repeat(cars_per_group)
+    offsets = np.tile(np.arange(cars_per_group) * 15.0, groups)
+    world.place(np.arange(n), base + offsets, rng.uniform(-3, 3, n), rng.uniform(15, 30, n))
+    actions = np.zeros((n, 5))
+    actions[:, 1] = 0.4
+    world.step(actions)
+    steps = 0
+    start = time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        for _ in range(20):
+            world.step(actions)
+        steps += 20
+    dt = time.perf_counter() - start
+    return {"groups": groups, "cars_per_group": cars_per_group, "car_steps_per_s": steps * n / dt}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--seconds", type=float, default=3.0)
+    parser.add_argument("--track", default=DEFAULT_TRACK)
+    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
+    args = parser.parse_args()
+    result: dict = {"track": args.track, "seconds_per_case": args.seconds}
+    result["single_env"] = {
+        env_id: bench_single_env(args.seconds, args.track, env_id)["single_env_steps_per_s"]
+        for env_id in ("kerb/LaneKeeping-v0", "kerb/LaneKeepingPixels-v0", "kerb/Traffic-v0")
+    }
+    result["batched"] = [
+        bench_batched(args.seconds, args.track, n) for n in (1, 64, 256, 1024, 4096, 16384)
+    ]
+    result["traffic"] = [traffic_world(args.seconds, args.track, 1024, 6)]
+    print(f"{'case':<44}{'steps/s':>16}")
+    for env_id, sps in result["single_env"].items():
+        print(f"{'one env, gymnasium.make: ' + env_id:<44}{sps:>16,.0f}")
+    for row in result["batched"]:
+        label = f"batched world, {row['num_envs']} cars (car-steps/s)"
+        print(f"{label:<44}{row['batched_car_steps_per_s']:>16,.0f}")
+    for row in result["traffic"]:
+        label = f"traffic world, {row['groups']} x {row['cars_per_group']} cars (car-steps/s)"
+        print(f"{label:<44}{row['car_steps_per_s']:>16,.0f}")
+    args.out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(args.out / "sim_throughput.json", json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
