@@ -8,7 +8,6 @@ v += (accel * A_MAX - brake * B_MAX - C_DRAG v |v|) dt, at 50 Hz.
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -19,8 +18,8 @@ from kerb.sim.track import Segment, Track, locate
 DT = 0.02
 WHEELBASE = 2.6
 MAX_STEER = 0.366
-A_MAX = 5.0
-B_MAX = 10.0
+A_MAX = tr.TrafficConfig().full_throttle_accel  # the pedal mapping the driver assumes
+B_MAX = tr.TrafficConfig().full_brake_decel
 C_DRAG = 4e-4
 HALF_L = 2.4
 HALF_W = 0.95
@@ -52,7 +51,7 @@ class Sim:
         self.lane = np.array(lane, dtype=np.int64)
         self.home = self.lane.copy()
         self.target = np.array(target, dtype=np.float64)
-        self.v = self.target.copy()
+        self.v = tr.start_speeds(track.table, track.length, self.s, self.t, self.target, config)
         n = self.s.size
         self.opp = np.ones(n, dtype=bool)
         self.opp[self.group_start[:-1]] = False
@@ -108,8 +107,8 @@ def test_alone_keeps_lane_and_speed(oval: Track, lane: int, target_kmh: float) -
     sim = Sim.one_group(oval, [10.0], [lane], [target_kmh], cfg)
     lane_t = cfg.lane_offsets[lane] * 6.0
     v_target = target_kmh / 3.6
-    # Grip limit of the lane's curve path (radius 80 - lane_t).
-    v_curve = math.sqrt(cfg.mu_safe * tr.G * (80.0 - lane_t))
+    # Cornering speed of the lane's curve path (radius 80 - lane_t).
+    v_curve = math.sqrt(tr.CORNER_GRIP_SHARE * cfg.mu_safe * tr.G * (80.0 - lane_t))
     ego_before = sim.actions[0].copy()
     for _ in range(250):  # settle: 5 s
         sim.step()
@@ -129,6 +128,7 @@ def test_alone_keeps_lane_and_speed(oval: Track, lane: int, target_kmh: float) -
     assert len(v_straight) > 500
     assert np.all(np.abs(np.array(v_straight) / v_target - 1.0) < 0.05)
     assert max(v_curve_seen) < min(v_target, v_curve) * 1.03
+    assert np.median(v_curve_seen) > min(v_target, v_curve) * 0.97
     assert sim.lane[1] == lane
     assert np.array_equal(sim.actions[0], ego_before)
 
@@ -243,12 +243,56 @@ def test_spawn_is_deterministic_spaced_and_safe(oval: Track) -> None:
     assert (rel[:, 1:] < 0).mean() == pytest.approx(cfg.spawn_behind_prob, abs=0.05)
 
 
+def test_start_speeds_respect_the_curves(oval: Track) -> None:
+    cfg = tr.TrafficConfig()
+    s = np.array([0.0, 150.0, 280.0, 400.0, 400.0])
+    t = np.array([0.0, 3.0, 3.0, 3.0, -3.0])
+    target = np.array([0.0, 30.0, 38.0, 38.0, 38.0])
+    v = tr.start_speeds(oval.table, oval.length, s, t, target, cfg)
+    corner = [math.sqrt(tr.CORNER_GRIP_SHARE * cfg.mu_safe * tr.G * r) for r in (77.0, 83.0)]
+    assert v[0] == 0.0 and v[1] == 30.0  # ego row; mid straight, slower than the curve
+    assert corner[0] < v[2] < 38.0  # 20 m before the curve: can brake to it
+    assert v[3] == pytest.approx(corner[0]) and v[4] == pytest.approx(corner[1])
+
+
 def test_spawn_rejects_a_too_short_track(oval: Track) -> None:
     cfg = tr.TrafficConfig(num_opponents=60)
     with pytest.raises(ValueError, match="m of track to spawn"):
         tr.spawn_opponents(
             oval.table, oval.length, cfg.group_start(2), np.zeros(2), np.random.default_rng(), cfg
         )
+
+
+@pytest.fixture(scope="module")
+def block() -> Track:
+    """An 820 m rounded rectangle, 10 m wide, with 35 m radius corners."""
+    segs = []
+    for straight in (200.0, 100.0, 200.0, 100.0):
+        segs += [Segment("str", length=straight), Segment("lft", radius=35.0, arc=math.pi / 2)]
+    return Track("block", segs, width=10.0)
+
+
+def test_dense_traffic_around_parked_cars(block: Track) -> None:
+    """40 s of 32 groups of 5 on a tight track, each around a parked ego car anywhere across
+    the lanes: no contact, and every opponent keeps going unless the parked car blocks both
+    lanes."""
+    cfg = tr.TrafficConfig(num_opponents=5)
+    n_groups = 32
+    gs = cfg.group_start(n_groups)
+    rng = np.random.default_rng(1)
+    ego_s = rng.uniform(0.0, block.length, n_groups)
+    s, t, v, lane = tr.spawn_opponents(block.table, block.length, gs, ego_s, rng, cfg)
+    t_ego = rng.uniform(-2.5, 2.5, n_groups)
+    t[gs[:-1]] = t_ego
+    sim = Sim(block, gs, s, t, v, lane, cfg)
+    for _ in range(2000):
+        assert sim.step() == 0
+    reach = cfg.car_width + cfg.lateral_margin
+    blocked = (np.abs(t_ego - 2.5) < reach) & (np.abs(t_ego + 2.5) < reach)
+    assert 0 < blocked.sum() < n_groups // 2
+    dist = sim.dist.reshape(n_groups, 6)[:, 1:]
+    assert np.all(dist[~blocked] > 250.0)
+    assert np.all(sim.lane[sim.opp] >= 0)
 
 
 def test_spawned_traffic_drives_without_collisions(oval: Track) -> None:
@@ -348,11 +392,23 @@ def test_detect_batch_matches_brute_force() -> None:
     assert 0.1 < ref_hit.mean() < 0.9  # a meaningful mix
     ref_other = np.where(ref_other >= 0, ref_other + np.arange(g)[:, None] * n, -1)
     gs = np.arange(0, g * n + 1, n)
+    vx0 = rng.normal(0.0, 5.0, g * n)
+    resolved = []
     for parallel in (False, True):
         pairs, hit, other = _detect(x.ravel(), y.ravel(), yaw.ravel(), gs, parallel)
         assert pairs == ref_pairs
         assert np.array_equal(hit, ref_hit.ravel())
         assert np.array_equal(other, ref_other.ravel())
+        state = [a.ravel().copy() for a in (x, y, vx0, np.zeros(g * n))]
+        damage = np.zeros(g * n)
+        count = tr.resolve_collisions(
+            state[0], state[1], yaw.ravel(), state[2], state[3], 1200.0, gs, hit, other, 0.3,
+            damage, parallel=parallel,
+        )  # fmt: skip
+        resolved.append((count, *state, damage))
+    assert resolved[0][0] > 0.5 * ref_pairs
+    for a, b in zip(resolved[0], resolved[1], strict=True):
+        assert np.array_equal(a, b)
 
 
 def test_resolve_conserves_momentum_and_separates() -> None:
@@ -413,7 +469,46 @@ def test_resolve_separating_pair_is_pushed_without_impulse() -> None:
 
 def test_lane_state_persists_in_place(oval: Track) -> None:
     """A blocked car's lane change is written into the caller's lane array."""
-    cfg = replace(tr.TrafficConfig(), overtake_ahead=40.0)
-    sim = Sim.one_group(oval, [60.0, 30.0], [0, 0], [60.0, 140.0], cfg)
+    cfg = tr.TrafficConfig()
+    sim = Sim.one_group(oval, [90.0, 40.0], [0, 0], [60.0, 100.0], cfg)
     sim.step()
     assert sim.lane[2] == 1 and sim.home[2] == 0
+    # Too close to swerve at 22 m/s closing speed: it brakes in its lane instead.
+    sim = Sim.one_group(oval, [70.0, 40.0], [0, 0], [60.0, 140.0], cfg)
+    sim.step()
+    assert sim.lane[2] == 0
+    assert sim.actions[2, tr.A_BRAKE] * cfg.full_brake_decel == pytest.approx(cfg.max_decel)
+
+
+def test_kernels_take_state_columns(oval: Track) -> None:
+    """Strided column views of a state matrix, a scalar mass and no home lanes, as the world and
+    the task pass them."""
+    cfg = tr.TrafficConfig(num_opponents=3)
+    gs = cfg.group_start(8)
+    rng = np.random.default_rng(2)
+    s, t, v, lane = tr.spawn_opponents(
+        oval.table, oval.length, gs, rng.uniform(0, 1100, 8), rng, cfg
+    )
+    state = np.zeros((s.size, 6))
+    state[:, 0], state[:, 1], state[:, 2] = oval.pose(s, t)
+    state[:, 3] = v
+    act = np.zeros((s.size, 5))
+    piece = oval.piece_at(s).astype(np.int64)
+    tr.opponent_actions(
+        oval.table, oval.length, gs, state[:, 0], state[:, 1], state[:, 2], state[:, 3], s, t,
+        piece, v, lane, cfg, act,
+    )  # fmt: skip
+    assert np.all(act[gs[:-1]] == 0.0) and np.all(act[~np.isin(np.arange(s.size), gs), 3] >= 1)
+    state[1, :3] = state[0, :3] + [1.0, 0.5, 0.1]  # put car 1 onto the ego car
+    hit = np.zeros(s.size, dtype=bool)
+    other = np.zeros(s.size, dtype=np.int64)
+    pairs = tr.detect_collisions(
+        state[:, 0], state[:, 1], state[:, 2], gs, cfg.car_length, cfg.car_width, hit, other
+    )
+    assert pairs == 1 and other[0] == 1 and other[1] == 0
+    x, y, yaw = (np.ascontiguousarray(state[:, k]) for k in range(3))
+    vx, vy = np.zeros(s.size), np.zeros(s.size)
+    vx[1], vy[1] = -3.0 * np.array([1.0, 0.5]) / math.hypot(1.0, 0.5)  # into the ego car
+    damage = np.zeros(s.size)
+    assert tr.resolve_collisions(x, y, yaw, vx, vy, 1150.0, gs, hit, other, 0.3, damage) == 1
+    assert damage[0] > 0.0 and damage[1] > 0.0 and damage[2:].sum() == 0.0

@@ -181,6 +181,7 @@ class DrivingTask:
         self.obs_buffer = np.zeros((g, self.obs_spec.size), dtype=np.float32)
         self.opponent_target_speed = np.zeros(self.world.num_cars)
         self.opponent_lane = np.zeros(self.world.num_cars, dtype=np.int64)
+        self.opponent_home_lane = np.zeros(self.world.num_cars, dtype=np.int64)
 
     # --- set-up -------------------------------------------------------------------------
 
@@ -250,9 +251,13 @@ class DrivingTask:
         idx = (envs[:, None] * cpg + np.arange(1, cpg)[None, :]).ravel()
         opp = np.ones(envs.size * cpg, dtype=bool)
         opp[::cpg] = False
-        self.world.place(idx, s[opp], t[opp], speed[opp])
+        start = traffic.start_speeds(
+            self.track.table, self.track.length, s, t, speed, self.traffic_config
+        )
+        self.world.place(idx, s[opp], t[opp], start[opp])
         self.opponent_target_speed[idx] = speed[opp]
         self.opponent_lane[idx] = lane[opp]
+        self.opponent_home_lane[idx] = lane[opp]
 
     # --- stepping -----------------------------------------------------------------------
 
@@ -300,6 +305,7 @@ class DrivingTask:
             self.track.table, self.track.length, w.group_start, st[:, car_model.X],
             st[:, car_model.Y], st[:, car_model.YAW], st[:, car_model.VX], w.s, w.t, w.piece,
             self.opponent_target_speed, self.opponent_lane, self.traffic_config, w.actions,
+            home_lane=self.opponent_home_lane,
         )  # fmt: skip
 
     def _outcome(self, steer: np.ndarray) -> StepResult:

@@ -16,10 +16,13 @@ t [m] lateral offset, + left; speeds [m/s] unless a name says ``_kmh``. Actions 
 
 The opponent driver (:func:`opponent_actions`): pure-pursuit steering towards a point of its lane
 a speed-dependent distance ahead; speed P-control towards its target speed, capped by what grip
-allows in the curves ahead (v <= sqrt(mu_safe g / |curvature|), braking for them in time);
-car-following with the interaction term of the Intelligent Driver Model (equilibrium gap
-``min_gap + v * time_gap``); overtaking by switching to a free neighbouring lane and returning to
-its preferred lane once that lane is free again.
+allows in the curves ahead (v <= sqrt(CORNER_GRIP_SHARE mu_safe g / |curvature|), braking for
+them in time) and braking within a friction circle; car-following with the interaction term of
+the Intelligent Driver Model (equilibrium gap ``min_gap + v * time_gap``); overtaking by
+switching to a free neighbouring lane (room to swerve, a window ahead and behind clear) and
+returning to its preferred lane once that lane is free again. Place spawned cars at
+:func:`start_speeds`, not at their target speed: a car put into a tight curve at 140 km/h slides
+off whatever it does.
 
 Collisions (:func:`detect_collisions`, :func:`resolve_collisions`): cars are oriented rectangles
 (``car_length`` x ``car_width``, centred on (x, y)); the separating-axis test decides overlap,
@@ -61,14 +64,27 @@ PARALLEL_MIN_CARS = 256
 
 LANE_KEEP_BAND = 1.0
 """Within this lateral distance of its lane centre [m] the driver aims straight at it."""
+LANE_PULL = 0.3
+"""Further than LANE_KEEP_BAND from its lane centre, the aim point is at least this much closer
+to it than the car [m]."""
 EMERGENCY_TTC = 2.0
-"""Time to collision with the car ahead [s] under which a lane change may use all the grip."""
+"""Time to collision with the car ahead [s] under which a lane change may be sharper."""
+EMERGENCY_LAT_SHARE = 0.6
+"""Share of the trusted grip (mu_safe g) a lane change may use as an emergency swerve."""
 LANE_HYSTERESIS = 0.3
-"""A lane must be free by this much more lateral room [m] than it takes to block it."""
+"""To return to its home lane, it must be free by this much more lateral room [m] than it
+takes to block it (no flip-flopping between lanes)."""
 CREEP_SPEED = 3.0
 """Speed [m/s] a car is taken to roll at when it pulls out from standstill."""
 CREEP_GAP = 1.0
 """Bumper-to-bumper gap [m] a car may creep up to behind a car it is moving away from."""
+CORNER_GRIP_SHARE = 0.75
+"""Share of the trusted grip (mu_safe g) the driver corners with, keeping the rest to brake."""
+COMBINED_GRIP_SHARE = 0.85
+"""Share of the trusted grip (mu_safe g) that braking and cornering may use together: braking
+hard in a curve unloads the rear axle, and the car spins well before the tyres' nominal limit."""
+MIN_DECEL_SHARE = 0.3
+"""In a curve at the grip limit the driver still brakes at this share of ``max_decel``."""
 ROOM_CHECK = 1.3
 """A lane change needs this many times the room it takes to move clear of the car ahead."""
 ROOM_QUEUE = 1.6
@@ -102,7 +118,8 @@ P_OT_BEHIND = 23
 P_OT_CLOSING_TIME = 24
 P_LANE_SPEED = 25
 P_LANE_ACCEL = 26
-N_PARAMS = 27
+P_MAX_DECEL = 27
+N_PARAMS = 28
 
 
 @dataclass(frozen=True)
@@ -128,13 +145,17 @@ class TrafficConfig:
     curve_decel: float = 4.0
     """Deceleration planned when braking for a curve ahead [m/s^2]."""
     mu_safe: float = 1.2
-    """Friction coefficient the driver trusts in curves (v <= sqrt(mu_safe g / |curvature|))."""
+    """Friction coefficient the driver trusts: it corners at up to CORNER_GRIP_SHARE of
+    mu_safe g and brakes within COMBINED_GRIP_SHARE of it (friction circle)."""
     speed_gain: float = 2.0
     """Desired acceleration per speed error [(m/s^2) / (m/s)]."""
     full_throttle_accel: float = 5.0
     """Acceleration assumed at full throttle [m/s^2]: maps desired acceleration to the pedal."""
-    full_brake_decel: float = 10.0
-    """Deceleration assumed at full brake [m/s^2]: maps desired deceleration to the pedal."""
+    full_brake_decel: float = 24.0
+    """Deceleration at full brake pedal if the tyres held [m/s^2] (maps desired deceleration to
+    the pedal; the default car: 28 kN of brake force on 1150 kg)."""
+    max_decel: float = 10.0
+    """Hardest deceleration the driver asks for [m/s^2], short of locking the wheels."""
     lookahead: float = 6.0
     """Pure-pursuit lookahead along the track at standstill [m]."""
     lookahead_time: float = 0.3
@@ -149,7 +170,7 @@ class TrafficConfig:
     """Largest lateral speed of a lane change [m/s]."""
     lane_change_accel: float = 2.0
     """Lateral acceleration a lane change adds, roughly [m/s^2] (how fast lateral speed builds)."""
-    lateral_margin: float = 0.5
+    lateral_margin: float = 0.8
     """Added to the car width when deciding that two cars overlap laterally [m]."""
     sense_range: float = 200.0
     """Farthest car ahead an opponent reacts to, centre to centre along s [m]."""
@@ -195,7 +216,8 @@ class TrafficConfig:
             raise ValueError(f"lane_offsets must be fractions in (-1, 1), got {self.lane_offsets}")
         positive = (
             "time_gap", "comfort_decel", "max_accel", "curve_decel", "mu_safe", "speed_gain",
-            "full_throttle_accel", "full_brake_decel", "lookahead", "wheelbase", "max_steer_rad",
+            "full_throttle_accel", "full_brake_decel", "max_decel", "lookahead", "wheelbase",
+            "max_steer_rad",
             "lane_change_slope", "lane_change_speed", "lane_change_accel", "sense_range",
             "preview_max", "car_length", "car_width",
         )  # fmt: skip
@@ -231,6 +253,7 @@ class TrafficConfig:
         p[P_SPEED_GAIN] = self.speed_gain
         p[P_FULL_THROTTLE] = self.full_throttle_accel
         p[P_FULL_BRAKE] = self.full_brake_decel
+        p[P_MAX_DECEL] = self.max_decel
         p[P_LOOKAHEAD] = self.lookahead
         p[P_LOOKAHEAD_TIME] = self.lookahead_time
         p[P_WHEELBASE] = self.wheelbase
@@ -329,7 +352,7 @@ def spawn_opponents(
     where needed so that, starting at its target speed, a car can settle ``min_gap`` behind
     every slower car ahead of it in its lane braking at ``spawn_decel``, and a car behind the
     ego car can stop short of it (the ego car may start at standstill, in any lane) with the
-    room the driver keeps to pull out around a standing car (about 20 m more by default).
+    room the driver keeps to pull out around a standing car (about 23 m more by default).
     Any two cars of a group are thus at least ``spawn_spacing`` apart along s, around the lap
     too (a ValueError says when the track is too short). Deterministic given ``rng``.
 
@@ -435,15 +458,22 @@ def _pass_lane(lane_i: int, home: int, n_lanes: int) -> int:
 
 @njit(cache=True)
 def _find_leader(
-    i: int, g0: int, g1: int, lane_i: int, t_lo: float, t_hi: float, own_span: float,
-    by_lane: bool, track_length: float, s: np.ndarray, t: np.ndarray, span: np.ndarray,
-    lane: np.ndarray, params: np.ndarray,
+    i: int, g0: int, g1: int, lane_i: int, t_lane: float, from_here: bool, by_lane: bool,
+    track_length: float, s: np.ndarray, t: np.ndarray, t_front: np.ndarray,
+    t_rear: np.ndarray, span: np.ndarray, lane: np.ndarray, params: np.ndarray,
 ) -> tuple[int, float]:  # fmt: skip
-    """(index, centre distance along s [m]) of the nearest car ahead of ``i`` laterally
-    overlapping car ``i`` (lateral half extent ``own_span`` [m]) placed anywhere in
-    [t_lo, t_hi] [m] or, with ``by_lane``, an opponent heading for lane ``lane_i``; (-1, inf)
-    when there is none within the sense range. ``span`` holds the cars' lateral half
-    extents [m]."""
+    """(index, centre distance along s [m]) of the nearest car ahead of ``i`` in its way, or
+    (-1, inf) when there is none within the sense range.
+
+    In the way: laterally overlapping car ``i`` driving in its lane at ``t_lane`` [m] or,
+    ``from_here``, anywhere between where it is now and that lane; or, with ``by_lane``, an
+    opponent heading for lane ``lane_i``. Ahead, the rear of the other car is compared with
+    the front of car ``i`` (``t_rear``, ``t_front``: lateral offsets of the bumpers [m]) with
+    ``lateral_margin``; alongside, the cars' whole lateral extents (``span``, half [m]), without.
+    """
+    half = 0.5 * params[P_CAR_WIDTH]
+    length = params[P_CAR_LENGTH]
+    margin = params[P_LAT_MARGIN]
     best = -1
     best_ds = np.inf
     for k in range(g0, g1):
@@ -452,11 +482,37 @@ def _find_leader(
         ds = _wrap_ds(s[k] - s[i], track_length)
         if ds <= 0.0 or ds >= params[P_SENSE_RANGE] or ds >= best_ds:
             continue
-        reach = own_span + span[k] + params[P_LAT_MARGIN]
-        if (t_lo - reach < t[k] < t_hi + reach) or (by_lane and k != g0 and lane[k] == lane_i):
+        if ds > length:
+            me = t_front[i] if from_here else t_lane
+            other = t_rear[k]
+            reach = 2.0 * half + margin
+        else:
+            me = t[i] if from_here else t_lane
+            other = t[k]
+            reach = (span[i] if from_here else half) + span[k]
+        lo = min(me, t_lane) - reach
+        hi = max(me, t_lane) + reach
+        if lo < other < hi or (by_lane and k != g0 and lane[k] == lane_i):
             best = k
             best_ds = ds
     return best, best_ds
+
+
+@njit(cache=True)
+def _facing(
+    i: int, k: int, ds: float, t: np.ndarray, t_front: np.ndarray, t_rear: np.ndarray,
+    span: np.ndarray, params: np.ndarray,
+) -> tuple[float, float]:  # fmt: skip
+    """(lateral offset [m] of car ``k`` from car ``i``, lateral reach [m] under which they
+    overlap), at ``k`` ``ds`` [m] ahead along s: the facing bumpers and ``lateral_margin``
+    when one is ahead of the other, the centres and whole extents when alongside."""
+    length = params[P_CAR_LENGTH]
+    reach = params[P_CAR_WIDTH] + params[P_LAT_MARGIN]
+    if ds > length:
+        return t_rear[k] - t_front[i], reach
+    if ds < -length:
+        return t_front[k] - t_rear[i], reach
+    return t[k] - t[i], span[i] + span[k]
 
 
 @njit(cache=True)
@@ -478,18 +534,19 @@ def _pass_room(
 
 @njit(cache=True)
 def _lane_free(
-    i: int, g0: int, g1: int, cand: int, t_cand: float, v_want: float, track_length: float,
-    s: np.ndarray, t: np.ndarray, span: np.ndarray, speed: np.ndarray, lane: np.ndarray,
+    i: int, g0: int, g1: int, cand: int, t_cand: float, hysteresis: float, v_want: float,
+    track_length: float, s: np.ndarray, t: np.ndarray, t_front: np.ndarray,
+    t_rear: np.ndarray, span: np.ndarray, speed: np.ndarray, lane: np.ndarray,
     params: np.ndarray,
 ) -> bool:  # fmt: skip
     """Whether car ``i`` may move to lane ``cand`` (centre ``t_cand`` [m]).
 
-    No car may be in that lane, heading for it, or on the way to it (between the lanes, or
-    right beside car ``i`` on that side) within the window ahead (grown by how much faster
-    ``i`` wants to go) and behind (grown by how much faster the other car is), counting cars
-    within LANE_HYSTERESIS more of the lane centre than :func:`_find_leader` does; and each car
-    ahead overlapping car ``i`` must leave it room to move clear sideways (:func:`_pass_room`,
-    times ROOM_CHECK, beyond ``min_gap``)."""
+    No car may be in that lane (its centre within ``hysteresis`` [m] more than
+    :func:`_find_leader` takes to be in the way), heading for it, or on the way to it (between
+    the lanes, or right beside car ``i`` on that side) within the window ahead (grown by how
+    much faster ``i`` wants to go) and behind (grown by how much faster the other car is); and
+    each car ahead overlapping car ``i`` must leave it room to move clear sideways
+    (:func:`_pass_room`, times ROOM_CHECK, beyond ``min_gap``)."""
     closing = params[P_OT_CLOSING_TIME]
     beside = params[P_CAR_LENGTH] + params[P_MIN_GAP]
     side = t_cand - t[i]
@@ -497,10 +554,8 @@ def _lane_free(
         if k == i:
             continue
         ds = _wrap_ds(s[k] - s[i], track_length)
-        off = t[k] - t[i]
-        # In the lane: against the car driving straight in it; on the way: as it is now.
-        in_lane = 0.5 * params[P_CAR_WIDTH] + span[k] + params[P_LAT_MARGIN] + LANE_HYSTERESIS
-        reach = span[i] + span[k] + params[P_LAT_MARGIN]
+        off, reach = _facing(i, k, ds, t, t_front, t_rear, span, params)
+        in_lane = 0.5 * params[P_CAR_WIDTH] + span[k] + params[P_LAT_MARGIN] + hysteresis
         in_way = abs(t[k] - t_cand) < in_lane or (k != g0 and lane[k] == cand)
         if not in_way and off * side > 0.0 and abs(off) < abs(side) + reach:
             # On the way over: between the lanes, or right beside.
@@ -521,11 +576,11 @@ def _lane_free(
 def _idm_accel(v: float, v_lead: float, gap: float, s0: float, params: np.ndarray) -> float:
     """Interaction term of the Intelligent Driver Model [m/s^2] behind a car ``gap`` [m] ahead
     (bumper to bumper) moving at ``v_lead`` [m/s]; zero at gap = s0 + v time_gap at equal
-    speeds, full braking when the cars (nearly) touch. Where matching speeds before the gap
+    speeds, ``max_decel`` when the cars (nearly) touch. Where matching speeds before the gap
     shrinks below ``s0`` takes more than ``comfort_decel``, it brakes at least that hard (IDM
     alone can undershoot a large s0)."""
     if gap <= 0.1:
-        return -params[P_FULL_BRAKE]
+        return -params[P_MAX_DECEL]
     vp = max(v, 0.0)
     a_max = params[P_MAX_ACCEL]
     dv = vp - v_lead
@@ -544,15 +599,16 @@ def _curve_speed_limit(
     table: np.ndarray, track_length: float, p0: int, s_i: float, t_lane: float, v_now: float,
     v_want: float, params: np.ndarray,
 ) -> float:  # fmt: skip
-    """Highest speed [m/s] from which every curve ahead within the preview can still be
-    reached at its grip limit sqrt(mu g / |k|) braking at ``curve_decel`` (k: curvature of the
-    lane path at offset ``t_lane``), allowing for the lag of the speed loop."""
+    """Highest speed [m/s] from which every curve ahead within the preview (the current piece
+    included) can still be reached at its cornering speed sqrt(CORNER_GRIP_SHARE mu_safe g / |k|)
+    braking at ``curve_decel`` (k: curvature of the lane path at offset ``t_lane``), allowing
+    for the lag of the speed loop."""
     n = table.shape[0]
     v_top = max(v_now, v_want)
     b = params[P_CURVE_DECEL]
     preview = min(v_top * v_top / (2.0 * b) + params[P_LOOKAHEAD] + 10.0, params[P_PREVIEW_MAX])
     preview = min(preview, track_length)
-    mu_g = params[P_MU_G]
+    mu_g = CORNER_GRIP_SHARE * params[P_MU_G]
     # The speed loop lags its set point by about 1 / speed_gain: start braking that much earlier.
     lag = max(v_now, 0.0) / params[P_SPEED_GAIN]
     best2 = np.inf
@@ -581,9 +637,10 @@ def _curve_speed_limit(
 def _drive_one(
     i: int, g0: int, g1: int, table: np.ndarray, track_length: float, x: np.ndarray,
     y: np.ndarray, yaw: np.ndarray, speed: np.ndarray, s: np.ndarray, t: np.ndarray,
-    span: np.ndarray, p0: int, target_speed: np.ndarray, lane: np.ndarray,
-    home_lane: np.ndarray, lane_offsets: np.ndarray, out_actions: np.ndarray,
-    params: np.ndarray, gear_speeds: np.ndarray,
+    t_front: np.ndarray, t_rear: np.ndarray, span: np.ndarray, p0: int,
+    target_speed: np.ndarray, lane: np.ndarray, home_lane: np.ndarray,
+    lane_offsets: np.ndarray, out_actions: np.ndarray, params: np.ndarray,
+    gear_speeds: np.ndarray,
 ) -> None:  # fmt: skip
     """Lane decision (in place in ``lane``) and the action row of opponent ``i`` (on piece
     ``p0``)."""
@@ -591,7 +648,6 @@ def _drive_one(
     v = speed[i]
     v_want = target_speed[i]
     width = params[P_CAR_WIDTH]
-    half_car = 0.5 * width
     margin = params[P_OT_MARGIN]
     half_w = 0.5 * table[p0, WIDTH]
     home = home_lane[i]
@@ -613,27 +669,28 @@ def _drive_one(
         if 0 <= home < n_lanes and home != lane_i:
             t_home = _lane_t(lane_offsets[home], half_w, width)
             if _lane_free(
-                i, g0, g1, home, t_home, v_want, track_length, s, t, span, speed, lane, params
+                i, g0, g1, home, t_home, LANE_HYSTERESIS, v_want, track_length, s, t, t_front,
+                t_rear, span, speed, lane, params,
             ):  # fmt: skip
                 lane_i = home
                 t_lane = t_home
                 switched = True
         if not switched:
             j, ds = _find_leader(
-                i, g0, g1, lane_i, t_lane, t_lane, half_car, True, track_length, s, t, span,
-                lane, params,
+                i, g0, g1, lane_i, t_lane, False, True, track_length, s, t, t_front, t_rear,
+                span, lane, params,
             )  # fmt: skip
             if j >= 0:
                 v_lead = speed[j]
                 window = params[P_OT_AHEAD] + (v_want - v_lead) * params[P_OT_CLOSING_TIME]
-                if v_lead < v_want - margin and ds < window:
-                    first = _pass_lane(lane_i, home, n_lanes)
+                first = _pass_lane(lane_i, home, n_lanes)
+                if v_lead < v_want - margin and ds < window and first >= 0:
                     for cand in (first, 2 * lane_i - first):
                         if 0 <= cand < n_lanes:
                             t_cand = _lane_t(lane_offsets[cand], half_w, width)
                             if _lane_free(
-                                i, g0, g1, cand, t_cand, v_want, track_length, s, t, span,
-                                speed, lane, params,
+                                i, g0, g1, cand, t_cand, 0.0, v_want, track_length, s, t,
+                                t_front, t_rear, span, speed, lane, params,
                             ):  # fmt: skip
                                 lane_i = cand
                                 t_lane = t_cand
@@ -654,7 +711,7 @@ def _drive_one(
     # is moving away from or around, it may creep up to CREEP_GAP.
     emergency = False
     j, ds = _find_leader(
-        i, g0, g1, lane_i, t_lane, t_lane, half_car, True, track_length, s, t, span, lane,
+        i, g0, g1, lane_i, t_lane, False, True, track_length, s, t, t_front, t_rear, span, lane,
         params,
     )  # fmt: skip
     if j >= 0:
@@ -664,21 +721,32 @@ def _drive_one(
             cand = _pass_lane(lane_i, home, n_lanes)
             if cand >= 0:
                 side = _lane_t(lane_offsets[cand], half_w, width) - t[i]
-                reach = span[i] + span[j] + params[P_LAT_MARGIN]
-                s0 += ROOM_QUEUE * _pass_room(t[j] - t[i], side, reach, v, speed[j], params)
+                off, reach = _facing(i, j, ds, t, t_front, t_rear, span, params)
+                s0 += ROOM_QUEUE * _pass_room(off, side, reach, v, speed[j], params)
         a_des = min(a_des, _idm_accel(v, speed[j], gap, s0, params))
         emergency = v > speed[j] and gap < EMERGENCY_TTC * (v - speed[j])
-    t_lo = min(t[i], t_lane)
-    t_hi = max(t[i], t_lane)
-    if t_hi - t_lo > 0.05:
+    if abs(t_lane - t[i]) > 0.05:
         j, ds = _find_leader(
-            i, g0, g1, lane_i, t_lo, t_hi, span[i], False, track_length, s, t, span, lane,
-            params,
+            i, g0, g1, lane_i, t_lane, True, False, track_length, s, t, t_front, t_rear, span,
+            lane, params,
         )  # fmt: skip
         if j >= 0:
             gap = ds - params[P_CAR_LENGTH]
             a_des = min(a_des, _idm_accel(v, speed[j], gap, CREEP_GAP, params))
             emergency = emergency or (v > speed[j] and gap < EMERGENCY_TTC * (v - speed[j]))
+    # Lateral acceleration a lane change may add: more to swerve from a car less than
+    # EMERGENCY_TTC ahead.
+    e = t_lane - t[i]
+    a_lane = EMERGENCY_LAT_SHARE * params[P_MU_G] if emergency else params[P_LANE_ACCEL]
+    # Braking shares the grip with cornering and changing lane (friction circle), keeping some
+    # braking always.
+    k_path = table[p0, CURV]
+    k_path = k_path / max(1.0 - k_path * t[i], 0.05)
+    a_lat = v * v * abs(k_path) + (a_lane if abs(e) > LANE_KEEP_BAND else 0.0)
+    grip = COMBINED_GRIP_SHARE * params[P_MU_G]
+    decel_cap = math.sqrt(max(grip * grip - a_lat * a_lat, 0.0))
+    decel_cap = min(max(decel_cap, MIN_DECEL_SHARE * params[P_MAX_DECEL]), params[P_MAX_DECEL])
+    a_des = max(a_des, -decel_cap)
     accel = 0.0
     brake = 0.0
     if a_des > 0.0:
@@ -690,22 +758,22 @@ def _drive_one(
     # LANE_KEEP_BAND from it, on the way to it: the lateral speed (relative to the track) the aim
     # point asks for is capped, slows down to stop at the lane centre, and moves away from the
     # car's current lateral speed by about what lane_change_accel allows over the lookahead
-    # time, so a lane change stays gentle. Swerving from a car less than EMERGENCY_TTC ahead
-    # may use all the grip.
+    # time (``a_lane``), so a lane change stays gentle.
     ld = params[P_LOOKAHEAD] + params[P_LOOKAHEAD_TIME] * max(v, 0.0)
     vp = max(v, 0.1)
     horizon = ld / vp
-    a_lat = params[P_MU_G] if emergency else params[P_LANE_ACCEL]
     vl_max = min(params[P_LANE_SPEED], params[P_LANE_SLOPE] * vp)
-    e = t_lane - t[i]
-    vl_stop = math.copysign(min(math.sqrt(2.0 * a_lat * abs(e)), vl_max), e)
+    vl_stop = math.copysign(min(math.sqrt(2.0 * a_lane * abs(e)), vl_max), e)
     vl_now = v * math.sin(psi)
-    dvl = 0.5 * a_lat * horizon
+    dvl = 0.5 * a_lane * horizon
     vl_cmd = vl_now + min(max(vl_stop - vl_now, -dvl), dvl)
     if abs(e) <= LANE_KEEP_BAND:
         t_aim = t_lane
     else:
-        t_aim = t[i] + min(max(vl_cmd * horizon, min(e, 0.0)), max(e, 0.0))
+        # At least LANE_PULL towards the lane, whatever the car's lateral motion: where the car
+        # does not follow (understeer), this keeps it from drifting away.
+        shift = min(max(vl_cmd * horizon, min(e, 0.0)), max(e, 0.0))
+        t_aim = t[i] + math.copysign(max(abs(shift), LANE_PULL), e)
     px, py, _ = pose_at(table, s[i] + ld, t_aim)
     dx = px - x[i]
     dy = py - y[i]
@@ -753,21 +821,28 @@ def _opponent_actions_impl(
     half_l = 0.5 * params[P_CAR_LENGTH]
     half_w = 0.5 * params[P_CAR_WIDTH]
     span = np.empty(n)
+    t_front = np.empty(n)
+    t_rear = np.empty(n)
     pieces = np.empty(n, dtype=np.int64)
     n_groups = group_start.shape[0] - 1
     for g in prange(n_groups):
         g0 = group_start[g]
         g1 = group_start[g + 1]
         for k in range(g0, g1):
-            # Lateral half extent across the track of each car, from its yaw to the track.
+            # Across the track, from each car's yaw to the track: its lateral half extent and
+            # the lateral offsets of its bumpers' centres.
             p = _piece_of(table, s[k] % track_length, piece[k])
             pieces[k] = p
             psi = yaw[k] - heading_at(table, p, s[k] % track_length)
             span[k] = half_w * abs(math.cos(psi)) + half_l * abs(math.sin(psi))
+            shift = half_l * math.sin(psi) if math.cos(psi) > 0.0 else 0.0
+            t_front[k] = t[k] + shift
+            t_rear[k] = t[k] - shift
         for i in range(g0 + 1, g1):
             _drive_one(
-                i, g0, g1, table, track_length, x, y, yaw, speed, s, t, span, pieces[i],
-                target_speed, lane, home_lane, lane_offsets, out_actions, params, gear_speeds,
+                i, g0, g1, table, track_length, x, y, yaw, speed, s, t, t_front, t_rear, span,
+                pieces[i], target_speed, lane, home_lane, lane_offsets, out_actions, params,
+                gear_speeds,
             )  # fmt: skip
 
 
@@ -809,6 +884,41 @@ def opponent_actions(
         lane, home_lane, config.lane_offset_array, out_actions, config.driver_params,
         config.gear_up_speeds,
     )  # fmt: skip
+
+
+@njit(cache=True)
+def _start_speeds(
+    table: np.ndarray, track_length: float, s: np.ndarray, t: np.ndarray,
+    target_speed: np.ndarray, params: np.ndarray, out: np.ndarray,
+) -> None:  # fmt: skip
+    """``out[i]``: ``target_speed[i]`` capped by :func:`_curve_speed_limit` at (s, t)."""
+    for i in range(s.shape[0]):
+        v = target_speed[i]
+        if v > 0.0:
+            p = find_piece(table, s[i])
+            v = min(v, _curve_speed_limit(table, track_length, p, s[i], t[i], v, v, params))
+        out[i] = v
+
+
+def start_speeds(
+    table: np.ndarray,
+    track_length: float,
+    s: np.ndarray,
+    t: np.ndarray,
+    target_speed: np.ndarray,
+    config: TrafficConfig,
+) -> np.ndarray:
+    """Speeds [m/s] (N,) to place cars at ``s``, ``t`` [m] with: their target speed, or less
+    where the driver would not drive that fast there (a curve, or one ahead it could not brake
+    for in time). Spawned opponents placed at their target speed in a tight curve would slide
+    off; zero targets (the ego rows of :func:`spawn_opponents`) stay zero."""
+    s = np.ascontiguousarray(s, dtype=np.float64)
+    out = np.empty_like(s)
+    _start_speeds(
+        table, float(track_length), s, np.ascontiguousarray(t, dtype=np.float64),
+        np.ascontiguousarray(target_speed, dtype=np.float64), config.driver_params, out,
+    )  # fmt: skip
+    return out
 
 
 # --- collisions --------------------------------------------------------------------------
@@ -897,7 +1007,7 @@ def _detect_collisions_impl(
     key = np.empty(n)
     depth = np.empty(n)
     n_groups = group_start.shape[0] - 1
-    total = 0
+    counts = np.zeros(max(n_groups, 0), dtype=np.int64)
     for g in prange(n_groups):
         g0 = group_start[g]
         g1 = group_start[g + 1]
@@ -940,8 +1050,8 @@ def _detect_collisions_impl(
                 if d > depth[j]:
                     depth[j] = d
                     out_other[j] = i
-        total += count
-    return total
+        counts[g] = count
+    return counts.sum()
 
 
 detect_collisions, detect_collisions_parallel = serial_and_parallel(_detect_collisions_impl)
@@ -968,7 +1078,7 @@ def _resolve_collisions_impl(
     half_l = 0.5 * car_length
     half_w = 0.5 * car_width
     n_groups = group_start.shape[0] - 1
-    total = 0
+    counts = np.zeros(max(n_groups, 0), dtype=np.int64)
     for g in prange(n_groups):
         g0 = group_start[g]
         g1 = group_start[g + 1]
@@ -1005,8 +1115,8 @@ def _resolve_collisions_impl(
             front_j = -(nx * math.cos(yaw[j]) + ny * math.sin(yaw[j])) > 0.5
             out_damage[i] += base * (FRONT_DAMAGE_FACTOR if front_i else 1.0)
             out_damage[j] += base * (FRONT_DAMAGE_FACTOR if front_j else 1.0)
-        total += count
-    return total
+        counts[g] = count
+    return counts.sum()
 
 
 resolve_collisions_serial, resolve_collisions_parallel = serial_and_parallel(
@@ -1043,20 +1153,8 @@ def resolve_collisions(
     if parallel is None:
         parallel = x.shape[0] >= PARALLEL_MIN_CARS
     kernel = resolve_collisions_parallel if parallel else resolve_collisions_serial
-    return int(
-        kernel(
-            x,
-            y,
-            yaw,
-            vx,
-            vy,
-            m,
-            group_start,
-            hit,
-            other,
-            float(restitution),
-            out_damage,
-            float(car_length),
-            float(car_width),
-        )  # fmt: skip
-    )
+    pairs = kernel(
+        x, y, yaw, vx, vy, m, group_start, hit, other, float(restitution), out_damage,
+        float(car_length), float(car_width),
+    )  # fmt: skip
+    return int(pairs)

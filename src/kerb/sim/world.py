@@ -307,6 +307,7 @@ class World:
         traffic.resolve_collisions(
             xs, ys, np.ascontiguousarray(yaw), vx, vy, self.params.mass_kg, self.group_start,
             self.collided, self.collided_with, 0.3, self.damage,
+            car_length=self.params.length_m, car_width=self.params.width_m,
         )  # fmt: skip
         st[:, car_model.X] = xs
         st[:, car_model.Y] = ys
