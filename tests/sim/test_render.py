@@ -11,6 +11,7 @@ import pytest
 
 from kerb.sim import render as R
 from kerb.sim.track import WIDTH, Segment, Track, locate_global
+from kerb.sim.track import oval as make_oval
 
 CAR_L = 4.5
 CAR_W = 1.8
@@ -19,16 +20,7 @@ NO_CARS = np.zeros(0)
 
 @pytest.fixture(scope="module")
 def oval() -> Track:
-    return Track(
-        "oval",
-        [
-            Segment("str", 200),
-            Segment("lft", radius=50, arc=math.pi),
-            Segment("str", 200),
-            Segment("lft", radius=50, arc=math.pi),
-        ],
-        width=12.0,
-    )
+    return make_oval(200.0, 50.0, 12.0)
 
 
 @pytest.fixture(scope="module")

@@ -9,6 +9,7 @@ import pytest
 
 from kerb.sim import sensors as sens
 from kerb.sim.track import CX, CY, Segment, Track
+from kerb.sim.track import oval as make_oval
 
 MAX = 200.0
 DEFAULT_DEG = np.arange(-90.0, 91.0, 10.0)
@@ -27,8 +28,7 @@ def circle(radius: float = 50.0, width: float = 10.0) -> Track:
 def oval() -> Track:
     """200 m straights (y = 0 heading +x, y = 100 heading -x) joined by left half circles of
     radius 50 centred (200, 50) and (0, 50); 10 m wide."""
-    half = [Segment("str", 200.0), Segment("lft", radius=50.0, arc=math.pi)]
-    return Track("oval", half * 2, width=10.0)
+    return make_oval(200.0, 50.0, 10.0)
 
 
 def one_ray(table: np.ndarray, x: float, y: float, yaw: float, client_deg: float,

@@ -6,21 +6,13 @@ import numpy as np
 import pytest
 
 from kerb.sim.track import Segment, Track, TrackError, locate
+from kerb.sim.track import oval as make_oval
 
 RAD = math.radians
 
 
 def oval(width: float = 12.0) -> Track:
-    return Track(
-        "oval",
-        [
-            Segment("str", 200.0),
-            Segment("lft", radius=50.0, arc=math.pi),
-            Segment("str", 200.0),
-            Segment("lft", radius=50.0, arc=math.pi),
-        ],
-        width=width,
-    )
+    return make_oval(200.0, 50.0, width)
 
 
 def test_oval_length_and_closure() -> None:

@@ -14,6 +14,7 @@ import pytest
 
 from kerb.sim import traffic as tr
 from kerb.sim.track import Segment, Track, locate
+from kerb.sim.track import oval as make_oval
 
 DT = 0.02
 WHEELBASE = 2.6
@@ -30,13 +31,7 @@ S_SLOW, S_FAST = 80.0, 40.0
 @pytest.fixture(scope="module")
 def oval() -> Track:
     """A 1103 m oval, 12 m wide: two 300 m straights and two 80 m radius left half circles."""
-    segs = [
-        Segment("str", length=300.0),
-        Segment("lft", radius=80.0, arc=math.pi),
-        Segment("str", length=300.0),
-        Segment("lft", radius=80.0, arc=math.pi),
-    ]
-    return Track("oval", segs, width=12.0)
+    return make_oval(300.0, 80.0, 12.0)
 
 
 class Sim:

@@ -7,21 +7,13 @@ import pytest
 
 from kerb.sim import car
 from kerb.sim.scr_fields import COL, SLICES
-from kerb.sim.track import Segment, Track
+from kerb.sim.track import Track
+from kerb.sim.track import oval as make_oval
 from kerb.sim.world import World
 
 
 def oval() -> Track:
-    return Track(
-        "oval",
-        [
-            Segment("str", 200.0),
-            Segment("lft", radius=50.0, arc=math.pi),
-            Segment("str", 200.0),
-            Segment("lft", radius=50.0, arc=math.pi),
-        ],
-        width=12.0,
-    )
+    return make_oval(200.0, 50.0, 12.0)
 
 
 def test_scalars_match_the_placement() -> None:

@@ -266,6 +266,13 @@ def _pose_many(table, s, t, x, y, h):  # noqa: ANN001, ANN202
         x[j], y[j], h[j] = pose_at(table, s[j], t[j])
 
 
+def oval(straight_m: float, radius_m: float, width_m: float, name: str = "oval") -> Track:
+    """Two straights of ``straight_m`` joined by left half circles of ``radius_m``: the start
+    line at the origin heading +x, the first bend centred at (straight_m, radius_m)."""
+    half = [Segment("str", straight_m), Segment("lft", radius=radius_m, arc=math.pi)]
+    return Track(name, half * 2, width=width_m)
+
+
 # --- the Track object ----------------------------------------------------------------------
 
 
