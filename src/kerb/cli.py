@@ -184,6 +184,148 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- train / eval / render / plot ---------------------------------------------------------
+
+
+def _fmt(x: object, spec: str = ".2f") -> str:
+    return "-" if x is None else format(x, spec)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from kerb.train.config import (
+        ConfigError,
+        default_steps,
+        make_train_config,
+        read_run_config,
+        split_overrides,
+        with_steps,
+    )
+    from kerb.train.loop import train
+
+    progress = not args.no_progress
+    if args.resume is not None:
+        given = [f for f in ("algo", "env", "out", "seed") if getattr(args, f) is not None]
+        if given or args.overrides:
+            extra = [f"--{f}" for f in given] + list(args.overrides)
+            raise ConfigError(
+                f"kerb train --resume takes only --steps (got {' '.join(extra)}); "
+                "the run's config.yaml holds the rest"
+            )
+        cfg = None
+        if args.steps is not None:
+            cfg = with_steps(read_run_config(args.resume).train, args.steps)
+        summary = train(cfg, None, args.resume, resume=True, progress=progress)
+    else:
+        missing = [f"--{f}" for f in ("algo", "env", "out") if getattr(args, f) is None]
+        if missing:
+            raise ConfigError(f"kerb train needs {', '.join(missing)} (or --resume DIR)")
+        fields, env, agent = split_overrides(args.overrides)
+        for flag in ("steps", "seed"):
+            if flag in fields and getattr(args, flag) is not None:
+                raise ConfigError(f"{flag} is given both as --{flag} and as {flag}=")
+        if args.steps is not None:
+            fields["steps"] = args.steps
+        elif "steps" not in fields:
+            fields["steps"] = default_steps(args.algo, args.env)
+        if args.seed is not None:
+            fields["seed"] = args.seed
+        cfg = make_train_config(args.algo, args.env, fields, env)
+        summary = train(cfg, agent, args.out, progress=progress)
+    if args.json:
+        _print_json(summary)
+    else:
+        what = "interrupted" if summary["interrupted"] else "trained"
+        print(
+            f"{what} {summary['algo']} on {summary['env_id']}: {summary['steps']:,} of "
+            f"{summary['target_steps']:,} steps, {summary['episodes']} episodes, "
+            f"{summary['wall_time_s']:.1f} s ({summary['steps_per_s']:,.0f} steps/s)"
+        )
+        print(f"mean return of the recent episodes: {_fmt(summary['mean_return_recent'])}")
+        ev = summary["final_eval"]
+        if ev:
+            print(
+                f"last evaluation: return {ev['mean_return']:.2f}, laps {ev['laps_mean']:.2f}, "
+                f"off-track rate {ev['off_track_rate']:.2f}, "
+                f"mean speed {ev['mean_speed_kmh']:.1f} km/h"
+            )
+        print(f"run directory: {summary['run_dir']} (checkpoint {summary['checkpoint']})")
+        if summary["interrupted"]:
+            print(f"resume with: kerb train --resume {summary['run_dir']}")
+    if summary["interrupted"] == "SIGINT":
+        return 130
+    return 143 if summary["interrupted"] == "SIGTERM" else 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from kerb.train.evaluate import evaluate
+
+    result = evaluate(
+        args.run_dir,
+        env_id=args.env,
+        track=args.track,
+        episodes=args.episodes,
+        seed=args.seed,
+        max_laps=args.max_laps,
+        checkpoint=args.checkpoint,
+    )
+    name = f"{Path(result['track']).stem}-step_{result['checkpoint_step']:09d}.json"
+    out = Path(args.run_dir) / "eval" / name
+    result["out"] = str(out)
+    atomic_write_text(out, json.dumps(result, indent=2, default=float))
+    if args.json:
+        _print_json(result)
+    else:
+        print(
+            f"{result['env_id']} on {result['track']}, checkpoint step "
+            f"{result['checkpoint_step']:,}, {result['episodes']} episode(s):"
+        )
+        print(
+            f"  mean return {result['mean_return']:.2f}, laps {result['laps_completed']}, "
+            f"off-track rate {result['off_track_rate']:.2f}"
+        )
+        print(
+            f"  mean |trackPos| {result['mean_abs_track_pos']:.3f}, "
+            f"mean speed {result['mean_speed_kmh']:.1f} km/h, "
+            f"steer jerk {result['steer_jerk']:.4f}, "
+            f"mean |lateral accel| {result['lateral_accel_mean']:.2f} m/s^2"
+        )
+        print(f"  written to {out}")
+    return 0
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    from kerb.train.evaluate import render_episode
+
+    result = render_episode(
+        args.run_dir,
+        args.out,
+        track=args.track,
+        checkpoint=args.checkpoint,
+        seed=args.seed,
+        max_laps=args.max_laps,
+    )
+    if args.json:
+        _print_json(result)
+    else:
+        print(
+            f"{result['track']}: {result['steps']} steps, {result['laps']} lap(s), "
+            f"return {result['return']:.2f}, off track: {result['off_track']} -> {args.out}"
+        )
+    return 0
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from kerb.train.plot import plot_curves
+
+    result = plot_curves(args.run_dirs, args.out, metric=args.metric, x=args.x)
+    if args.json:
+        _print_json(result)
+    else:
+        groups = ", ".join(f"{g['label']} ({g['runs']})" for g in result["groups"])
+        print(f"{args.metric} of {len(result['runs'])} run(s) [{groups}] -> {args.out}")
+    return 0
+
+
 # --- parser -------------------------------------------------------------------------------
 
 
@@ -223,6 +365,53 @@ def build_parser() -> argparse.ArgumentParser:
     bs.add_argument("--track", default=DEFAULT_TRACK)
     bs.add_argument("--json", action="store_true")
     bs.set_defaults(func=cmd_bench_sim)
+
+    trn = sub.add_parser("train", help="train an agent into a run directory")
+    trn.add_argument("--algo", default=None, help="algorithm (kerb.agents.registry.ALGOS)")
+    trn.add_argument("--env", default=None, help="env id, e.g. kerb/LaneKeeping-v0")
+    trn.add_argument("--steps", type=int, default=None, help="env steps (default: per algo)")
+    trn.add_argument("--seed", type=int, default=None)
+    trn.add_argument("--out", type=Path, default=None, help="new run directory")
+    trn.add_argument("--resume", type=Path, default=None, metavar="DIR", help="continue a run")
+    trn.add_argument("--no-progress", action="store_true", help="no progress bar")
+    trn.add_argument("--json", action="store_true")
+    trn.add_argument(
+        "overrides",
+        nargs="*",
+        metavar="key=value",
+        help="train options (num_envs=8, eval_every=...), env.KEY=VALUE env options, and the "
+        "agent's options (lr=1e-3, hidden=64,64)",
+    )
+    trn.set_defaults(func=cmd_train)
+
+    ev = sub.add_parser("eval", help="evaluate a run's checkpoint from the start line")
+    ev.add_argument("run_dir", type=Path)
+    ev.add_argument("--track", default=None, help="default: the run's eval_track")
+    ev.add_argument("--episodes", type=int, default=None, help="default: the run's eval_episodes")
+    ev.add_argument("--env", default=None, help="env id (default: the run's)")
+    ev.add_argument("--checkpoint", default="latest", help="latest, a step or step_XXXXXXXXX")
+    ev.add_argument("--max-laps", type=int, default=3)
+    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--json", action="store_true")
+    ev.set_defaults(func=cmd_eval)
+
+    rnd = sub.add_parser("render", help="a GIF of one deterministic episode of a run")
+    rnd.add_argument("run_dir", type=Path)
+    rnd.add_argument("--out", type=Path, required=True)
+    rnd.add_argument("--track", default=None, help="default: the run's eval_track")
+    rnd.add_argument("--checkpoint", default="latest")
+    rnd.add_argument("--max-laps", type=int, default=1)
+    rnd.add_argument("--seed", type=int, default=0)
+    rnd.add_argument("--json", action="store_true")
+    rnd.set_defaults(func=cmd_render)
+
+    plt = sub.add_parser("plot", help="learning curves of runs to a PNG")
+    plt.add_argument("run_dirs", type=Path, nargs="+", metavar="DIR")
+    plt.add_argument("--out", type=Path, required=True)
+    plt.add_argument("--metric", default="charts/episode_return")
+    plt.add_argument("--x", default="step", choices=("step", "wall_time_s"))
+    plt.add_argument("--json", action="store_true")
+    plt.set_defaults(func=cmd_plot)
 
     demo = sub.add_parser("demo", help="the main job: see README")
     demo.add_argument("--out", default="runs/demo")

@@ -1,0 +1,424 @@
+"""Leaves shared by the agents: target-network updates, schedules, exploration noise, seeding,
+random-generator and optimiser state as flat tensors, and the torch thread count.
+
+Threads: the default networks are small (two hidden layers of 128), so a gradient update is a
+few milliseconds of dense matrix work plus per-op dispatch. Measured on the 2-core development
+machine while others shared it (batch 256, 2x128 TD3 update): 1 intra-op thread ~365
+updates/s, 2 threads ~375; for 2x256 nets 2 threads gave +35 %. But with other processes (or
+the simulator's numba kernels) busy on the same cores, 2 threads made tiny nets up to 10x
+slower (OpenMP workers waiting on a busy core). :func:`configure_torch_threads` therefore
+defaults to half the usable cores (1 on this machine, at most 4); the training loop calls it
+once per process, agents never change it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import math
+import os
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+# --- target networks ------------------------------------------------------------------------
+
+
+@torch.no_grad()
+def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """``target <- (1 - tau) target + tau source`` for every parameter; buffers are copied.
+
+    ``tau`` in [0, 1]: 1 is a hard update, 0 leaves the target unchanged.
+    """
+    if not 0.0 <= tau <= 1.0:
+        raise ValueError(f"tau must be in [0, 1], got {tau}")
+    tp = list(target.parameters())
+    sp = list(source.parameters())
+    if len(tp) != len(sp):
+        raise ValueError("target and source networks have different parameter lists")
+    torch._foreach_lerp_(tp, sp, float(tau))
+    for tb, sb in zip(target.buffers(), source.buffers(), strict=True):
+        tb.copy_(sb)
+
+
+@torch.no_grad()
+def polyak_update_tensors(
+    targets: Sequence[torch.Tensor], sources: Sequence[torch.Tensor], tau: float
+) -> None:
+    """:func:`polyak_update` on parameter lists gathered once (one fused call per update, no
+    module traversal); the caller keeps any buffers in sync itself."""
+    torch._foreach_lerp_(list(targets), list(sources), float(tau))
+
+
+@torch.no_grad()
+def hard_update(target: nn.Module, source: nn.Module) -> None:
+    """Copy every parameter and buffer of ``source`` into ``target``."""
+    target.load_state_dict(source.state_dict())
+
+
+def frozen_copy(module: nn.Module) -> nn.Module:
+    """A deep copy of ``module`` for use as a target network (no gradients)."""
+    target = copy.deepcopy(module)
+    target.requires_grad_(False)
+    return target
+
+
+# --- schedules ------------------------------------------------------------------------------
+
+
+class LinearSchedule:
+    """``start`` at t = 0, linearly to ``end`` at t = ``duration``, then ``end``.
+
+    t counts whatever the caller counts (env transitions for epsilon and noise).
+    """
+
+    def __init__(self, start: float, end: float, duration: int) -> None:
+        if duration < 0:
+            raise ValueError(f"schedule duration must be >= 0, got {duration}")
+        self.start, self.end, self.duration = float(start), float(end), int(duration)
+
+    def __call__(self, t: int) -> float:
+        if self.duration == 0 or t >= self.duration:
+            return self.end
+        return self.start + (self.end - self.start) * max(t, 0) / self.duration
+
+
+class ExponentialSchedule:
+    """``end + (start - end) * 0.5 ** (t / half_life)``: halves the distance to ``end`` every
+    ``half_life`` steps."""
+
+    def __init__(self, start: float, end: float, half_life: float) -> None:
+        if half_life <= 0:
+            raise ValueError(f"half_life must be > 0, got {half_life}")
+        self.start, self.end, self.half_life = float(start), float(end), float(half_life)
+
+    def __call__(self, t: int) -> float:
+        return self.end + (self.start - self.end) * 0.5 ** (max(t, 0) / self.half_life)
+
+
+# --- exploration noise ----------------------------------------------------------------------
+
+
+class GaussianNoise:
+    """Independent N(0, sigma^2) noise of ``shape`` (B, A) per call; ``sigma`` may be a scalar
+    or an array broadcast over the action dimensions and can be changed between calls."""
+
+    def __init__(
+        self, sigma: float | np.ndarray, shape: tuple[int, ...], rng: np.random.Generator
+    ) -> None:
+        self.sigma = np.asarray(sigma, dtype=np.float64)
+        self.shape = tuple(shape)
+        self.rng = rng
+
+    def sample(self) -> np.ndarray:
+        return self.sigma * self.rng.standard_normal(self.shape)
+
+    def reset(self, mask: np.ndarray | None = None) -> None:
+        """Nothing to forget: Gaussian noise has no state."""
+
+    def state(self) -> np.ndarray:
+        return np.zeros(self.shape)
+
+    def load_state(self, x: np.ndarray) -> None:
+        """Nothing to restore (kept for symmetry with :class:`OrnsteinUhlenbeckNoise`)."""
+
+
+class OrnsteinUhlenbeckNoise:
+    """Temporally correlated noise, one process per sub-environment and action dimension:
+    ``x <- x - theta x dt + sigma sqrt(dt) N(0, 1)``; its stationary std is
+    ``sigma / sqrt(2 theta)`` (for small ``theta dt``). ``dt`` is in the units ``theta`` is a
+    rate of (1: per env step)."""
+
+    def __init__(
+        self,
+        theta: float,
+        sigma: float | np.ndarray,
+        dt: float,
+        shape: tuple[int, ...],
+        rng: np.random.Generator,
+    ) -> None:
+        if theta < 0 or dt <= 0:
+            raise ValueError(f"need theta >= 0 and dt > 0, got theta={theta}, dt={dt}")
+        self.theta, self.dt = float(theta), float(dt)
+        self.sigma = np.asarray(sigma, dtype=np.float64)
+        self.shape = tuple(shape)
+        self.rng = rng
+        self.x = np.zeros(self.shape)
+
+    def sample(self) -> np.ndarray:
+        noise = self.rng.standard_normal(self.shape)
+        self.x = self.x - self.theta * self.x * self.dt + self.sigma * math.sqrt(self.dt) * noise
+        return self.x.copy()
+
+    def reset(self, mask: np.ndarray | None = None) -> None:
+        """Restart the processes of the sub-environments in ``mask`` (B,) (all when None)."""
+        if mask is None:
+            self.x[...] = 0.0
+        else:
+            self.x[np.asarray(mask, dtype=bool)] = 0.0
+
+    def state(self) -> np.ndarray:
+        return self.x.copy()
+
+    def load_state(self, x: np.ndarray) -> None:
+        if x.shape != self.shape:
+            raise ValueError(f"OU noise state has shape {x.shape}, expected {self.shape}")
+        self.x = np.asarray(x, dtype=np.float64).copy()
+
+
+# --- seeding and generator states -----------------------------------------------------------
+
+
+def make_generators(seed: int) -> tuple[np.random.Generator, torch.Generator]:
+    """A numpy Generator and a torch Generator, independent streams drawn from ``seed``."""
+    np_seq, torch_seq = np.random.SeedSequence(int(seed)).spawn(2)
+    gen = torch.Generator()
+    gen.manual_seed(int(torch_seq.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1)))
+    return np.random.default_rng(np_seq), gen
+
+
+def derive_seed(seed: int, stream: int) -> int:
+    """A 63-bit seed for the named sub-stream ``stream`` of ``seed`` (e.g. the replay buffer)."""
+    seq = np.random.SeedSequence(int(seed), spawn_key=(int(stream),))
+    return int(seq.generate_state(1, dtype=np.uint64)[0] >> np.uint64(1))
+
+
+_MASK64 = (1 << 64) - 1
+
+
+def generator_state_array(rng: np.random.Generator) -> np.ndarray:
+    """The state of a PCG64 numpy Generator as a (6,) uint64 array (no pickles)."""
+    st = rng.bit_generator.state
+    if st["bit_generator"] not in ("PCG64", "PCG64DXSM"):
+        raise ValueError(f"only PCG64 generators can be saved, got {st['bit_generator']}")
+    s, inc = int(st["state"]["state"]), int(st["state"]["inc"])
+    words = [s >> 64, s & _MASK64, inc >> 64, inc & _MASK64, st["has_uint32"], st["uinteger"]]
+    return np.asarray(words, dtype=np.uint64)
+
+
+def set_generator_state_array(rng: np.random.Generator, arr: np.ndarray) -> None:
+    """Restore :func:`generator_state_array` into ``rng`` (same bit generator kind)."""
+    a = np.asarray(arr)
+    if a.shape != (6,):
+        raise ValueError(f"generator state must have shape (6,), got {a.shape}")
+    w = [int(v) for v in a.astype(np.int64).view(np.uint64)]
+    st = rng.bit_generator.state
+    st["state"] = {"state": (w[0] << 64) | w[1], "inc": (w[2] << 64) | w[3]}
+    st["has_uint32"], st["uinteger"] = w[4], w[5]
+    rng.bit_generator.state = st
+
+
+def generator_state_tensor(rng: np.random.Generator) -> torch.Tensor:
+    """:func:`generator_state_array` as an int64 tensor (bit-for-bit), for state dicts."""
+    return torch.from_numpy(generator_state_array(rng).view(np.int64).copy())
+
+
+def set_generator_state_tensor(rng: np.random.Generator, t: torch.Tensor) -> None:
+    """Restore :func:`generator_state_tensor`."""
+    set_generator_state_array(rng, t.detach().cpu().numpy().astype(np.int64).view(np.uint64))
+
+
+def configure_torch_threads(num_threads: int | None = None) -> int:
+    """Set torch's intra-op threads (default: half the usable cores, 1 to 4) and return it."""
+    if num_threads is None:
+        if hasattr(os, "sched_getaffinity"):
+            cores = len(os.sched_getaffinity(0))
+        else:
+            cores = os.cpu_count() or 1
+        num_threads = max(1, min(4, cores // 2))
+    if num_threads < 1:
+        raise ValueError(f"num_threads must be >= 1, got {num_threads}")
+    torch.set_num_threads(int(num_threads))
+    return int(num_threads)
+
+
+# --- nested state as flat tensors -----------------------------------------------------------
+#
+# safetensors holds a flat str -> Tensor mapping. A nested state (an optimiser's state_dict:
+# dicts keyed by ints and strings, lists, tuples, python numbers, None) is written as one key
+# per leaf, "<prefix>/<path>@<tag>", where the tag says how to rebuild the leaf, plus one
+# marker key "<prefix>/<path>@dict|list|tuple" per container (so empty ones survive). Integer
+# dict keys are written as "#<n>".
+
+_SEP = "/"
+
+
+def _key_segment(k: Any) -> str:
+    if isinstance(k, bool) or not isinstance(k, int | str):
+        raise TypeError(f"cannot flatten a dict key of type {type(k).__name__}: {k!r}")
+    if isinstance(k, int):
+        return f"#{k}"
+    if not k or _SEP in k or "@" in k or k.startswith("#"):
+        raise ValueError(f"cannot flatten the dict key {k!r} (empty, or holds '/', '@', '#')")
+    return k
+
+
+def flatten_state(obj: Any, prefix: str) -> dict[str, torch.Tensor]:
+    """A nested structure of dicts, lists, tuples, tensors, bools, ints, floats, strings and
+    None as flat ``str -> Tensor`` entries under ``prefix`` (see :func:`unflatten_state`)."""
+    out: dict[str, torch.Tensor] = {}
+
+    def walk(x: Any, path: str) -> None:
+        if isinstance(x, torch.Tensor):
+            out[f"{path}@tensor"] = x.detach().clone()
+        elif isinstance(x, Mapping):
+            out[f"{path}@dict"] = torch.zeros(0)
+            for k, v in x.items():
+                walk(v, f"{path}{_SEP}{_key_segment(k)}")
+        elif isinstance(x, list | tuple):
+            out[f"{path}@{'list' if isinstance(x, list) else 'tuple'}"] = torch.tensor([len(x)])
+            for i, v in enumerate(x):
+                walk(v, f"{path}{_SEP}{i}")
+        elif isinstance(x, bool | np.bool_):
+            out[f"{path}@bool"] = torch.tensor(bool(x))
+        elif isinstance(x, int | np.integer):
+            out[f"{path}@int"] = torch.tensor(int(x), dtype=torch.int64)
+        elif isinstance(x, float | np.floating):
+            out[f"{path}@float"] = torch.tensor(float(x), dtype=torch.float64)
+        elif isinstance(x, str):
+            out[f"{path}@str"] = torch.tensor(list(x.encode("utf-8")), dtype=torch.uint8)
+        elif x is None:
+            out[f"{path}@none"] = torch.zeros(0)
+        else:
+            raise TypeError(f"cannot flatten {type(x).__name__} at {path!r}")
+
+    walk(obj, prefix)
+    return out
+
+
+def unflatten_state(flat: Mapping[str, torch.Tensor], prefix: str) -> Any:
+    """Rebuild the structure :func:`flatten_state` wrote under ``prefix`` (other keys are
+    ignored); a missing root raises ValueError."""
+    entries: dict[tuple[str, ...], tuple[str, torch.Tensor]] = {}
+    head = prefix + _SEP
+    for key, value in flat.items():
+        if "@" not in key:
+            continue
+        path, tag = key.rsplit("@", 1)
+        if path == prefix:
+            entries[()] = (tag, value)
+        elif path.startswith(head):
+            entries[tuple(path[len(head) :].split(_SEP))] = (tag, value)
+    if () not in entries:
+        raise ValueError(f"state has no entry {prefix!r}")
+
+    children: dict[tuple[str, ...], list[str]] = {}
+    for path in entries:
+        if path:
+            children.setdefault(path[:-1], []).append(path[-1])
+
+    def build(path: tuple[str, ...]) -> Any:
+        tag, value = entries[path]
+        kids = children.get(path, [])
+        if tag == "tensor":
+            return value.clone()
+        if tag == "dict":
+            return {(int(k[1:]) if k.startswith("#") else k): build((*path, k)) for k in kids}
+        if tag in ("list", "tuple"):
+            n = int(value.reshape(-1)[0])
+            name = _SEP.join((prefix, *path))
+            if sorted(kids, key=int) != [str(i) for i in range(n)]:
+                raise ValueError(f"state entry {name!r} lacks some of its {n} items")
+            items = [build((*path, str(i))) for i in range(n)]
+            return items if tag == "list" else tuple(items)
+        if tag == "bool":
+            return bool(value)
+        if tag == "int":
+            return int(value)
+        if tag == "float":
+            return float(value)
+        if tag == "str":
+            return bytes(value.tolist()).decode("utf-8")
+        if tag == "none":
+            return None
+        raise ValueError(f"unknown tag {tag!r} in state entry {_SEP.join((prefix, *path))!r}")
+
+    return build(())
+
+
+def optimizer_state(optimizer: torch.optim.Optimizer, prefix: str) -> dict[str, torch.Tensor]:
+    """An optimiser's full state_dict (moments, step counts, hyper-parameters) as flat tensors."""
+    return flatten_state(optimizer.state_dict(), prefix)
+
+
+def load_optimizer_state(
+    optimizer: torch.optim.Optimizer, flat: Mapping[str, torch.Tensor], prefix: str
+) -> None:
+    """Restore :func:`optimizer_state`; a missing entry or a moment whose shape does not match
+    its parameter raises ValueError naming the key."""
+    sd = unflatten_state(flat, prefix)
+    if not isinstance(sd, dict) or "state" not in sd or "param_groups" not in sd:
+        raise ValueError(f"state entry {prefix!r} is not an optimiser state")
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    for pid, pstate in sd["state"].items():
+        if not 0 <= pid < len(params):
+            raise ValueError(f"{prefix}/#{pid}: no such parameter in the optimiser")
+        for name, value in pstate.items():
+            if (
+                isinstance(value, torch.Tensor)
+                and value.ndim > 0
+                and value.shape != params[pid].shape
+            ):
+                raise ValueError(
+                    f"{prefix}/state/#{pid}/{name}: shape {tuple(value.shape)} does not match "
+                    f"the parameter's {tuple(params[pid].shape)}"
+                )
+    optimizer.load_state_dict(sd)
+
+
+def check_module_state(
+    module: nn.Module, state: Mapping[str, torch.Tensor], prefix: str
+) -> dict[str, torch.Tensor]:
+    """The entries of ``module``'s state_dict found under ``prefix + "."`` in ``state``;
+    a missing key or a shape mismatch raises ValueError naming the key."""
+    own = module.state_dict()
+    picked: dict[str, torch.Tensor] = {}
+    for name, tensor in own.items():
+        key = f"{prefix}.{name}"
+        if key not in state:
+            raise ValueError(f"state has no entry {key!r}")
+        value = state[key]
+        if tuple(value.shape) != tuple(tensor.shape):
+            raise ValueError(
+                f"state entry {key!r} has shape {tuple(value.shape)}, the network needs "
+                f"{tuple(tensor.shape)}"
+            )
+        picked[name] = value
+    return picked
+
+
+def module_state(module: nn.Module, prefix: str) -> dict[str, torch.Tensor]:
+    """``module.state_dict()`` under ``prefix + "."``, detached copies."""
+    return {f"{prefix}.{k}": v.detach().clone() for k, v in module.state_dict().items()}
+
+
+def load_module_state(module: nn.Module, state: Mapping[str, torch.Tensor], prefix: str) -> None:
+    """Restore :func:`module_state` (checked with :func:`check_module_state`)."""
+    module.load_state_dict(check_module_state(module, state, prefix))
+
+
+def require_keys(state: Mapping[str, torch.Tensor], keys: Iterable[str]) -> None:
+    """Raise ValueError naming the first of ``keys`` missing from ``state``."""
+    for key in keys:
+        if key not in state:
+            raise ValueError(f"state has no entry {key!r}")
+
+
+def check_entry_shape(state: Mapping[str, torch.Tensor], key: str, shape: tuple[int, ...]) -> None:
+    """Raise ValueError if ``state[key]`` is missing or does not have ``shape``."""
+    require_keys(state, [key])
+    if tuple(state[key].shape) != shape:
+        raise ValueError(f"state entry {key!r} has shape {tuple(state[key].shape)}, need {shape}")
+
+
+@contextlib.contextmanager
+def seeded_init(seed: int) -> Iterator[None]:
+    """A context in which torch's global generator is seeded with ``seed`` and restored after:
+    network construction draws its initial weights from the config's seed without disturbing
+    the caller's random state."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(seed))
+        yield

@@ -1,0 +1,276 @@
+"""Deterministic evaluation of a trained agent: whole episodes from the start line.
+
+Each episode is one single env (not a vector env) reset with ``seed + i``, driven with
+``agent.act(obs, explore=False)`` until it ends (off the road, no progress, ``max_laps`` laps or
+the env's step limit). The metrics are those of DESIGN.md's ``kerb eval``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from kerb.agents.base import Agent
+from kerb.sim import car as car_model
+from kerb.sim.layouts import HELD_OUT_TRACK
+from kerb.train.checkpoint import load_checkpoint, restore_agent
+from kerb.train.config import (
+    AgentFactory,
+    TrainConfig,
+    action_tiling,
+    build_agent,
+    check_agent_config,
+    env_spec_kwargs,
+    read_run_config,
+)
+
+METRIC_KEYS = (
+    "mean_return",
+    "laps_mean",
+    "off_track_rate",
+    "mean_abs_track_pos",
+    "mean_speed_kmh",
+    "steer_jerk",
+    "lateral_accel_mean",
+)
+"""Scalar metrics of :func:`evaluate` (logged as ``eval/<key>`` during training)."""
+
+
+def _load(
+    run_dir: str | Path, checkpoint: str | int, factory: AgentFactory | None
+) -> tuple[Agent, TrainConfig, int]:
+    import kerb
+
+    run = read_run_config(run_dir)
+    cfg = run.train
+    probe = kerb.make_vec(cfg.env_id, 1, **cfg.env_options)
+    try:
+        obs_space, action_space = probe.single_observation_space, probe.single_action_space
+    finally:
+        probe.close()
+    agent = build_agent(cfg, run.agent_overrides, obs_space, action_space, cfg.num_envs, factory)
+    check_agent_config(run, agent, run_dir)
+    ckpt = load_checkpoint(run_dir, checkpoint, with_buffer=False)
+    restore_agent(agent, ckpt, with_buffer=False)
+    return agent, cfg, ckpt.step
+
+
+def load_agent(
+    run_dir: str | Path,
+    checkpoint: str | int = "latest",
+    *,
+    factory: AgentFactory | None = None,
+) -> tuple[Agent, TrainConfig]:
+    """The agent of a run's checkpoint (built as in training, for ``num_envs`` sub-environments,
+    without its replay memory) and the run's :class:`TrainConfig`. Evaluation calls
+    ``act(obs, explore=False)`` on batches of one."""
+    agent, cfg, _ = _load(run_dir, checkpoint, factory)
+    return agent, cfg
+
+
+EVAL_STEPS_PER_LAP = 9000
+"""Step budget per lap in evaluation (180 s of simulated time)."""
+
+
+def make_eval_env(
+    env_id: str,
+    *,
+    env_kwargs: Mapping[str, Any] | None = None,
+    track: str,
+    max_laps: int,
+    agent: Agent,
+    render: bool = False,
+) -> gym.Env:
+    """A single env of ``env_id`` starting on the start line of ``track`` (tiled for a discrete
+    agent), with the training env options otherwise."""
+    from kerb.envs.actions import TiledActions
+
+    # Laps, not a clock, end an evaluation: allow 3 minutes of simulated time per lap.
+    kwargs = {
+        **(env_kwargs or {}),
+        "track": track,
+        "start": "start_line",
+        "max_laps": max_laps,
+        "max_steps": max(15000, max_laps * EVAL_STEPS_PER_LAP),
+    }
+    env_spec_kwargs(env_id)
+    env = gym.make(
+        env_id, render_mode="rgb_array" if render else None, disable_env_checker=True, **kwargs
+    ).unwrapped
+    if agent.discrete:
+        env = TiledActions(env, action_tiling(agent))
+    return env
+
+
+def run_episode(
+    agent: Agent, env: gym.Env, seed: int, *, frame_every: int = 0
+) -> tuple[dict[str, Any], list[np.ndarray]]:
+    """Drive one deterministic episode; (per-episode record, frames every ``frame_every``)."""
+    base = env.unwrapped
+    table = env.tiling.table if agent.discrete else None
+    obs, info = env.reset(seed=seed)
+    ego = int(base.task.ego[0])
+    state = base.task.world.state
+    total = 0.0
+    steps = 0
+    laps_seen = 0
+    lap_times: list[float] = []
+    off = False
+    pos, speed, steer, lat = [], [], [], []
+    frames: list[np.ndarray] = []
+    terminated = truncated = False
+    act = agent.act
+    while not (terminated or truncated):
+        a = act(obs[None], explore=False)[0]
+        obs, reward, terminated, truncated, info = env.step(a)
+        steps += 1
+        total += reward
+        steer.append(float(table[int(a), 0] if table is not None else a[0]))
+        pos.append(info["track_pos"])
+        speed.append(info["speed_kmh"])
+        lat.append(state[ego, car_model.ACCEL_Y])
+        off |= bool(info["off_track"])
+        if info["laps"] > laps_seen:
+            laps_seen = int(info["laps"])
+            lap_times.append(float(info["lap_time_s"]))
+        if frame_every and steps % frame_every == 0:
+            frames.append(base.render())
+    steer_a = np.asarray(steer)
+    record = {
+        "seed": seed,
+        "return": float(total),
+        "steps": steps,
+        "laps": laps_seen,
+        "lap_times_s": [round(t, 3) for t in lap_times],
+        "off_track": off,
+        "terminated": bool(terminated),
+        "truncated": bool(truncated),
+        "mean_abs_track_pos": float(np.abs(pos).mean()),
+        "mean_speed_kmh": float(np.mean(speed)),
+        "steer_jerk": float(np.abs(np.diff(steer_a)).mean()) if steps > 1 else 0.0,
+        "lateral_accel_mean": float(np.abs(lat).mean()),
+    }
+    return record, frames
+
+
+def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """The metrics of DESIGN.md over per-episode records (means over episodes)."""
+    n = len(records)
+    return {
+        "mean_return": float(np.mean([r["return"] for r in records])),
+        "laps_mean": float(np.mean([r["laps"] for r in records])),
+        "laps_completed": [r["laps"] for r in records],
+        "off_track_rate": sum(r["off_track"] for r in records) / n,
+        "mean_abs_track_pos": float(np.mean([r["mean_abs_track_pos"] for r in records])),
+        "mean_speed_kmh": float(np.mean([r["mean_speed_kmh"] for r in records])),
+        "steer_jerk": float(np.mean([r["steer_jerk"] for r in records])),
+        "lateral_accel_mean": float(np.mean([r["lateral_accel_mean"] for r in records])),
+    }
+
+
+def evaluate(
+    source: str | Path | Agent,
+    env_id: str | None = None,
+    track: str | None = None,
+    episodes: int | None = None,
+    seed: int = 0,
+    max_laps: int = 3,
+    *,
+    checkpoint: str | int = "latest",
+    env_kwargs: Mapping[str, Any] | None = None,
+    env: gym.Env | None = None,
+    factory: AgentFactory | None = None,
+) -> dict[str, Any]:
+    """Evaluate a run directory's checkpoint (or an agent) over ``episodes`` deterministic
+    episodes from the start line of ``track``.
+
+    For a run directory the defaults come from its config: its env id and env options, its
+    ``eval_track`` and ``eval_episodes``. An agent needs ``env_id``. ``env`` reuses an env from
+    :func:`make_eval_env` (then ``env_id``, ``track`` and ``max_laps`` are the caller's).
+    Returns ``mean_return``, ``laps_mean``, ``laps_completed``, ``off_track_rate``,
+    ``mean_abs_track_pos``, ``mean_speed_kmh``, ``steer_jerk``, ``lateral_accel_mean`` and the
+    per-episode records under ``per_episode``.
+    """
+    info: dict[str, Any] = {}
+    if isinstance(source, str | Path):
+        agent, cfg, step = _load(source, checkpoint, factory)
+        env_id = env_id or cfg.env_id
+        env_kwargs = cfg.env_options if env_kwargs is None else env_kwargs
+        track = track or cfg.eval_track
+        episodes = episodes or cfg.eval_episodes
+        info = {"run_dir": str(source), "checkpoint_step": step}
+    else:
+        agent = source
+        if env_id is None and env is None:
+            raise ValueError("evaluate(agent, ...) needs env_id")
+    track = track or HELD_OUT_TRACK
+    episodes = episodes or 1
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    own_env = env is None
+    if env is None:
+        env = make_eval_env(
+            env_id, env_kwargs=env_kwargs, track=track, max_laps=max_laps, agent=agent
+        )
+    try:
+        records = [run_episode(agent, env, seed + i)[0] for i in range(episodes)]
+    finally:
+        if own_env:
+            env.close()
+    out = {
+        **summarize(records),
+        "env_id": env_id,
+        "track": track,
+        "episodes": episodes,
+        "seed": seed,
+        "max_laps": max_laps,
+        **info,
+        "per_episode": records,
+    }
+    return out
+
+
+def render_episode(
+    run_dir: str | Path,
+    out: str | Path,
+    *,
+    track: str | None = None,
+    checkpoint: str | int = "latest",
+    seed: int = 0,
+    max_laps: int = 1,
+    frame_every: int = 4,
+    fps: float = 12.0,
+    factory: AgentFactory | None = None,
+) -> dict[str, Any]:
+    """Drive one deterministic episode of a run's checkpoint and write it as a GIF (the env's
+    ``rgb_array`` frames, every ``frame_every``-th step); the episode record plus ``out``."""
+    from kerb.sim.render import write_gif
+
+    agent, cfg, step = _load(run_dir, checkpoint, factory)
+    track = track or cfg.eval_track
+    env = make_eval_env(
+        cfg.env_id,
+        env_kwargs=cfg.env_options,
+        track=track,
+        max_laps=max_laps,
+        agent=agent,
+        render=True,
+    )
+    try:
+        record, frames = run_episode(agent, env, seed, frame_every=frame_every)
+        if not frames:
+            frames = [env.unwrapped.render()]
+    finally:
+        env.close()
+    write_gif(frames, out, fps=fps)
+    return {
+        **record,
+        "track": track,
+        "checkpoint_step": step,
+        "frames": len(frames),
+        "out": str(out),
+    }

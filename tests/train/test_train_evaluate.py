@@ -1,0 +1,101 @@
+"""Evaluation metrics, learning-curve plots and the logger."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from train_helpers import small_run
+
+from kerb.agents.experts import PController
+from kerb.train.evaluate import METRIC_KEYS, evaluate, load_agent
+from kerb.train.logger import Logger, read_metrics
+from kerb.train.loop import train
+from kerb.train.plot import plot_curves
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def run_dirs(tmp_path_factory) -> list:
+    root = tmp_path_factory.mktemp("runs")
+    dirs = []
+    for name, algo, seed in (("dqn0", "dqn", 0), ("dqn1", "dqn", 1), ("ddac0", "ddac", 0)):
+        cfg, agent = small_run(algo, steps=1500, extra=[f"seed={seed}"])
+        train(cfg, agent, root / name, progress=False)
+        dirs.append(root / name)
+    return dirs
+
+
+class ExpertAgent:
+    """The P-controller behind the Agent protocol's act (a known-good driver for evaluate)."""
+
+    algo = "expert"
+    discrete = False
+    config = None
+
+    def __init__(self, env) -> None:
+        self.env = env
+        self.expert = PController()
+
+    def act(self, obs, *, explore: bool):
+        return self.expert.act(self.env.unwrapped.scr_sensors())[None].astype("float32")
+
+
+def test_evaluate_a_run_directory(run_dirs) -> None:
+    result = evaluate(run_dirs[0], track="oval", episodes=2, max_laps=1)
+    for key in METRIC_KEYS:
+        assert isinstance(result[key], float), key
+    assert result["laps_completed"] == [r["laps"] for r in result["per_episode"]]
+    assert len(result["per_episode"]) == 2 and result["checkpoint_step"] == 1500
+    assert 0.0 <= result["off_track_rate"] <= 1.0
+    assert result["mean_speed_kmh"] >= 0.0 and result["steer_jerk"] >= 0.0
+    # Deterministic: a noiseless env from the start line gives the same episode twice.
+    assert result["per_episode"][0]["return"] == result["per_episode"][1]["return"]
+    json.dumps(result)
+    agent, cfg = load_agent(run_dirs[0])
+    assert agent.algo == "dqn" and cfg.eval_track == "test"
+
+
+def test_evaluate_the_expert_gives_sane_driving_metrics() -> None:
+    from kerb.train.evaluate import make_eval_env
+
+    holder = ExpertAgent(None)
+    env = make_eval_env("kerb/LaneKeeping-v0", track="oval", max_laps=1, agent=holder)
+    holder.env = env
+    result = evaluate(holder, "kerb/LaneKeeping-v0", "oval", 1, max_laps=1, env=env)
+    assert result["laps_completed"] == [1] and result["off_track_rate"] == 0.0
+    assert 40.0 < result["mean_speed_kmh"] < 100.0
+    assert 0.0 < result["mean_abs_track_pos"] < 0.5
+    assert 0.0 < result["steer_jerk"] < 0.05
+    assert 0.5 < result["lateral_accel_mean"] < 10.0
+
+
+def test_plot_writes_a_png(run_dirs, tmp_path) -> None:
+    out = tmp_path / "curves.png"
+    result = plot_curves(run_dirs, out)
+    assert out.read_bytes()[:8] == PNG
+    assert sorted(g["runs"] for g in result["groups"]) == [1, 2]
+    plot_curves(run_dirs[:1], tmp_path / "t.png", metric="losses/td", x="wall_time_s")
+    with pytest.raises(ValueError, match="no run has logged"):
+        plot_curves(run_dirs, tmp_path / "x.png", metric="charts/nope")
+
+
+def test_logger_merges_a_step_and_cuts_back_on_resume(tmp_path) -> None:
+    with Logger(tmp_path, tensorboard=False) as log:
+        log.log(10, {"charts/a": 1.0}, 0.1)
+        log.log(10, {"losses/b": 2.0}, 0.2)
+        log.log(20, {"charts/a": float("nan")}, 0.3)
+        log.log(30, {"charts/a": 3.0}, 0.4)
+        with pytest.raises(ValueError, match="namespaced"):
+            log.log(40, {"a": 1.0}, 0.5)
+    rows = read_metrics(tmp_path)
+    assert rows[0] == {"step": 10, "wall_time_s": 0.2, "charts/a": 1.0, "losses/b": 2.0}
+    assert rows[1]["charts/a"] is None
+    with Logger(tmp_path, resume_step=20, tensorboard=False) as log:
+        with pytest.raises(ValueError, match="after step 20"):
+            log.log(15, {"charts/a": 1.0}, 1.0)
+        log.log(25, {"charts/a": 5.0}, 1.0)
+    assert [r["step"] for r in read_metrics(tmp_path)] == [10, 20, 25]
+    with pytest.raises(ValueError, match="exists already"):
+        Logger(tmp_path, tensorboard=False)

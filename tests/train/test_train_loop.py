@@ -1,0 +1,193 @@
+"""The training loop end to end: run directory, determinism, exact resume, crash safety."""
+
+from __future__ import annotations
+
+import dataclasses
+import fcntl
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from train_helpers import small_pairs, small_run, without_timing
+
+from kerb.train.checkpoint import list_checkpoints, load_checkpoint
+from kerb.train.config import ConfigError, read_run_config, with_steps
+from kerb.train.logger import read_metrics
+from kerb.train.loop import train
+
+SRC = str(Path(__file__).resolve().parents[2] / "src")
+
+
+def _steps(rows: list[dict]) -> list[int]:
+    return [r["step"] for r in rows]
+
+
+def _strictly_increasing(xs: list[int]) -> bool:
+    return all(b > a for a, b in zip(xs, xs[1:], strict=False))
+
+
+def test_short_run_writes_the_run_directory(tmp_path) -> None:
+    cfg, agent = small_run(steps=3000, extra=["eval_every=1500", "checkpoint_every=1000",
+                                              "keep_checkpoints=2"])  # fmt: skip
+    summary = train(cfg, agent, tmp_path / "run", progress=False)
+    run = tmp_path / "run"
+    assert summary["steps"] == 3000 and summary["episodes"] >= 1
+    assert summary["interrupted"] is None
+    assert set(summary["final_eval"]) >= {"mean_return", "laps_mean", "off_track_rate"}
+    assert read_run_config(run).train == cfg
+    rows = read_metrics(run)
+    assert _strictly_increasing(_steps(rows))
+    keys = set().union(*rows)
+    assert {"charts/episode_return", "charts/episode_length", "charts/laps",
+            "charts/steps_per_s", "charts/updates_per_s", "losses/td",
+            "eval/mean_return", "eval/steer_jerk"} <= keys  # fmt: skip
+    assert all(k in ("step", "wall_time_s") or k.split("/")[0] in ("charts", "losses", "eval")
+               for k in keys)  # fmt: skip
+    assert [r["step"] for r in rows if "eval/mean_return" in r] == [1500, 3000]
+    assert [p.name for p in list_checkpoints(run)] == ["step_000002000", "step_000003000"]
+    assert summary["checkpoint"].endswith("step_000003000")
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = list(run.glob("events.out.tfevents.*"))
+    assert events
+    acc = EventAccumulator(str(run))
+    acc.Reload()
+    tb_steps = [e.step for e in acc.Scalars("charts/episode_return")]
+    assert tb_steps == [r["step"] for r in rows if "charts/episode_return" in r]
+
+
+def test_same_seed_same_curve_other_seed_other_curve(tmp_path) -> None:
+    def returns(name: str, seed: int) -> list[float]:
+        cfg, agent = small_run(steps=2500, extra=[f"seed={seed}"])
+        train(cfg, agent, tmp_path / name, progress=False)
+        return [r["charts/episode_return"] for r in read_metrics(tmp_path / name)
+                if "charts/episode_return" in r]  # fmt: skip
+
+    first = returns("a", 3)
+    assert len(first) >= 3
+    assert returns("b", 3)[:5] == first[:5]
+    assert returns("c", 4)[:5] != first[:5]
+
+
+def test_resume_continues_exactly(tmp_path) -> None:
+    cfg, agent = small_run("ddac", steps=3000, extra=["checkpoint_every=1000"])
+    train(cfg, agent, tmp_path / "whole", progress=False)
+    train(dataclasses.replace(cfg, steps=1500), agent, tmp_path / "parts", progress=False)
+    summary = train(cfg, None, tmp_path / "parts", resume=True, progress=False)
+    assert summary["resumed_from"] == 1500 and summary["env_restored"] is True
+    whole = without_timing(read_metrics(tmp_path / "whole"))
+    parts = without_timing(read_metrics(tmp_path / "parts"))
+    assert parts == whole
+    assert read_run_config(tmp_path / "parts").train.steps == 3000
+
+
+def test_refuses_a_non_empty_out_and_a_changed_resume(tmp_path) -> None:
+    (tmp_path / "old.txt").write_text("x")
+    cfg, agent = small_run(steps=500)
+    with pytest.raises(ConfigError, match="not empty"):
+        train(cfg, agent, tmp_path, progress=False)
+    run = tmp_path / "run"
+    train(cfg, agent, run, progress=False)
+    with pytest.raises(ConfigError, match="num_envs"):
+        train(dataclasses.replace(cfg, num_envs=3), None, run, resume=True, progress=False)
+    with open(run / ".lock", "a") as fh:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+        with pytest.raises(ConfigError, match="another kerb train"):
+            train(None, None, run, resume=True, progress=False)
+
+
+def _spawn_cli(out: Path, pairs: list[str]) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "kerb.cli", "train", "--algo", "dqn", "--env",
+           "kerb/LaneKeeping-v0", "--steps", "1000000", "--out", str(out), "--no-progress",
+           *pairs]  # fmt: skip
+    env = {**os.environ, "PYTHONPATH": SRC}
+    return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+def _wait_for_checkpoint(proc: subprocess.Popen, run: Path, min_step: int) -> int:
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise AssertionError(proc.stderr.read().decode())
+        try:
+            name = (run / "checkpoints" / "latest").read_text().strip()
+        except FileNotFoundError:
+            name = ""
+        if name and int(name.split("_")[1]) >= min_step:
+            return int(name.split("_")[1])
+        time.sleep(0.02)
+    raise AssertionError("no checkpoint appeared within 60 s")
+
+
+def test_sigkill_leaves_a_usable_checkpoint_and_resume_matches(tmp_path) -> None:
+    # A large replay memory makes checkpoints slow, so the kill often lands inside one.
+    pairs = small_pairs(extra=["checkpoint_every=500", "keep_checkpoints=2", "buffer_size=60000"])
+    run = tmp_path / "killed"
+    proc = _spawn_cli(run, pairs)
+    try:
+        _wait_for_checkpoint(proc, run, 1500)
+        time.sleep(0.05 + (os.getpid() % 7) * 0.03)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    ckpt = load_checkpoint(run)
+    target = ckpt.step + 1000
+    cfg = with_steps(read_run_config(run).train, target)
+    summary = train(cfg, None, run, resume=True, progress=False)
+    assert summary["resumed_from"] == ckpt.step and summary["steps"] == target
+    assert not [p for p in (run / "checkpoints").iterdir() if p.name.startswith(".tmp-")]
+
+    reference = tmp_path / "reference"
+    train(dataclasses.replace(cfg, checkpoint_every=0), read_run_config(run).agent_overrides,
+          reference, progress=False)  # fmt: skip
+    rows = read_metrics(run)
+    assert _strictly_increasing(_steps(rows))
+    assert without_timing(rows) == without_timing(read_metrics(reference))
+
+
+KILL_IN_CHECKPOINT = """
+import os, signal, sys
+from kerb.train import checkpoint, loop
+from kerb.train.config import make_train_config, split_overrides
+calls = []
+real_save_arrays = checkpoint.save_arrays
+
+def dying_save_arrays(path, arrays):
+    calls.append(path)
+    if len(calls) == 5:  # the buffer of the third checkpoint: agent.safetensors is written
+        os.kill(os.getpid(), signal.SIGKILL)
+    real_save_arrays(path, arrays)
+
+checkpoint.save_arrays = dying_save_arrays
+train, env, agent = split_overrides(sys.argv[2:])
+cfg = make_train_config("dqn", "kerb/LaneKeeping-v0", {"steps": 100000, **train}, env)
+loop.train(cfg, agent, sys.argv[1], progress=False)
+"""
+
+
+def test_kill_inside_a_checkpoint_write_keeps_the_previous_one(tmp_path) -> None:
+    run = tmp_path / "run"
+    pairs = small_pairs(extra=["checkpoint_every=500"])
+    proc = subprocess.run(
+        [sys.executable, "-c", KILL_IN_CHECKPOINT, str(run), *pairs],
+        env={**os.environ, "PYTHONPATH": SRC},
+        capture_output=True,
+        timeout=120,
+    )
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.decode()
+    leftovers = [p.name for p in (run / "checkpoints").iterdir() if p.name.startswith(".tmp-")]
+    assert leftovers and leftovers[0].startswith(".tmp-step_000001500")
+    assert (run / "checkpoints" / "latest").read_text().strip() == "step_000001000"
+    assert load_checkpoint(run).step == 1000
+    summary = train(with_steps(read_run_config(run).train, 2000), None, run, resume=True,
+                    progress=False)  # fmt: skip
+    assert summary["resumed_from"] == 1000
+    assert _strictly_increasing(_steps(read_metrics(run)))
+    state = run / "checkpoints" / "step_000002000" / "train_state.json"
+    assert json.loads(state.read_text())["step"] == 2000
