@@ -246,3 +246,17 @@ def test_rgb_array_render(view: str, shape: tuple) -> None:
     frame = env.render()
     assert frame.shape == shape and frame.dtype == np.uint8
     assert (frame == np.array([255, 0, 0], np.uint8)).all(axis=-1).any()  # the ego car is drawn
+
+
+def test_new_random_track_every_k_steps_truncates_all() -> None:
+    venv = kerb.make_vec("kerb/LaneKeeping-v0", 4, track="random", new_track_every=30)
+    venv.reset(seed=0)
+    first = venv.world.track
+    a = np.tile(np.array([0.0, 0.3, 0.0], np.float32), (4, 1))
+    for i in range(30):
+        _, _, term, trunc, info = venv.step(a)
+    assert (term | trunc).all() and info["_final_obs"].all()
+    assert venv.world.track is not first and venv.world.track.length != first.length
+    assert np.all(info["steps"] == 0)
+    with pytest.raises(ValueError, match="random"):
+        kerb.make_vec("kerb/LaneKeeping-v0", 2, track="oval", new_track_every=10)

@@ -66,6 +66,9 @@ class TaskConfig:
     """Scripted opponent cars sharing the track (the traffic task)."""
     terminate_on_collision: bool = False
     """Terminate when the ego car touches another car."""
+    new_track_every: int = 0
+    """With ``track="random"`` in a vector env: draw a new procedural track every this many
+    vector steps, ending the running episodes as truncated (0: one track per seeded reset)."""
     render_view: str = "chase"
     """``render()`` frames: ``"chase"`` (a camera following the ego car) or ``"scene"`` (the
     whole track from above with every car and the ego's trail)."""
@@ -81,6 +84,10 @@ class TaskConfig:
             raise ValueError(f"start must be 'random' or 'start_line', got {self.start!r}")
         if not 0.0 <= self.flicker_p < 1.0:
             raise ValueError(f"flicker_p must be in [0, 1), got {self.flicker_p}")
+        if self.new_track_every < 0:
+            raise ValueError(f"new_track_every must be >= 0, got {self.new_track_every}")
+        if self.new_track_every and self.track != "random":
+            raise ValueError("new_track_every needs track='random' (procedural tracks)")
         if self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
         if self.max_laps is not None and self.max_laps < 1:
@@ -208,6 +215,14 @@ class DrivingTask:
         if self.config.track == "random":
             self.track = self._load_track(seed)
             self.world = self._make_world()
+
+    def new_track(self) -> None:
+        """Draw the next procedural track from the task's stream and rebuild the world on it."""
+        self.track = self._load_track(None)
+        self.world = self._make_world()
+        self.opponent_target_speed = np.zeros(self.world.num_cars)
+        self.opponent_lane = np.zeros(self.world.num_cars, dtype=np.int64)
+        self.opponent_home_lane = np.zeros(self.world.num_cars, dtype=np.int64)
 
     # --- episodes -----------------------------------------------------------------------
 

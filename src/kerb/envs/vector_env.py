@@ -37,6 +37,7 @@ class DrivingVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.render_mode = None
         self._all = np.arange(self.num_envs, dtype=np.int64)
+        self._steps_on_track = 0
 
     @property
     def world(self):  # noqa: ANN201
@@ -58,6 +59,8 @@ class DrivingVectorEnv(VectorEnv):
         envs = self._all
         if options and "reset_mask" in options:
             envs = np.flatnonzero(np.asarray(options["reset_mask"], dtype=bool))
+        if envs.size == self.num_envs:
+            self._steps_on_track = 0
         self.task.reset_envs(envs)
         return self.task.observe(), self.task.info()
 
@@ -69,6 +72,10 @@ class DrivingVectorEnv(VectorEnv):
         info = self.task.info()
         terminated = res.terminated.copy()
         truncated = res.truncated.copy()
+        self._steps_on_track += 1
+        rotate = 0 < self.config.new_track_every <= self._steps_on_track
+        if rotate:
+            truncated |= ~terminated
         reward = res.reward.copy()
         info["reward_terms"] = {k: v.copy() for k, v in res.terms.items()}
         done = terminated | truncated
@@ -79,6 +86,9 @@ class DrivingVectorEnv(VectorEnv):
             info["_final_obs"] = done.copy()
             info["final_info"] = {k: v.copy() for k, v in info.items() if k != "final_obs"}
             info["_final_info"] = done.copy()
+            if rotate:
+                self.task.new_track()
+                self._steps_on_track = 0
             self.task.reset_envs(ended)
             fresh = self.task.info()
             for k, v in fresh.items():

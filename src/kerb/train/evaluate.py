@@ -90,8 +90,10 @@ def make_eval_env(
     from kerb.envs.actions import TiledActions
 
     # Laps, not a clock, end an evaluation: allow 3 minutes of simulated time per lap.
+    # Training-only options: a held-out track is fixed and never rotated.
+    train_only = {"new_track_every"}
     kwargs = {
-        **(env_kwargs or {}),
+        **{k: v for k, v in (env_kwargs or {}).items() if k not in train_only},
         "track": track,
         "start": "start_line",
         "max_laps": max_laps,

@@ -1,0 +1,115 @@
+"""The main job of ``make demo``: train DDAC on lane keeping, evaluate it on held-out tracks, and
+write a short report (metrics, learning curve, a GIF of the drive).
+
+Everything in the report is measured by the run that writes it. A killed demo resumes from its
+last checkpoint when started again with the same output directory.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+from kerb.fileio import atomic_write_text
+from kerb.sim import torcs_xml
+from kerb.sim.layouts import HELD_OUT_TRACK
+
+ENV_ID = "kerb/LaneKeeping-v0"
+DEMO_STEPS = 600_000
+"""Training budget of the demo [env steps]: about 8 minutes on 2 CPU cores."""
+DEMO_ENV: dict[str, Any] = {"track": "random", "new_track_every": 2000}
+"""Training env: a new procedural circuit every 2000 vector steps, never the held-out tracks."""
+DEMO_TRAIN: dict[str, Any] = {"num_envs": 8, "eval_every": 100_000, "eval_max_laps": 3}
+
+
+def held_out_tracks() -> list[str]:
+    """The built-in held-out layout, and g-track-1 when TORCS's track data is installed."""
+    tracks = [HELD_OUT_TRACK]
+    if torcs_xml.find_torcs_track("g-track-1") is not None:
+        tracks.append("g-track-1")
+    return tracks
+
+
+def run_demo(out: str | Path, *, steps: int = DEMO_STEPS, seed: int = 0) -> dict[str, Any]:
+    """Train (or resume), evaluate for 3 laps on each held-out track, plot, render, report."""
+    from kerb.train.config import make_train_config
+    from kerb.train.evaluate import evaluate, render_episode
+    from kerb.train.loop import train
+    from kerb.train.plot import plot_curves
+
+    out = Path(out)
+    run_dir = out / "run"
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    if (run_dir / "config.yaml").exists():
+        print(f"Resuming the demo's training run in {run_dir} ...")
+        summary = train(None, None, run_dir, resume=True)
+    else:
+        print(f"Training DDAC on {ENV_ID} (procedural circuits) for {steps:,} steps ...")
+        cfg = make_train_config(
+            "ddac", ENV_ID, {**DEMO_TRAIN, "steps": steps, "seed": seed}, DEMO_ENV
+        )
+        summary = train(cfg, {}, run_dir)
+    train_s = time.perf_counter() - t0
+    evaluations = {}
+    for track in held_out_tracks():
+        print(f"Evaluating on the held-out track {track!r} (3 laps) ...")
+        evaluations[track] = evaluate(run_dir, ENV_ID, track, episodes=1, seed=0, max_laps=3)
+    curve = out / "learning_curve.png"
+    plot_curves([run_dir], curve, title="DDAC on kerb/LaneKeeping-v0: episode return")
+    gif = out / "drive.gif"
+    render_episode(run_dir, gif, track=HELD_OUT_TRACK, max_laps=1)
+    report = {
+        "env_id": ENV_ID,
+        "algo": "ddac",
+        "train_env": DEMO_ENV,
+        "steps": summary["steps"],
+        "train_wall_time_s": round(train_s, 1),
+        "steps_per_s": summary["steps_per_s"],
+        "seed": seed,
+        "held_out": {t: _headline(e) for t, e in evaluations.items()},
+        "learning_curve": str(curve),
+        "gif": str(gif),
+        "machine": f"{platform.processor() or platform.machine()}, Python {platform.python_version()}",
+    }
+    atomic_write_text(out / "report.json", json.dumps(report, indent=2))
+    atomic_write_text(out / "report.md", _markdown(report))
+    return report
+
+
+def _headline(ev: dict[str, Any]) -> dict[str, Any]:
+    keys = (
+        "laps_mean",
+        "off_track_rate",
+        "mean_abs_track_pos",
+        "mean_speed_kmh",
+        "steer_jerk",
+        "mean_return",
+    )
+    return {k: ev[k] for k in keys}
+
+
+def _markdown(r: dict[str, Any]) -> str:
+    rows = "\n".join(
+        f"| {t} | {e['laps_mean']:.0f} | {e['off_track_rate']:.0%} | {e['mean_speed_kmh']:.1f} | "
+        f"{e['mean_abs_track_pos']:.3f} | {e['steer_jerk']:.4f} |"
+        for t, e in r["held_out"].items()
+    )
+    return f"""# kerb demo: DDAC lane keeping
+
+Trained `{r["algo"]}` on `{r["env_id"]}` with {r["train_env"]} for {r["steps"]:,} env steps
+(seed {r["seed"]}) in {r["train_wall_time_s"]:.0f} s of wall time
+({r["steps_per_s"]:,.0f} env steps/s) on {r["machine"]}. The evaluation tracks were never
+trained on. Each evaluation is one deterministic episode from the start line, up to 3 laps.
+
+| held-out track | laps | off track | mean speed [km/h] | mean abs trackPos | steer jerk |
+|---|---|---|---|---|---|
+{rows}
+
+Learning curve: `{Path(r["learning_curve"]).name}`. A lap of `{HELD_OUT_TRACK}`: `{Path(r["gif"]).name}`.
+
+Rerun: `kerb demo --out DIR` (or `make demo`).
+"""
