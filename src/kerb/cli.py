@@ -158,29 +158,19 @@ def cmd_bench_sim(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from kerb.viz.track_plot import plot_track
+    from kerb.demo import run_demo
 
+    report = run_demo(args.out, steps=args.steps, seed=args.seed)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    gif = out / "expert_drive.gif"
-    png = out / "expert_trajectory.png"
-    print(f"Driving the P-controller expert for one lap of {args.track!r} ...")
-    summary, record = expert_drive(args.track, 1, args.speed_limit, gif)
-    from kerb.sim.track import Track
-
-    plot_track(
-        Track.load(args.track),
-        png,
-        trajectory=record.trajectory,
-        speeds=record.speeds_kmh,
-        title=f"P-controller on {args.track}: {summary['laps']} lap, {summary['lap_time_s']} s",
-    )
-    summary.update({"gif": str(gif), "trajectory_png": str(png)})
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
-    print(json.dumps(summary, indent=2))
-    print(f"GIF of the drive:   {gif}")
-    print(f"Trajectory plot:    {png}")
-    print(f"Metrics:            {out / 'summary.json'}")
+    for track, ev in report["held_out"].items():
+        print(
+            f"held-out {track}: {ev['laps_mean']:.0f} laps, off-track rate "
+            f"{ev['off_track_rate']:.0%}, mean speed {ev['mean_speed_kmh']:.1f} km/h"
+        )
+    print(f"Report:          {out / 'report.md'}")
+    print(f"Learning curve:  {report['learning_curve']}")
+    print(f"GIF of a lap:    {report['gif']}")
+    print(f"Training run:    {out / 'run'}")
     return 0
 
 
@@ -415,8 +405,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="the main job: see README")
     demo.add_argument("--out", default="runs/demo")
-    demo.add_argument("--track", default=DEFAULT_TRACK)
-    demo.add_argument("--speed-limit", type=float, default=90.0)
+    demo.add_argument("--steps", type=int, default=None, help="training budget [env steps]")
+    demo.add_argument("--seed", type=int, default=0)
     demo.set_defaults(func=cmd_demo)
     return parser
 

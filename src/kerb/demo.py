@@ -33,13 +33,14 @@ def held_out_tracks() -> list[str]:
     return tracks
 
 
-def run_demo(out: str | Path, *, steps: int = DEMO_STEPS, seed: int = 0) -> dict[str, Any]:
+def run_demo(out: str | Path, *, steps: int | None = None, seed: int = 0) -> dict[str, Any]:
     """Train (or resume), evaluate for 3 laps on each held-out track, plot, render, report."""
     from kerb.train.config import make_train_config
     from kerb.train.evaluate import evaluate, render_episode
     from kerb.train.loop import train
     from kerb.train.plot import plot_curves
 
+    steps = DEMO_STEPS if steps is None else steps
     out = Path(out)
     run_dir = out / "run"
     out.mkdir(parents=True, exist_ok=True)
@@ -73,11 +74,26 @@ def run_demo(out: str | Path, *, steps: int = DEMO_STEPS, seed: int = 0) -> dict
         "held_out": {t: _headline(e) for t, e in evaluations.items()},
         "learning_curve": str(curve),
         "gif": str(gif),
-        "machine": f"{platform.processor() or platform.machine()}, Python {platform.python_version()}",
+        "expert": {t: _expert_reference(t) for t in evaluations},
+        "machine": f"{platform.machine()}, {_cores()} cores, Python {platform.python_version()}",
     }
     atomic_write_text(out / "report.json", json.dumps(report, indent=2))
     atomic_write_text(out / "report.md", _markdown(report))
     return report
+
+
+def _cores() -> int:
+    import os
+
+    return os.cpu_count() or 1
+
+
+def _expert_reference(track: str) -> dict[str, Any]:
+    """The P-controller's 3 laps of ``track`` (the same metrics, for comparison)."""
+    from kerb.cli import expert_drive
+
+    summary, _ = expert_drive(track, 3, 90.0, None)
+    return summary
 
 
 def _headline(ev: dict[str, Any]) -> dict[str, Any]:
@@ -98,6 +114,11 @@ def _markdown(r: dict[str, Any]) -> str:
         f"{e['mean_abs_track_pos']:.3f} | {e['steer_jerk']:.4f} |"
         for t, e in r["held_out"].items()
     )
+    expert_rows = "\n".join(
+        f"| {t} | {e['laps']} | {e['off_track_steps'] > 0} | {e['mean_speed_kmh']:.1f} | "
+        f"{e['mean_abs_track_pos']:.3f} | {e['steer_jerk']:.4f} |"
+        for t, e in r["expert"].items()
+    )
     return f"""# kerb demo: DDAC lane keeping
 
 Trained `{r["algo"]}` on `{r["env_id"]}` with {r["train_env"]} for {r["steps"]:,} env steps
@@ -109,7 +130,14 @@ trained on. Each evaluation is one deterministic episode from the start line, up
 |---|---|---|---|---|---|
 {rows}
 
-Learning curve: `{Path(r["learning_curve"]).name}`. A lap of `{HELD_OUT_TRACK}`: `{Path(r["gif"]).name}`.
+For reference, the P-controller demonstrator (90 km/h limit) on the same tracks:
+
+| track | laps | off track | mean speed [km/h] | mean abs trackPos | steer jerk |
+|---|---|---|---|---|---|
+{expert_rows}
+
+Learning curve: `{Path(r["learning_curve"]).name}`.
+A lap of `{HELD_OUT_TRACK}`: `{Path(r["gif"]).name}`.
 
 Rerun: `kerb demo --out DIR` (or `make demo`).
 """
