@@ -22,7 +22,14 @@ DEMO_STEPS = 600_000
 """Training budget of the demo [env steps]: about 8 minutes on 2 CPU cores."""
 DEMO_ENV: dict[str, Any] = {"track": "random", "new_track_every": 2000}
 """Training env: a new procedural circuit every 2000 vector steps, never the held-out tracks."""
-DEMO_TRAIN: dict[str, Any] = {"num_envs": 8, "eval_every": 100_000, "eval_max_laps": 3}
+DEMO_TIME_LIMIT_S = 540.0
+"""Training stops after 9 minutes of wall time even if the step budget is not spent."""
+DEMO_TRAIN: dict[str, Any] = {
+    "num_envs": 8,
+    "eval_every": 100_000,
+    "eval_max_laps": 3,
+    "time_limit_s": DEMO_TIME_LIMIT_S,
+}
 
 
 def held_out_tracks() -> list[str]:

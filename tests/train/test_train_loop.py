@@ -191,3 +191,19 @@ def test_kill_inside_a_checkpoint_write_keeps_the_previous_one(tmp_path) -> None
     assert _strictly_increasing(_steps(read_metrics(run)))
     state = run / "checkpoints" / "step_000002000" / "train_state.json"
     assert json.loads(state.read_text())["step"] == 2000
+
+
+def test_time_limit_stops_training_early(tmp_path) -> None:
+    from kerb.train.config import make_train_config
+    from kerb.train.loop import train
+
+    cfg = make_train_config(
+        "ddac",
+        "kerb/LaneKeeping-v0",
+        {"steps": 10_000_000, "seed": 0, "num_envs": 2, "eval_every": 0, "time_limit_s": 2.0},
+        {"track": "oval"},
+    )
+    summary = train(cfg, {"learning_starts": "100"}, tmp_path / "run", progress=False)
+    assert summary["steps"] < 10_000_000
+    assert 2.0 <= summary["wall_time_s"] < 10.0
+    assert summary["checkpoint"] is not None

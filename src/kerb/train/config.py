@@ -82,6 +82,9 @@ class TrainConfig:
     """Checkpoints kept on disk (the oldest are removed)."""
     log_every: int = 1_000
     """Write loss means and throughput every this many env steps."""
+    time_limit_s: float = 0.0
+    """Stop (with a final evaluation and checkpoint) after this much training wall time [s],
+    counted over resumed sessions too (0: no limit, only ``steps``)."""
     torch_threads: int = 1
     """``torch.set_num_threads`` for the run (0: leave torch's default)."""
 
@@ -98,6 +101,7 @@ class TrainConfig:
             "keep_checkpoints": self.keep_checkpoints >= 1,
             "log_every": self.log_every >= 1,
             "torch_threads": self.torch_threads >= 0,
+            "time_limit_s": math.isfinite(self.time_limit_s) and self.time_limit_s >= 0,
         }
         bad = [name for name, ok in checks.items() if not ok]
         if bad:

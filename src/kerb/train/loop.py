@@ -320,7 +320,8 @@ class _Trainer:
         stop = _StopRequest()
         try:
             with stop.installed():
-                if st.step < cfg.steps:
+                out_of_time = bool(cfg.time_limit_s) and wall0 >= cfg.time_limit_s
+                if st.step < cfg.steps and not out_of_time:
                     interrupted = self._loop(stop, t0, wall0)
         finally:
             self.progress.close()
@@ -411,7 +412,8 @@ class _Trainer:
             if step < next_event and tick % _CHECK_EVERY and stop.signum is None:
                 continue
             now = time.perf_counter()
-            done = step >= cfg.steps
+            out_of_time = bool(cfg.time_limit_s) and wall0 + now - t0 >= cfg.time_limit_s
+            done = step >= cfg.steps or out_of_time
             if step >= next_log or done:
                 updates = self._update_count()
                 dt = max(now - window_t, 1e-9)
