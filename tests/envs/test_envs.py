@@ -253,7 +253,7 @@ def test_new_random_track_every_k_steps_truncates_all() -> None:
     venv.reset(seed=0)
     first = venv.world.track
     a = np.tile(np.array([0.0, 0.3, 0.0], np.float32), (4, 1))
-    for i in range(30):
+    for _ in range(30):
         _, _, term, trunc, info = venv.step(a)
     assert (term | trunc).all() and info["_final_obs"].all()
     assert venv.world.track is not first and venv.world.track.length != first.length
