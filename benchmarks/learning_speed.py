@@ -1,0 +1,155 @@
+"""Learning speed: does an agent learn to lap held-out tracks within a wall-clock budget?
+
+For each seed, ``kerb.train`` runs the algorithm on ``kerb/LaneKeeping-v0`` over procedural
+circuits for at most ``--minutes`` of wall time; the final policy then drives 3 laps of each
+held-out track (the built-in ``test`` layout and, when installed, TORCS's g-track-1). With
+``--sb3``, Stable-Baselines3's counterpart (TD3 for ddac, DQN over the same tiles for dqn) trains
+on the same env for the same number of env steps on the same machine, and is evaluated the same
+way: the wall-time ratio is reported.
+
+Run: ``.venv/bin/python benchmarks/learning_speed.py --algo ddac --seeds 5 --minutes 10 --sb3``
+(about seeds x 2 x minutes). Writes ``benchmarks/results/learning_<algo>.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+
+import kerb  # noqa: F401  (registers the env ids)
+from kerb.demo import DEMO_ENV, held_out_tracks
+from kerb.envs.actions import ActionTiling, TiledActions
+from kerb.fileio import atomic_write_text
+from kerb.train.config import make_train_config
+from kerb.train.evaluate import evaluate
+from kerb.train.loop import train
+
+ENV_ID = "kerb/LaneKeeping-v0"
+
+
+class SB3Policy:
+    """The deterministic policy of a Stable-Baselines3 model, as kerb's evaluation expects."""
+
+    algo: ClassVar[str] = "sb3"
+
+    def __init__(self, model: Any, discrete: bool, tiling: ActionTiling | None) -> None:
+        self.model = model
+        self.discrete = discrete
+
+        class _Config:
+            pass
+
+        self.config = _Config()
+        self.config.tiling = tiling
+
+    def act(self, obs: np.ndarray, *, explore: bool) -> np.ndarray:
+        action, _ = self.model.predict(obs, deterministic=not explore)
+        return np.asarray(action)
+
+
+def kerb_run(algo: str, seed: int, minutes: float, out: Path) -> dict[str, Any]:
+    """Train kerb's agent for the time budget; its final policy on every held-out track."""
+    fields = {
+        "steps": 50_000_000,
+        "seed": seed,
+        "num_envs": 8,
+        "eval_every": 0,
+        "time_limit_s": minutes * 60.0,
+    }
+    cfg = make_train_config(algo, ENV_ID, fields, DEMO_ENV)
+    summary = train(cfg, {}, out, progress=False)
+    evals = {t: evaluate(out, ENV_ID, t, episodes=1, seed=0, max_laps=3) for t in held_out_tracks()}
+    return {"train": summary, "eval": {t: _short(e) for t, e in evals.items()}}
+
+
+def sb3_run(algo: str, seed: int, steps: int) -> dict[str, Any]:
+    """Stable-Baselines3's TD3 (ddac) or DQN (dqn, same tiles) for ``steps`` env steps."""
+    from stable_baselines3 import DQN, TD3
+
+    env = gym.make(ENV_ID, track="random")
+    tiling = None
+    if algo == "dqn":
+        tiling = ActionTiling()
+        env = TiledActions(env, tiling)
+        model = DQN("MlpPolicy", env, seed=seed, verbose=0)
+    else:
+        model = TD3("MlpPolicy", env, seed=seed, verbose=0)
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=steps)
+    wall = time.perf_counter() - t0
+    policy = SB3Policy(model, discrete=algo == "dqn", tiling=tiling)
+    evals = {
+        t: evaluate(policy, ENV_ID, t, episodes=1, seed=0, max_laps=3, env_kwargs={})
+        for t in held_out_tracks()
+    }
+    return {
+        "steps": steps,
+        "wall_time_s": wall,
+        "steps_per_s": steps / wall,
+        "eval": {t: _short(e) for t, e in evals.items()},
+    }
+
+
+def _short(ev: dict[str, Any]) -> dict[str, Any]:
+    keys = ("laps_mean", "off_track_rate", "mean_speed_kmh", "mean_abs_track_pos", "steer_jerk")
+    return {k: ev[k] for k in keys}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--algo", choices=("ddac", "dqn"), default="ddac")
+    parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--minutes", type=float, default=10.0)
+    parser.add_argument("--sb3", action="store_true", help="also train the SB3 counterpart")
+    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
+    args = parser.parse_args()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for seed in range(args.seeds):
+            row: dict[str, Any] = {"seed": seed}
+            row["kerb"] = kerb_run(args.algo, seed, args.minutes, Path(tmp) / f"seed{seed}")
+            if args.sb3:
+                row["sb3"] = sb3_run(args.algo, seed, row["kerb"]["train"]["steps"])
+            rows.append(row)
+            print(json.dumps(_line(row)))
+    tracks = held_out_tracks()
+    success = [all(r["kerb"]["eval"][t]["laps_mean"] >= 3 for t in tracks) for r in rows]
+    result = {
+        "algo": args.algo,
+        "minutes": args.minutes,
+        "tracks": tracks,
+        "seeds_lapping_all_held_out_tracks": int(sum(success)),
+        "seeds": args.seeds,
+        "runs": rows,
+    }
+    if args.sb3:
+        ratios = [r["sb3"]["wall_time_s"] / r["kerb"]["train"]["wall_time_s"] for r in rows]
+        result["sb3_wall_time_over_kerb_same_steps"] = float(np.mean(ratios))
+    args.out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(args.out / f"learning_{args.algo}.json", json.dumps(result, indent=2))
+    print(json.dumps({k: v for k, v in result.items() if k != "runs"}, indent=2))
+
+
+def _line(row: dict[str, Any]) -> dict[str, Any]:
+    k = row["kerb"]
+    out = {
+        "seed": row["seed"],
+        "kerb_steps": k["train"]["steps"],
+        "kerb_wall_s": k["train"]["wall_time_s"],
+        "kerb_laps": {t: e["laps_mean"] for t, e in k["eval"].items()},
+    }
+    if "sb3" in row:
+        out["sb3_wall_s"] = round(row["sb3"]["wall_time_s"], 1)
+        out["sb3_laps"] = {t: e["laps_mean"] for t, e in row["sb3"]["eval"].items()}
+    return out
+
+
+if __name__ == "__main__":
+    main()
