@@ -260,3 +260,18 @@ def test_new_random_track_every_k_steps_truncates_all() -> None:
     assert np.all(info["steps"] == 0)
     with pytest.raises(ValueError, match="random"):
         kerb.make_vec("kerb/LaneKeeping-v0", 2, track="oval", new_track_every=10)
+
+
+def test_pedal_actions_never_press_both() -> None:
+    env = gym.make("kerb/LaneKeeping-v0", pedal=True, start="start_line", **FAST)
+    assert env.action_space.shape == (2,)
+    env.reset(seed=0)
+    for _ in range(100):
+        _, _, _, _, info = env.step(np.array([0.0, 1.0], np.float32))
+    assert info["speed_kmh"] > 50
+    w = env.unwrapped.world
+    assert w.actions[0, 1] == 1.0 and w.actions[0, 2] == 0.0
+    env.step(np.array([0.0, -0.5], np.float32))
+    assert w.actions[0, 1] == 0.0 and w.actions[0, 2] == 0.5
+    with pytest.raises(ValueError, match="pedal"):
+        env.step(np.array([0.0, -1.5], np.float32))

@@ -34,6 +34,9 @@ class TaskConfig:
     """Observation preset (default, paper, traffic, full) or a tuple of SCR sensor names."""
     reward_weights: tuple[tuple[str, float], ...] = ()
     """Overrides of the default reward weights, as (term, weight) pairs or a mapping."""
+    pedal: bool = False
+    """One pedal axis instead of accel and brake: actions [steer, pedal] with pedal in [-1, 1],
+    throttle = max(pedal, 0), brake = max(-pedal, 0) (throttle and brake never together)."""
     gear: str = "auto"
     """``"auto"`` gearbox, or ``"manual"``: a fourth action component picks the gear (-1..6)."""
     start: str = "random"
@@ -150,9 +153,19 @@ class DrivingTask:
         self.obs_spec = ObservationSpec.from_keys(config.obs_keys)
         self.reward_spec = RewardSpec.from_weights(dict(config.reward_weights))
         self.manual_gear = config.gear == "manual"
-        self.action_dim = 4 if self.manual_gear else 3
-        self.action_low = np.array([-1.0, 0.0, 0.0, -1.0][: self.action_dim], dtype=np.float32)
-        self.action_high = np.array([1.0, 1.0, 1.0, 6.0][: self.action_dim], dtype=np.float32)
+        if config.pedal:
+            self.action_names = ["steer", "pedal"]
+            low, high = [-1.0, -1.0], [1.0, 1.0]
+        else:
+            self.action_names = ["steer", "accel", "brake"]
+            low, high = [-1.0, 0.0, 0.0], [1.0, 1.0, 1.0]
+        if self.manual_gear:
+            self.action_names.append("gear")
+            low.append(-1.0)
+            high.append(6.0)
+        self.action_dim = len(self.action_names)
+        self.action_low = np.array(low, dtype=np.float32)
+        self.action_high = np.array(high, dtype=np.float32)
         self.action_low64 = self.action_low.astype(np.float64)
         self.action_high64 = self.action_high.astype(np.float64)
         self.cars_per_group = 1 + config.num_opponents
@@ -285,15 +298,14 @@ class DrivingTask:
             else:
                 raise ValueError(
                     f"actions must have shape ({self.num_envs}, {self.action_dim}) "
-                    f"[steer, accel, brake{', gear' if self.manual_gear else ''}], got {a.shape}"
+                    f"[{', '.join(self.action_names)}], got {a.shape}"
                 )
         code, env_i, comp = first_bad_action(a, self.action_low64, self.action_high64)
         if code == 1:
             raise ValueError(f"action contains NaN or inf: {a[env_i].tolist()}")
         if code == 2:
-            names = ["steer", "accel", "brake", "gear"]
             raise ValueError(
-                f"action {names[comp]} = {a[env_i, comp]} is out of range "
+                f"action {self.action_names[comp]} = {a[env_i, comp]} is out of range "
                 f"[{self.action_low[comp]}, {self.action_high[comp]}]"
             )
         return a
@@ -304,10 +316,14 @@ class DrivingTask:
         w = self.world
         ego = self.ego
         w.actions[ego, car_model.A_STEER] = a[:, 0]
-        w.actions[ego, car_model.A_ACCEL] = a[:, 1]
-        w.actions[ego, car_model.A_BRAKE] = a[:, 2]
+        if self.config.pedal:
+            w.actions[ego, car_model.A_ACCEL] = np.maximum(a[:, 1], 0.0)
+            w.actions[ego, car_model.A_BRAKE] = np.maximum(-a[:, 1], 0.0)
+        else:
+            w.actions[ego, car_model.A_ACCEL] = a[:, 1]
+            w.actions[ego, car_model.A_BRAKE] = a[:, 2]
         if self.manual_gear:
-            w.actions[ego, car_model.A_GEAR] = np.rint(a[:, 3])
+            w.actions[ego, car_model.A_GEAR] = np.rint(a[:, -1])
         if self.config.num_opponents:
             self._drive_opponents()
         w.step()
