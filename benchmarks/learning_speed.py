@@ -8,7 +8,7 @@ on the same env for the same number of env steps on the same machine, and is eva
 way: the wall-time ratio is reported.
 
 Run: ``.venv/bin/python benchmarks/learning_speed.py --algo ddac --seeds 5 --minutes 10 --sb3``
-(about seeds x 2 x minutes). Writes ``benchmarks/results/learning_<algo>.json``.
+(about seeds x 2 x minutes). Writes ``benchmarks/results/learning_<algo>_seeds<A>-<B>.json``.
 """
 
 from __future__ import annotations
@@ -106,13 +106,15 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--algo", choices=("ddac", "dqn"), default="ddac")
     parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--first-seed", type=int, default=0)
     parser.add_argument("--minutes", type=float, default=10.0)
     parser.add_argument("--sb3", action="store_true", help="also train the SB3 counterpart")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     args = parser.parse_args()
     rows = []
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
     with tempfile.TemporaryDirectory() as tmp:
-        for seed in range(args.seeds):
+        for seed in seeds:
             row: dict[str, Any] = {"seed": seed}
             row["kerb"] = kerb_run(args.algo, seed, args.minutes, Path(tmp) / f"seed{seed}")
             if args.sb3:
@@ -126,14 +128,15 @@ def main() -> None:
         "minutes": args.minutes,
         "tracks": tracks,
         "seeds_lapping_all_held_out_tracks": int(sum(success)),
-        "seeds": args.seeds,
+        "seeds": list(seeds),
         "runs": rows,
     }
     if args.sb3:
         ratios = [r["sb3"]["wall_time_s"] / r["kerb"]["train"]["wall_time_s"] for r in rows]
         result["sb3_wall_time_over_kerb_same_steps"] = float(np.mean(ratios))
     args.out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(args.out / f"learning_{args.algo}.json", json.dumps(result, indent=2))
+    name = f"learning_{args.algo}_seeds{seeds[0]}-{seeds[-1]}.json"
+    atomic_write_text(args.out / name, json.dumps(result, indent=2))
     print(json.dumps({k: v for k, v in result.items() if k != "runs"}, indent=2))
 
 

@@ -20,8 +20,15 @@ from kerb.sim.layouts import HELD_OUT_TRACK
 ENV_ID = "kerb/LaneKeeping-v0"
 DEMO_STEPS = 600_000
 """Training budget of the demo [env steps]: about 8 minutes on 2 CPU cores."""
-DEMO_ENV: dict[str, Any] = {"track": "random", "new_track_every": 2000}
-"""Training env: a new procedural circuit every 2000 vector steps, never the held-out tracks."""
+DEMO_ENV: dict[str, Any] = {
+    "track": "random",
+    "new_track_every": 2000,
+    "pedal": True,
+    "speed_limit_kmh": 110.0,
+    "reward_weights": {"speed_limit": 3.0},
+}
+"""Training env: a new procedural circuit every 2000 vector steps (never a held-out track), one
+pedal axis, and the default lane-keeping reward plus a penalty for exceeding 110 km/h."""
 DEMO_TIME_LIMIT_S = 540.0
 """Training stops after 9 minutes of wall time even if the step budget is not spent."""
 DEMO_TRAIN: dict[str, Any] = {
