@@ -3,15 +3,14 @@ the DQN / double-DQN targets match hand computations."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from dataclasses import replace
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
+from steer1d import Steer1D, evaluate, run
 
 import kerb
 from kerb.agents.base import Agent
@@ -22,41 +21,8 @@ from kerb.envs.actions import ActionTiling
 TILES = np.linspace(-1.0, 1.0, 5)
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread() -> Iterator[None]:
-    """Tiny nets: one intra-op thread (more only contend for a shared machine's cores)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-class Steer1D:
-    """B copies of x <- x + 0.2 u + noise with u one of 5 steering tiles in [-1, 1]; reward
-    -x^2, leaving |x| <= 1.5 gives -10 and terminates, episodes truncate after 50 steps."""
-
-    def __init__(self, num_envs: int, seed: int) -> None:
-        self.rng = np.random.default_rng(seed)
-        self.b = num_envs
-        self.single_observation_space = gym.spaces.Box(-2.0, 2.0, (1,), np.float32)
-        self.single_action_space = gym.spaces.Discrete(len(TILES))
-        self.x = self.rng.uniform(-1.0, 1.0, num_envs)
-        self.t = np.zeros(num_envs, dtype=np.int64)
-
-    def obs(self) -> np.ndarray:
-        return self.x[:, None].astype(np.float32)
-
-    def step(self, a: np.ndarray) -> tuple[np.ndarray, ...]:
-        self.x = self.x + 0.2 * TILES[a] + 0.02 * self.rng.standard_normal(self.b)
-        self.t += 1
-        term = np.abs(self.x) > 1.5
-        reward = np.where(term, -10.0, -(self.x**2))
-        trunc = (self.t >= 50) & ~term
-        final = self.obs()
-        done = term | trunc
-        self.x[done] = self.rng.uniform(-1.0, 1.0, int(done.sum()))
-        self.t[done] = 0
-        return self.obs(), reward, term, trunc, final
+def evaluate_tiles(act, num_envs: int = 64) -> float:  # noqa: ANN001
+    return evaluate(act, num_envs, TILES)
 
 
 def small_config(**kw: object) -> DQNConfig:
@@ -73,42 +39,18 @@ def small_config(**kw: object) -> DQNConfig:
 
 
 def make(cfg: DQNConfig, num_envs: int = 8, env_seed: int = 0) -> tuple[DQNAgent, Steer1D]:
-    env = Steer1D(num_envs, env_seed)
+    env = Steer1D(num_envs, env_seed, TILES)
     return DQNAgent(env.single_observation_space, env.single_action_space, cfg, num_envs), env
-
-
-def run(agent: DQNAgent, env: Steer1D, steps: int) -> list[np.ndarray]:
-    actions = []
-    obs = env.obs()
-    for _ in range(steps):
-        a = agent.act(obs, explore=True)
-        actions.append(a)
-        nobs, r, te, tr, final = env.step(a)
-        agent.observe(obs, a, r, final, te, tr)
-        agent.update()
-        obs = nobs
-    return actions
-
-
-def evaluate(act, num_envs: int = 64) -> float:  # noqa: ANN001
-    env = Steer1D(num_envs, seed=123)
-    total, alive = np.zeros(num_envs), np.ones(num_envs, dtype=bool)
-    obs = env.obs()
-    for _ in range(50):
-        obs, r, te, tr, _ = env.step(act(obs))
-        total += r * alive
-        alive &= ~(te | tr)
-    return float(total.mean())
 
 
 @pytest.mark.parametrize("replay", [True, False])
 def test_dqn_learns_the_steering_task(replay: bool) -> None:
     agent, env = make(small_config(replay=replay))
-    zero = evaluate(lambda o: np.full(len(o), 2))
+    zero = evaluate_tiles(lambda o: np.full(len(o), 2))
     rng = np.random.default_rng(0)
-    random = evaluate(lambda o: rng.integers(0, 5, len(o)))
+    random = evaluate_tiles(lambda o: rng.integers(0, 5, len(o)))
     run(agent, env, 500)
-    learnt = evaluate(lambda o: agent.act(o, explore=False))
+    learnt = evaluate_tiles(lambda o: agent.act(o, explore=False))
     assert zero < -12 and random < -12
     assert learnt > -5.0, (learnt, zero, random)
 
