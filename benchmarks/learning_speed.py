@@ -34,6 +34,14 @@ from kerb.train.loop import train
 ENV_ID = "kerb/LaneKeeping-v0"
 
 
+def train_env(algo: str) -> dict[str, Any]:
+    """The demo's training env; DQN's tiles already keep throttle and brake apart (no pedal)."""
+    env = dict(DEMO_ENV)
+    if algo == "dqn":
+        env.pop("pedal")
+    return env
+
+
 class SB3Policy:
     """The deterministic policy of a Stable-Baselines3 model, as kerb's evaluation expects."""
 
@@ -54,16 +62,19 @@ class SB3Policy:
         return np.asarray(action)
 
 
-def kerb_run(algo: str, seed: int, minutes: float, out: Path) -> dict[str, Any]:
-    """Train kerb's agent for the time budget; its final policy on every held-out track."""
+def kerb_run(
+    algo: str, seed: int, minutes: float, out: Path, steps: int | None = None
+) -> dict[str, Any]:
+    """Train kerb's agent for the time budget (or exactly ``steps``); its final policy on every
+    held-out track."""
     fields = {
-        "steps": 50_000_000,
+        "steps": steps or 50_000_000,
         "seed": seed,
         "num_envs": 8,
         "eval_every": 0,
-        "time_limit_s": minutes * 60.0,
+        "time_limit_s": 0.0 if steps else minutes * 60.0,
     }
-    cfg = make_train_config(algo, ENV_ID, fields, DEMO_ENV)
+    cfg = make_train_config(algo, ENV_ID, fields, train_env(algo))
     summary = train(cfg, {}, out, progress=False)
     evals = {t: evaluate(out, ENV_ID, t, episodes=1, seed=0, max_laps=3) for t in held_out_tracks()}
     return {"train": summary, "eval": {t: _short(e) for t, e in evals.items()}}
@@ -73,7 +84,8 @@ def sb3_run(algo: str, seed: int, steps: int) -> dict[str, Any]:
     """Stable-Baselines3's TD3 (ddac) or DQN (dqn, same tiles) for ``steps`` env steps."""
     from stable_baselines3 import DQN, TD3
 
-    env = gym.make(ENV_ID, track="random")
+    # One env: "random" draws a new procedural track at every reset.
+    env = gym.make(ENV_ID, **{k: v for k, v in train_env(algo).items() if k != "new_track_every"})
     tiling = None
     if algo == "dqn":
         tiling = ActionTiling()
@@ -86,7 +98,7 @@ def sb3_run(algo: str, seed: int, steps: int) -> dict[str, Any]:
     wall = time.perf_counter() - t0
     policy = SB3Policy(model, discrete=algo == "dqn", tiling=tiling)
     evals = {
-        t: evaluate(policy, ENV_ID, t, episodes=1, seed=0, max_laps=3, env_kwargs={})
+        t: evaluate(policy, ENV_ID, t, episodes=1, seed=0, max_laps=3, env_kwargs=train_env(algo))
         for t in held_out_tracks()
     }
     return {
@@ -108,6 +120,7 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--first-seed", type=int, default=0)
     parser.add_argument("--minutes", type=float, default=10.0)
+    parser.add_argument("--steps", type=int, default=None, help="a fixed budget instead of time")
     parser.add_argument("--sb3", action="store_true", help="also train the SB3 counterpart")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     args = parser.parse_args()
@@ -116,7 +129,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for seed in seeds:
             row: dict[str, Any] = {"seed": seed}
-            row["kerb"] = kerb_run(args.algo, seed, args.minutes, Path(tmp) / f"seed{seed}")
+            run_dir = Path(tmp) / f"seed{seed}"
+            row["kerb"] = kerb_run(args.algo, seed, args.minutes, run_dir, args.steps)
             if args.sb3:
                 row["sb3"] = sb3_run(args.algo, seed, row["kerb"]["train"]["steps"])
             rows.append(row)
@@ -125,7 +139,9 @@ def main() -> None:
     success = [all(r["kerb"]["eval"][t]["laps_mean"] >= 3 for t in tracks) for r in rows]
     result = {
         "algo": args.algo,
-        "minutes": args.minutes,
+        "minutes": None if args.steps else args.minutes,
+        "steps": args.steps,
+        "train_env": train_env(args.algo),
         "tracks": tracks,
         "seeds_lapping_all_held_out_tracks": int(sum(success)),
         "seeds": list(seeds),
@@ -135,7 +151,8 @@ def main() -> None:
         ratios = [r["sb3"]["wall_time_s"] / r["kerb"]["train"]["wall_time_s"] for r in rows]
         result["sb3_wall_time_over_kerb_same_steps"] = float(np.mean(ratios))
     args.out.mkdir(parents=True, exist_ok=True)
-    name = f"learning_{args.algo}_seeds{seeds[0]}-{seeds[-1]}.json"
+    budget = f"{args.steps}steps" if args.steps else f"{args.minutes:g}min"
+    name = f"learning_{args.algo}_{budget}_seeds{seeds[0]}-{seeds[-1]}.json"
     atomic_write_text(args.out / name, json.dumps(result, indent=2))
     print(json.dumps({k: v for k, v in result.items() if k != "runs"}, indent=2))
 
