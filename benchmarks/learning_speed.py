@@ -24,7 +24,7 @@ import gymnasium as gym
 import numpy as np
 
 import kerb  # noqa: F401  (registers the env ids)
-from kerb.demo import DEMO_ENV, held_out_tracks
+from kerb.demo import DEMO_ENV, VALIDATION_TRACK, held_out_tracks
 from kerb.envs.actions import ActionTiling, TiledActions
 from kerb.fileio import atomic_write_text
 from kerb.train.config import make_train_config
@@ -71,13 +71,23 @@ def kerb_run(
         "steps": steps or 50_000_000,
         "seed": seed,
         "num_envs": 8,
-        "eval_every": 0,
+        "eval_every": 50_000,
+        "eval_track": VALIDATION_TRACK,
+        "keep_best": True,
         "time_limit_s": 0.0 if steps else minutes * 60.0,
     }
     cfg = make_train_config(algo, ENV_ID, fields, train_env(algo))
     summary = train(cfg, {}, out, progress=False)
-    evals = {t: evaluate(out, ENV_ID, t, episodes=1, seed=0, max_laps=3) for t in held_out_tracks()}
-    return {"train": summary, "eval": {t: _short(e) for t, e in evals.items()}}
+    evals = {
+        t: evaluate(out, ENV_ID, t, episodes=1, seed=0, max_laps=3, checkpoint="best")
+        for t in held_out_tracks()
+    }
+    final = {t: evaluate(out, ENV_ID, t, episodes=1, seed=0, max_laps=3) for t in held_out_tracks()}
+    return {
+        "train": summary,
+        "eval": {t: _short(e) for t, e in evals.items()},
+        "eval_final_policy": {t: _short(e) for t, e in final.items()},
+    }
 
 
 def sb3_run(algo: str, seed: int, steps: int) -> dict[str, Any]:

@@ -379,7 +379,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--track", default=None, help="default: the run's eval_track")
     ev.add_argument("--episodes", type=int, default=None, help="default: the run's eval_episodes")
     ev.add_argument("--env", default=None, help="env id (default: the run's)")
-    ev.add_argument("--checkpoint", default="latest", help="latest, a step or step_XXXXXXXXX")
+    ev.add_argument("--checkpoint", default="latest", help="latest, best, a step or step_XXXXXXXXX")
     ev.add_argument("--max-laps", type=int, default=3)
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--json", action="store_true")

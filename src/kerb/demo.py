@@ -31,10 +31,15 @@ DEMO_ENV: dict[str, Any] = {
 pedal axis, and the default lane-keeping reward plus a penalty for exceeding 110 km/h."""
 DEMO_TIME_LIMIT_S = 540.0
 """Training stops after 9 minutes of wall time even if the step budget is not spent."""
+VALIDATION_TRACK = "training"
+"""Track of the evaluations during training, which pick the best checkpoint (never a held-out
+track: those only judge the picked policy)."""
 DEMO_TRAIN: dict[str, Any] = {
     "num_envs": 8,
-    "eval_every": 100_000,
+    "eval_every": 50_000,
     "eval_max_laps": 3,
+    "eval_track": VALIDATION_TRACK,
+    "keep_best": True,
     "time_limit_s": DEMO_TIME_LIMIT_S,
 }
 
@@ -72,16 +77,20 @@ def run_demo(out: str | Path, *, steps: int | None = None, seed: int = 0) -> dic
     evaluations = {}
     for track in held_out_tracks():
         print(f"Evaluating on the held-out track {track!r} (3 laps) ...")
-        evaluations[track] = evaluate(run_dir, ENV_ID, track, episodes=1, seed=0, max_laps=3)
+        evaluations[track] = evaluate(
+            run_dir, ENV_ID, track, episodes=1, seed=0, max_laps=3, checkpoint="best"
+        )
     curve = out / "learning_curve.png"
     plot_curves([run_dir], curve, title="DDAC on kerb/LaneKeeping-v0: episode return")
     gif = out / "drive.gif"
-    render_episode(run_dir, gif, track=HELD_OUT_TRACK, max_laps=1)
+    render_episode(run_dir, gif, track=HELD_OUT_TRACK, max_laps=1, checkpoint="best")
     report = {
         "env_id": ENV_ID,
         "algo": "ddac",
         "train_env": DEMO_ENV,
         "steps": summary["steps"],
+        "best_checkpoint_step": _best_step(run_dir),
+        "validation_track": VALIDATION_TRACK,
         "train_wall_time_s": round(train_s, 1),
         "steps_per_s": summary["steps_per_s"],
         "seed": seed,
@@ -94,6 +103,12 @@ def run_demo(out: str | Path, *, steps: int | None = None, seed: int = 0) -> dic
     atomic_write_text(out / "report.json", json.dumps(report, indent=2))
     atomic_write_text(out / "report.md", _markdown(report))
     return report
+
+
+def _best_step(run_dir: Path) -> int:
+    from kerb.train.checkpoint import load_checkpoint
+
+    return load_checkpoint(run_dir, "best", with_buffer=False).step
 
 
 def _cores() -> int:
@@ -137,8 +152,10 @@ def _markdown(r: dict[str, Any]) -> str:
 
 Trained `{r["algo"]}` on `{r["env_id"]}` with {r["train_env"]} for {r["steps"]:,} env steps
 (seed {r["seed"]}) in {r["train_wall_time_s"]:.0f} s of wall time
-({r["steps_per_s"]:,.0f} env steps/s) on {r["machine"]}. The evaluation tracks were never
-trained on. Each evaluation is one deterministic episode from the start line, up to 3 laps.
+({r["steps_per_s"]:,.0f} env steps/s) on {r["machine"]}. Evaluations on the validation track
+`{r["validation_track"]}` during training picked the checkpoint of step
+{r["best_checkpoint_step"]:,}; the held-out tracks below were never trained or validated on.
+Each evaluation is one deterministic episode from the start line, up to 3 laps.
 
 | held-out track | laps | off track | mean speed [km/h] | mean abs trackPos | steer jerk |
 |---|---|---|---|---|---|

@@ -207,3 +207,35 @@ def test_time_limit_stops_training_early(tmp_path) -> None:
     assert summary["steps"] < 10_000_000
     assert 2.0 <= summary["wall_time_s"] < 10.0
     assert summary["checkpoint"] is not None
+
+
+def test_keep_best_saves_the_best_evaluation(tmp_path) -> None:
+    from kerb.train.checkpoint import load_checkpoint
+    from kerb.train.config import make_train_config
+    from kerb.train.evaluate import evaluate
+    from kerb.train.loop import train
+
+    cfg = make_train_config(
+        "ddac",
+        "kerb/LaneKeeping-v0",
+        {
+            "steps": 3000,
+            "seed": 0,
+            "num_envs": 2,
+            "eval_every": 1000,
+            "keep_best": True,
+            "eval_track": "oval",
+            "eval_max_laps": 1,
+        },  # fmt: skip
+        {"track": "oval"},
+    )
+    run = tmp_path / "run"
+    train(cfg, {"learning_starts": "200"}, run, progress=False)
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    evals = [r for r in rows if "eval/mean_return" in r]
+    assert len(evals) == 3
+    best = max(evals, key=lambda r: (r["eval/laps_mean"], r["eval/mean_return"]))
+    ckpt = load_checkpoint(run, "best", with_buffer=False)
+    assert ckpt.step == best["step"]
+    again = evaluate(run, "kerb/LaneKeeping-v0", "oval", 1, seed=0, max_laps=1, checkpoint="best")
+    assert again["mean_return"] == pytest.approx(best["eval/mean_return"])

@@ -37,6 +37,8 @@ from kerb.fileio import atomic_write_text
 
 CHECKPOINTS_DIR = "checkpoints"
 LATEST_FILE = "latest"
+BEST_NAME = "best"
+"""Checkpoint directory holding the agent of the best evaluation so far (no replay memory)."""
 AGENT_FILE = "agent.safetensors"
 BUFFER_FILE = "buffer.npz"
 ENV_FILE = "env_state.npz"
@@ -248,12 +250,42 @@ def save_checkpoint(
     return final
 
 
+def save_best(run_dir: str | Path, step: int, agent: Agent, train_state: dict[str, Any]) -> Path:
+    """Replace ``checkpoints/best`` (atomically) with the agent at ``step``, without its replay
+    memory or env state: it is for evaluation and export, not for resuming."""
+    root = checkpoints_dir(run_dir)
+    root.mkdir(parents=True, exist_ok=True)
+    final = root / BEST_NAME
+    tmp = root / f"{_TMP_PREFIX}{BEST_NAME}-{os.getpid()}"
+    old = root / f"{_TMP_PREFIX}{BEST_NAME}-old-{os.getpid()}"
+    for stale in (tmp, old):
+        if stale.exists():
+            shutil.rmtree(stale)
+    tmp.mkdir()
+    try:
+        _write_checkpoint_files(tmp, step, agent, train_state, None, with_buffer=False)
+        _fsync_dir(tmp)
+        if final.exists():
+            os.replace(final, old)
+        os.replace(tmp, final)
+        _fsync_dir(root)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if old.exists() and not final.exists():
+            os.replace(old, final)
+        raise
+    shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
 def _write_checkpoint_files(
     folder: Path,
     step: int,
     agent: Agent,
     train_state: dict[str, Any],
     env_arrays: dict[str, np.ndarray] | None,
+    *,
+    with_buffer: bool = True,
 ) -> None:
     from safetensors.torch import save_file
 
@@ -266,8 +298,10 @@ def _write_checkpoint_files(
         tensors[key] = value.detach().cpu().contiguous().clone()
     save_file(tensors, str(folder / AGENT_FILE), metadata={"algo": agent.algo, "step": str(step)})
     _fsync_file(folder / AGENT_FILE)
-    save_arrays(folder / BUFFER_FILE, dict(agent.buffer_state()))
-    files = [AGENT_FILE, BUFFER_FILE]
+    files = [AGENT_FILE]
+    if with_buffer:
+        save_arrays(folder / BUFFER_FILE, dict(agent.buffer_state()))
+        files.append(BUFFER_FILE)
     if env_arrays is not None:
         save_arrays(folder / ENV_FILE, env_arrays)
         files.append(ENV_FILE)
@@ -311,7 +345,13 @@ def resolve_checkpoint(run_dir: str | Path, checkpoint: str | int = "latest") ->
     """The directory of ``checkpoint``: ``"latest"``, a step number, a ``step_...`` name or a
     path; CheckpointError naming what is missing."""
     root = checkpoints_dir(run_dir)
-    if checkpoint == "latest":
+    if checkpoint == BEST_NAME:
+        path = root / BEST_NAME
+        if not path.is_dir():
+            raise CheckpointError(
+                f"{path} is missing: the run has no evaluation to pick a best checkpoint by"
+            )
+    elif checkpoint == "latest":
         pointer = root / LATEST_FILE
         name = _read_latest_name(root)
         if name is None:

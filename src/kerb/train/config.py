@@ -74,6 +74,9 @@ class TrainConfig:
     """Track of the evaluations (default: the held-out built-in layout)."""
     eval_max_laps: int = 3
     """Laps after which an evaluation episode ends."""
+    keep_best: bool = False
+    """Keep ``checkpoints/best``: the agent of the best evaluation so far (most laps, then the
+    highest return). Evaluate on a validation track then, not on a held-out one."""
     checkpoint_every: int = 0
     """Checkpoint every this many env steps (0: by wall time only)."""
     checkpoint_every_s: float = 60.0

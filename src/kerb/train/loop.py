@@ -36,6 +36,7 @@ from kerb.train.checkpoint import (
     load_checkpoint,
     restore_agent,
     restore_env,
+    save_best,
     save_checkpoint,
     snapshot_env,
 )
@@ -75,6 +76,8 @@ class LoopState:
     last_values: dict[str, float] = field(default_factory=dict)
     last_eval: dict[str, float] | None = None
     last_eval_step: int = -1
+    best_score: list[float] | None = None
+    """(laps, return) of the best evaluation so far (with ``keep_best``)."""
 
     def to_plain(self) -> dict[str, Any]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -488,6 +491,10 @@ class _Trainer:
         scalars = {k: float(result[k]) for k in METRIC_KEYS}
         self.state.last_eval = scalars
         self.state.last_eval_step = self.state.step
+        score = [scalars["laps_mean"], scalars["mean_return"]]
+        if cfg.keep_best and (self.state.best_score is None or score > self.state.best_score):
+            self.state.best_score = score
+            save_best(self.out, self.state.step, self.agent, {"eval": scalars})
         now = time.perf_counter()
         self.logger.log(self.state.step, {f"eval/{k}": v for k, v in scalars.items()},
                         wall0 + now - t0)  # fmt: skip
