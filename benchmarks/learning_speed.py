@@ -78,6 +78,8 @@ def kerb_run(
     }
     cfg = make_train_config(algo, ENV_ID, fields, train_env(algo))
     summary = train(cfg, {}, out, progress=False)
+    if summary["interrupted"]:
+        raise SystemExit(f"training of seed {seed} was interrupted by {summary['interrupted']}")
     evals = {
         t: evaluate(out, ENV_ID, t, episodes=1, seed=0, max_laps=3, checkpoint="best")
         for t in held_out_tracks()
