@@ -161,6 +161,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from kerb.demo import run_demo
 
     report = run_demo(args.out, steps=args.steps, seed=args.seed)
+    if "interrupted" in report:
+        print(f"Training stopped by {report['interrupted']}: run the demo again to resume it.")
+        return 130 if report["interrupted"] == "SIGINT" else 143
     out = Path(args.out)
     for track, ev in report["held_out"].items():
         print(

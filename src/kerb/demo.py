@@ -74,6 +74,8 @@ def run_demo(out: str | Path, *, steps: int | None = None, seed: int = 0) -> dic
         )
         summary = train(cfg, {}, run_dir)
     train_s = time.perf_counter() - t0
+    if summary["interrupted"]:
+        return {"interrupted": summary["interrupted"], "run_dir": str(run_dir)}
     evaluations = {}
     for track in held_out_tracks():
         print(f"Evaluating on the held-out track {track!r} (3 laps) ...")

@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 
+from kerb.agents.experts import PController
 from kerb.sim import car
 from kerb.sim.scr_fields import COL, SLICES
 from kerb.sim.track import Track
@@ -32,31 +33,37 @@ def test_scalars_match_the_placement() -> None:
     assert left == pytest.approx(3.0 / math.cos(0.1), rel=1e-6)
 
 
-def test_lap_is_counted_once_with_its_time() -> None:
+def test_first_crossing_from_the_grid_starts_lap_one() -> None:
     tr = oval()
     w = World(tr)
     w.place(np.array([0]), np.array([tr.length - 30.0]), np.array([0.0]), np.array([20.0]))
     actions = np.zeros((1, 5))
     actions[0, car.A_ACCEL] = 0.3
     steps = 0
-    while w.laps[0] == 0 and steps < 500:
+    while w.sensors[0, COL["distRaced"]] < 30.0:
         w.step(actions)
         steps += 1
+    # Over the line after 30 m: the lap clock starts, no lap is completed yet.
+    assert w.laps[0] == 0
+    assert w.sensors[0, COL["curLapTime"]] < 0.1
+    expert = PController()
+    steps = 0
+    while w.laps[0] == 0 and steps < 5000:
+        w.step(np.pad(expert.act(w.sensors[:1]), ((0, 0), (0, 2))))
+        steps += 1
     assert w.laps[0] == 1
-    assert w.sensors[0, COL["lastLapTime"]] == pytest.approx(steps * 0.02)
-    assert w.sensors[0, COL["curLapTime"]] == 0.0
-    assert w.sensors[0, COL["distRaced"]] == pytest.approx(30.0, abs=0.5)
+    assert w.sensors[0, COL["lastLapTime"]] == pytest.approx(steps * 0.02, abs=0.021)
+    assert w.sensors[0, COL["distRaced"]] == pytest.approx(30.0 + tr.length, abs=1.0)
     for _ in range(50):
         w.step(actions)
     assert w.laps[0] == 1
-    assert w.sensors[0, COL["distRaced"]] > 40.0
 
 
 def test_reversing_over_the_line_does_not_count_a_lap() -> None:
     tr = oval()
     w = World(tr)
     w.auto_gear[0] = 0
-    w.place(np.array([0]), np.array([3.0]), np.array([0.0]), np.array([0.0]))
+    w.place(np.array([0]), np.array([0.0]), np.array([0.0]), np.array([0.0]))
     actions = np.zeros((1, 5))
     actions[0, car.A_ACCEL] = 0.3
     actions[0, car.A_GEAR] = -1

@@ -87,6 +87,34 @@ def test_resume_continues_exactly(tmp_path) -> None:
     assert read_run_config(tmp_path / "parts").train.steps == 3000
 
 
+def test_resume_continues_exactly_on_rotating_procedural_tracks(tmp_path) -> None:
+    extra = ["checkpoint_every=1000", "env.track=random", "env.new_track_every=300"]
+    cfg, agent = small_run("ddac", steps=2000, extra=extra)
+    train(cfg, agent, tmp_path / "whole", progress=False)
+    train(dataclasses.replace(cfg, steps=1000), agent, tmp_path / "parts", progress=False)
+    summary = train(cfg, None, tmp_path / "parts", resume=True, progress=False)
+    assert summary["env_restored"] is True
+    whole = without_timing(read_metrics(tmp_path / "whole"))
+    assert without_timing(read_metrics(tmp_path / "parts")) == whole
+
+
+def test_a_run_killed_before_its_first_periodic_checkpoint_resumes(tmp_path) -> None:
+    import shutil
+
+    cfg, agent = small_run(steps=500, extra=["keep_checkpoints=5"])
+    train(cfg, agent, tmp_path / "whole", progress=False)
+    run = tmp_path / "run"
+    train(cfg, agent, run, progress=False)
+    names = [p.name for p in list_checkpoints(run)]
+    assert names == ["step_000000000", "step_000000500"]
+    # What a kill before the first periodic checkpoint leaves: only the step-0 checkpoint.
+    shutil.rmtree(run / "checkpoints" / "step_000000500")
+    (run / "checkpoints" / "latest").write_text("step_000000000\n")
+    summary = train(None, None, run, resume=True, progress=False)
+    assert summary["resumed_from"] == 0 and summary["steps"] == 500
+    assert without_timing(read_metrics(run)) == without_timing(read_metrics(tmp_path / "whole"))
+
+
 def test_refuses_a_non_empty_out_and_a_changed_resume(tmp_path) -> None:
     (tmp_path / "old.txt").write_text("x")
     cfg, agent = small_run(steps=500)

@@ -86,6 +86,12 @@ class TiledVectorActions(VectorActionWrapper):
         super().__init__(env)
         self.tiling = tiling or ActionTiling()
         self._table = self.tiling.table
+        if self._table.shape[1] != env.single_action_space.shape[0]:
+            raise ValueError(
+                f"tiling gives {self._table.shape[1]}-d actions but the env takes "
+                f"{env.single_action_space.shape[0]} (tiles are [steer, accel, brake] (+ gear "
+                "with gears=...): use them without pedal=True)"
+            )
         self.single_action_space = gym.spaces.Discrete(self.tiling.n)
         self.action_space = gym.spaces.MultiDiscrete(np.full(env.num_envs, self.tiling.n))
 

@@ -91,6 +91,12 @@ class TaskConfig:
             raise ValueError(f"new_track_every must be >= 0, got {self.new_track_every}")
         if self.new_track_every and self.track != "random":
             raise ValueError("new_track_every needs track='random' (procedural tracks)")
+        if self.no_progress_steps < 1:
+            raise ValueError(f"no_progress_steps must be >= 1, got {self.no_progress_steps}")
+        if not self.min_progress_m >= 0:
+            raise ValueError(f"min_progress_m must be >= 0, got {self.min_progress_m}")
+        if not self.backward_speed_kmh >= 0:
+            raise ValueError(f"backward_speed_kmh must be >= 0, got {self.backward_speed_kmh}")
         if self.max_steps < 1:
             raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
         if self.max_laps is not None and self.max_laps < 1:
@@ -207,8 +213,9 @@ class DrivingTask:
 
     def _load_track(self, seed: int | None) -> Track:
         if self.config.track == "random":
-            track_seed = int(self.rng.integers(2**31)) if seed is None else int(seed)
-            return Track.procedural(track_seed)
+            self.track_seed = int(self.rng.integers(2**31)) if seed is None else int(seed)
+            return Track.procedural(self.track_seed)
+        self.track_seed = -1
         return Track.load(self.config.track)
 
     def _make_world(self) -> World:
@@ -216,7 +223,8 @@ class DrivingTask:
         wcfg = WorldConfig(noisy=self.config.noisy)
         if angles is not None:
             wcfg = replace(wcfg, track_angles_deg=angles)
-        world = World(self.track, self.num_envs, self.cars_per_group, wcfg)
+        seed = int(self.rng.integers(2**63))
+        world = World(self.track, self.num_envs, self.cars_per_group, wcfg, seed=seed)
         if self.manual_gear:
             world.auto_gear[self.ego] = 0
         return world
@@ -224,14 +232,19 @@ class DrivingTask:
     def reseed(self, seed: int) -> None:
         """Restart the task's random stream from ``seed`` (and redraw a procedural track)."""
         self.rng = np.random.default_rng(seed)
-        self.world.rng = np.random.default_rng(self.rng.integers(2**63))
         if self.config.track == "random":
             self.track = self._load_track(seed)
             self.world = self._make_world()
+        else:
+            self.world.rng = np.random.default_rng(self.rng.integers(2**63))
 
     def new_track(self) -> None:
         """Draw the next procedural track from the task's stream and rebuild the world on it."""
-        self.track = self._load_track(None)
+        self.use_procedural_track(int(self.rng.integers(2**31)))
+
+    def use_procedural_track(self, seed: int) -> None:
+        """Rebuild the world on the procedural track of ``seed`` (``track_seed`` names it)."""
+        self.track = self._load_track(seed)
         self.world = self._make_world()
         self.opponent_target_speed = np.zeros(self.world.num_cars)
         self.opponent_lane = np.zeros(self.world.num_cars, dtype=np.int64)

@@ -37,7 +37,8 @@ class DrivingVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.render_mode = None
         self._all = np.arange(self.num_envs, dtype=np.int64)
-        self._steps_on_track = 0
+        self.steps_on_track = 0
+        """Vector steps since the current procedural track was drawn (``new_track_every``)."""
 
     @property
     def world(self):  # noqa: ANN201
@@ -60,7 +61,7 @@ class DrivingVectorEnv(VectorEnv):
         if options and "reset_mask" in options:
             envs = np.flatnonzero(np.asarray(options["reset_mask"], dtype=bool))
         if envs.size == self.num_envs:
-            self._steps_on_track = 0
+            self.steps_on_track = 0
         self.task.reset_envs(envs)
         return self.task.observe(), self.task.info()
 
@@ -72,8 +73,8 @@ class DrivingVectorEnv(VectorEnv):
         info = self.task.info()
         terminated = res.terminated.copy()
         truncated = res.truncated.copy()
-        self._steps_on_track += 1
-        rotate = 0 < self.config.new_track_every <= self._steps_on_track
+        self.steps_on_track += 1
+        rotate = 0 < self.config.new_track_every <= self.steps_on_track
         if rotate:
             truncated |= ~terminated
         reward = res.reward.copy()
@@ -88,7 +89,7 @@ class DrivingVectorEnv(VectorEnv):
             info["_final_info"] = done.copy()
             if rotate:
                 self.task.new_track()
-                self._steps_on_track = 0
+                self.steps_on_track = 0
             self.task.reset_envs(ended)
             fresh = self.task.info()
             for k, v in fresh.items():

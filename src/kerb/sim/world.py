@@ -78,7 +78,7 @@ class WorldConfig:
 
 def _track_update_impl(  # noqa: PLR0913
     table, length, state, piece, s, t, prev_s, dist_raced, laps, best_laps, cur_lap_time,
-    last_lap_time, grip, rolling, offtrack_grip, offtrack_rolling, dt, lap_done,
+    last_lap_time, grip, rolling, offtrack_grip, offtrack_rolling, dt, lap_done, lap_started,
 ):  # fmt: skip
     for i in prange(state.shape[0]):
         p, si, ti = trk.locate(table, state[i, car_model.X], state[i, car_model.Y], piece[i])
@@ -89,14 +89,18 @@ def _track_update_impl(  # noqa: PLR0913
             ds += length
         cur_lap_time[i] += dt
         lap_done[i] = False
-        if ds > 0.0 and si < prev_s[i]:
+        if ds > 0.0 and si < prev_s[i] and not lap_started[i]:
+            # A car placed away from the line is on the grid: its first crossing starts lap 1.
+            lap_started[i] = True
+            cur_lap_time[i] = 0.0
+        elif ds > 0.0 and si < prev_s[i]:
             laps[i] += 1
             if laps[i] > best_laps[i]:
                 best_laps[i] = laps[i]
                 last_lap_time[i] = cur_lap_time[i]
                 cur_lap_time[i] = 0.0
                 lap_done[i] = True
-        elif ds < 0.0 and si > prev_s[i]:
+        elif ds < 0.0 and si > prev_s[i] and lap_started[i]:
             laps[i] -= 1
         dist_raced[i] += ds
         prev_s[i] = si
@@ -195,6 +199,7 @@ class World:
         self.laps = np.zeros(n, dtype=np.int64)
         self.best_laps = np.zeros(n, dtype=np.int64)
         self.lap_done = np.zeros(n, dtype=np.bool_)
+        self.lap_started = np.ones(n, dtype=np.bool_)
         self.cur_lap_time = np.zeros(n)
         self.last_lap_time = np.zeros(n)
         self.damage = np.zeros(n)
@@ -239,7 +244,10 @@ class World:
         yaw_offset: np.ndarray | float = 0.0,
     ) -> None:
         """Reset cars ``idx`` to centreline distance ``s`` [m], offset ``t`` [m, + left],
-        heading along the track plus ``yaw_offset`` [rad], moving forward at ``speed_mps``."""
+        heading along the track plus ``yaw_offset`` [rad], moving forward at ``speed_mps``.
+
+        A car placed on the start line (s = 0) is timing its first lap; one placed elsewhere is
+        on the grid: its first crossing of the line starts lap 1 (laps count full laps only)."""
         idx = np.asarray(idx, dtype=np.int64)
         s = np.broadcast_to(np.asarray(s, dtype=np.float64), idx.shape) % self.track.length
         t = np.broadcast_to(np.asarray(t, dtype=np.float64), idx.shape)
@@ -255,6 +263,7 @@ class World:
         self.laps[idx] = 0
         self.best_laps[idx] = 0
         self.lap_done[idx] = False
+        self.lap_started[idx] = s == 0.0
         self.cur_lap_time[idx] = 0.0
         self.last_lap_time[idx] = 0.0
         self.damage[idx] = 0.0
@@ -286,7 +295,7 @@ class World:
             self.track.table, self.track.length, self.state, self.piece, self.s, self.t,
             self.prev_s, self.dist_raced, self.laps, self.best_laps, self.cur_lap_time,
             self.last_lap_time, self.grip, self.rolling, cfg.offtrack_grip,
-            cfg.offtrack_rolling, cfg.dt_s, self.lap_done,
+            cfg.offtrack_rolling, cfg.dt_s, self.lap_done, self.lap_started,
         )  # fmt: skip
         self.time_s += cfg.dt_s
         self.compute_sensors()

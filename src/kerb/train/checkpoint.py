@@ -38,7 +38,8 @@ from kerb.fileio import atomic_write_text
 CHECKPOINTS_DIR = "checkpoints"
 LATEST_FILE = "latest"
 BEST_NAME = "best"
-"""Checkpoint directory holding the agent of the best evaluation so far (no replay memory)."""
+"""Pointer file naming the checkpoint of the best evaluation so far (no replay memory)."""
+BEST_PREFIX = "best-"
 AGENT_FILE = "agent.safetensors"
 BUFFER_FILE = "buffer.npz"
 ENV_FILE = "env_state.npz"
@@ -168,6 +169,13 @@ def restore_env(venv: Any, arrays: dict[str, np.ndarray], plain: dict[str, Any])
     if parts is None:
         return ["the env is not a kerb vector env"]
     problems: list[str] = []
+    track_seed = plain.get("scalars", {}).get("task.track_seed")
+    task = parts["task"]
+    if track_seed is not None and track_seed >= 0 and track_seed != task.track_seed:
+        # The run had moved on to another procedural track: rebuild the world on it first.
+        task.use_procedural_track(int(track_seed))
+        parts = _env_parts(venv)
+        assert parts is not None
     current = snapshot_env(venv)
     assert current is not None
     now_arrays, now_plain = current
@@ -251,30 +259,31 @@ def save_checkpoint(
 
 
 def save_best(run_dir: str | Path, step: int, agent: Agent, train_state: dict[str, Any]) -> Path:
-    """Replace ``checkpoints/best`` (atomically) with the agent at ``step``, without its replay
-    memory or env state: it is for evaluation and export, not for resuming."""
+    """Save the agent at ``step`` as the run's best (no replay memory or env state: it is for
+    evaluation and export, not for resuming): a ``best-step_...`` directory, then the
+    ``checkpoints/best`` pointer replaced atomically, then the previous best removed."""
     root = checkpoints_dir(run_dir)
     root.mkdir(parents=True, exist_ok=True)
-    final = root / BEST_NAME
-    tmp = root / f"{_TMP_PREFIX}{BEST_NAME}-{os.getpid()}"
-    old = root / f"{_TMP_PREFIX}{BEST_NAME}-old-{os.getpid()}"
-    for stale in (tmp, old):
-        if stale.exists():
-            shutil.rmtree(stale)
+    final = root / f"{BEST_PREFIX}{checkpoint_name(step)}"
+    previous = _read_pointer(root, BEST_NAME)
+    if final.exists():
+        shutil.rmtree(final)
+    tmp = root / f"{_TMP_PREFIX}{final.name}-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
     tmp.mkdir()
     try:
         _write_checkpoint_files(tmp, step, agent, train_state, None, with_buffer=False)
         _fsync_dir(tmp)
-        if final.exists():
-            os.replace(final, old)
         os.replace(tmp, final)
         _fsync_dir(root)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
-        if old.exists() and not final.exists():
-            os.replace(old, final)
         raise
-    shutil.rmtree(old, ignore_errors=True)
+    atomic_write_text(root / BEST_NAME, final.name + "\n")
+    _fsync_dir(root)
+    if previous is not None and previous != final.name:
+        shutil.rmtree(root / previous, ignore_errors=True)
     return final
 
 
@@ -333,12 +342,16 @@ def prune_checkpoints(run_dir: str | Path, keep: int) -> None:
 # --- loading ------------------------------------------------------------------------------
 
 
-def _read_latest_name(root: Path) -> str | None:
+def _read_pointer(root: Path, pointer: str) -> str | None:
     try:
-        name = (root / LATEST_FILE).read_text().strip()
+        name = (root / pointer).read_text().strip()
     except FileNotFoundError:
         return None
     return name or None
+
+
+def _read_latest_name(root: Path) -> str | None:
+    return _read_pointer(root, LATEST_FILE)
 
 
 def resolve_checkpoint(run_dir: str | Path, checkpoint: str | int = "latest") -> Path:
@@ -346,11 +359,12 @@ def resolve_checkpoint(run_dir: str | Path, checkpoint: str | int = "latest") ->
     path; CheckpointError naming what is missing."""
     root = checkpoints_dir(run_dir)
     if checkpoint == BEST_NAME:
-        path = root / BEST_NAME
-        if not path.is_dir():
+        name = _read_pointer(root, BEST_NAME)
+        if name is None:
             raise CheckpointError(
-                f"{path} is missing: the run has no evaluation to pick a best checkpoint by"
+                f"{root / BEST_NAME} is missing: the run has no evaluation to pick a best by"
             )
+        path = root / name
     elif checkpoint == "latest":
         pointer = root / LATEST_FILE
         name = _read_latest_name(root)

@@ -203,14 +203,14 @@ def evaluate(
         env_id = env_id or cfg.env_id
         env_kwargs = cfg.env_options if env_kwargs is None else env_kwargs
         track = track or cfg.eval_track
-        episodes = episodes or cfg.eval_episodes
+        episodes = cfg.eval_episodes if episodes is None else episodes
         info = {"run_dir": str(source), "checkpoint_step": step}
     else:
         agent = source
         if env_id is None and env is None:
             raise ValueError("evaluate(agent, ...) needs env_id")
     track = track or HELD_OUT_TRACK
-    episodes = episodes or 1
+    episodes = 1 if episodes is None else episodes
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     own_env = env is None

@@ -323,6 +323,10 @@ class _Trainer:
         stop = _StopRequest()
         try:
             with stop.installed():
+                if not self.resumed and self.last_checkpoint is None:
+                    # A step-0 checkpoint: a run killed before its first periodic checkpoint
+                    # can still be resumed instead of leaving an unusable directory.
+                    self._checkpoint(t0, wall0)
                 out_of_time = bool(cfg.time_limit_s) and wall0 >= cfg.time_limit_s
                 if st.step < cfg.steps and not out_of_time:
                     interrupted = self._loop(stop, t0, wall0)
