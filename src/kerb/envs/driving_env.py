@@ -57,7 +57,7 @@ class DrivingEnv(gym.Env):
 
     def scr_sensors(self) -> np.ndarray:
         """The ego car's raw SCR sensor row (79,), as an SCR server would send it."""
-        return self.task.world.sensors[self.task.ego[0]]
+        return self.task.world.sensors[self.task.ego[0]].copy()
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
