@@ -6,12 +6,14 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import gymnasium as gym
 import numpy as np
 
 from kerb.envs.driving_env import DrivingEnv
+from kerb.sim import car as car_model
 
 Controller = Callable[[np.ndarray, DrivingEnv], np.ndarray]
-"""Maps (observation, env) to an action."""
+"""Maps (observation, the unwrapped env) to an action."""
 
 
 @dataclass
@@ -31,6 +33,7 @@ class DriveRecord:
     mean_abs_track_pos: float
     max_abs_track_pos: float
     steer_jerk: float
+    lateral_accel_mean: float
     terminated: bool
     truncated: bool
     speed_limit_kmh: float | None
@@ -65,16 +68,21 @@ class DriveRecord:
 
 
 def drive(
-    env: DrivingEnv,
+    env: gym.Env,
     controller: Controller,
     *,
     seed: int = 0,
     record_every: int = 0,
     speed_limit_kmh: float | None = None,
+    steer_of: Callable[[np.ndarray], float] | None = None,
 ) -> DriveRecord:
-    """Run one episode of ``env`` with ``controller``; keep every ``record_every``-th frame."""
+    """Run one episode of ``env`` (a kerb env, possibly wrapped, e.g. in TiledActions) with
+    ``controller``; keep every ``record_every``-th frame. ``steer_of`` maps an action to its
+    steering command (default: the action's first component)."""
+    base: DrivingEnv = env.unwrapped
+    state = base.world.state
     obs, info = env.reset(seed=seed)
-    xs, speeds, track_pos, steers = [], [], [], []
+    xs, speeds, track_pos, steers, lateral = [], [], [], [], []
     frames: list[np.ndarray] = []
     lap_times: list[float] = []
     off = 0
@@ -84,39 +92,41 @@ def drive(
     start = time.perf_counter()
     steps = 0
     while not (terminated or truncated):
-        action = controller(obs, env)
+        action = controller(obs, base)
         obs, reward, terminated, truncated, info = env.step(action)
         steps += 1
         total += reward
-        st = env.world.state[0]
-        xs.append((st[0], st[1]))
+        st = state[0]
+        xs.append((st[car_model.X], st[car_model.Y]))
         speeds.append(info["speed_kmh"])
         track_pos.append(info["track_pos"])
-        steers.append(float(np.asarray(action).ravel()[0]))
+        lateral.append(st[car_model.ACCEL_Y])
+        steers.append(steer_of(action) if steer_of else float(np.asarray(action).ravel()[0]))
         off += int(info["off_track"])
         if info["laps"] > laps_seen:
             laps_seen = info["laps"]
             lap_times.append(info["lap_time_s"])
         if record_every and steps % record_every == 0:
-            frames.append(env.render())
+            frames.append(base.render())
     wall = time.perf_counter() - start
     speeds_a = np.asarray(speeds)
     pos_a = np.abs(np.asarray(track_pos))
     steer_a = np.asarray(steers)
     return DriveRecord(
-        track=env.track.name,
-        track_length_m=env.track.length,
+        track=base.track.name,
+        track_length_m=base.track.length,
         laps=laps_seen,
         lap_times_s=lap_times,
         off_track_steps=off,
         steps=steps,
-        sim_time_s=steps * env.world.config.dt_s,
+        sim_time_s=steps * base.world.config.dt_s,
         wall_time_s=wall,
         mean_speed_kmh=float(speeds_a.mean()) if steps else 0.0,
         max_speed_kmh=float(speeds_a.max()) if steps else 0.0,
         mean_abs_track_pos=float(pos_a.mean()) if steps else 0.0,
         max_abs_track_pos=float(pos_a.max()) if steps else 0.0,
         steer_jerk=float(np.abs(np.diff(steer_a)).mean()) if steps > 1 else 0.0,
+        lateral_accel_mean=float(np.abs(lateral).mean()) if steps else 0.0,
         terminated=bool(terminated),
         truncated=bool(truncated),
         speed_limit_kmh=speed_limit_kmh,

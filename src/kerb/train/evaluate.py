@@ -15,7 +15,6 @@ import gymnasium as gym
 import numpy as np
 
 from kerb.agents.base import Agent
-from kerb.sim import car as car_model
 from kerb.sim.layouts import HELD_OUT_TRACK
 from kerb.train.checkpoint import load_checkpoint, restore_agent
 from kerb.train.config import (
@@ -112,51 +111,31 @@ def run_episode(
     agent: Agent, env: gym.Env, seed: int, *, frame_every: int = 0
 ) -> tuple[dict[str, Any], list[np.ndarray]]:
     """Drive one deterministic episode; (per-episode record, frames every ``frame_every``)."""
-    base = env.unwrapped
+    from kerb.drive import drive
+
     table = env.tiling.table if agent.discrete else None
-    obs, info = env.reset(seed=seed)
-    ego = int(base.task.ego[0])
-    state = base.task.world.state
-    total = 0.0
-    steps = 0
-    laps_seen = 0
-    lap_times: list[float] = []
-    off = False
-    pos, speed, steer, lat = [], [], [], []
-    frames: list[np.ndarray] = []
-    terminated = truncated = False
-    act = agent.act
-    while not (terminated or truncated):
-        a = act(obs[None], explore=False)[0]
-        obs, reward, terminated, truncated, info = env.step(a)
-        steps += 1
-        total += reward
-        steer.append(float(table[int(a), 0] if table is not None else a[0]))
-        pos.append(info["track_pos"])
-        speed.append(info["speed_kmh"])
-        lat.append(state[ego, car_model.ACCEL_Y])
-        off |= bool(info["off_track"])
-        if info["laps"] > laps_seen:
-            laps_seen = int(info["laps"])
-            lap_times.append(float(info["lap_time_s"]))
-        if frame_every and steps % frame_every == 0:
-            frames.append(base.render())
-    steer_a = np.asarray(steer)
+    rec = drive(
+        env,
+        lambda obs, _env: agent.act(obs[None], explore=False)[0],
+        seed=seed,
+        record_every=frame_every,
+        steer_of=(lambda a: float(table[int(a), 0])) if table is not None else None,
+    )
     record = {
         "seed": seed,
-        "return": float(total),
-        "steps": steps,
-        "laps": laps_seen,
-        "lap_times_s": [round(t, 3) for t in lap_times],
-        "off_track": off,
-        "terminated": bool(terminated),
-        "truncated": bool(truncated),
-        "mean_abs_track_pos": float(np.abs(pos).mean()),
-        "mean_speed_kmh": float(np.mean(speed)),
-        "steer_jerk": float(np.abs(np.diff(steer_a)).mean()) if steps > 1 else 0.0,
-        "lateral_accel_mean": float(np.abs(lat).mean()),
+        "return": float(rec.total_reward),
+        "steps": rec.steps,
+        "laps": rec.laps,
+        "lap_times_s": [round(t, 3) for t in rec.lap_times_s],
+        "off_track": rec.off_track_steps > 0,
+        "terminated": rec.terminated,
+        "truncated": rec.truncated,
+        "mean_abs_track_pos": rec.mean_abs_track_pos,
+        "mean_speed_kmh": rec.mean_speed_kmh,
+        "steer_jerk": rec.steer_jerk,
+        "lateral_accel_mean": rec.lateral_accel_mean,
     }
-    return record, frames
+    return record, rec.frames
 
 
 def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
