@@ -80,37 +80,6 @@ def cmd_tracks_show(args: argparse.Namespace) -> int:
 # --- drive --------------------------------------------------------------------------------
 
 
-def expert_drive(
-    track: str, laps: int, speed_limit_kmh: float, render: Path | None, seed: int = 0
-) -> tuple[dict, object]:
-    """Drive the P-controller for ``laps`` laps from the start line; (summary, record)."""
-    from kerb.agents.experts import PController, PControllerConfig
-    from kerb.drive import drive
-    from kerb.envs.driving_env import DrivingEnv
-
-    env = DrivingEnv(
-        render_mode="rgb_array" if render else None,
-        track=track,
-        start="start_line",
-        max_laps=laps,
-        max_steps=max(15000, int(laps * 400 * 50)),
-        speed_limit_kmh=speed_limit_kmh,
-    )
-    expert = PController(PControllerConfig(speed_limit_kmh=speed_limit_kmh))
-    record = drive(
-        env,
-        lambda _obs, e: expert.act(e.scr_sensors()),
-        seed=seed,
-        record_every=4 if render else 0,
-        speed_limit_kmh=speed_limit_kmh,
-    )
-    if render:
-        from kerb.sim.render import write_gif
-
-        write_gif(record.frames, render, fps=12)
-    return record.summary(), record
-
-
 def cmd_drive(args: argparse.Namespace) -> int:
     if not args.expert:
         print(
@@ -118,6 +87,8 @@ def cmd_drive(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
+    from kerb.drive import expert_drive
+
     summary, _ = expert_drive(args.track, args.laps, args.speed_limit, args.render, args.seed)
     if args.render:
         summary["render"] = str(args.render)

@@ -121,7 +121,7 @@ def _cores() -> int:
 
 def _expert_reference(track: str) -> dict[str, Any]:
     """The P-controller's 3 laps of ``track`` (the same metrics, for comparison)."""
-    from kerb.cli import expert_drive
+    from kerb.drive import expert_drive
 
     summary, _ = expert_drive(track, 3, 90.0, None)
     return summary

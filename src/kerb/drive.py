@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -135,3 +136,32 @@ def drive(
         speeds_kmh=speeds_a,
         frames=frames,
     )
+
+
+def expert_drive(
+    track: str, laps: int, speed_limit_kmh: float, render: Path | None, seed: int = 0
+) -> tuple[dict, DriveRecord]:
+    """Drive the P-controller for ``laps`` laps from the start line; (summary, record)."""
+    from kerb.agents.experts import PController, PControllerConfig
+
+    env = DrivingEnv(
+        render_mode="rgb_array" if render else None,
+        track=track,
+        start="start_line",
+        max_laps=laps,
+        max_steps=max(15000, int(laps * 400 * 50)),
+        speed_limit_kmh=speed_limit_kmh,
+    )
+    expert = PController(PControllerConfig(speed_limit_kmh=speed_limit_kmh))
+    record = drive(
+        env,
+        lambda _obs, e: expert.act(e.scr_sensors()),
+        seed=seed,
+        record_every=4 if render else 0,
+        speed_limit_kmh=speed_limit_kmh,
+    )
+    if render:
+        from kerb.sim.render import write_gif
+
+        write_gif(record.frames, render, fps=12)
+    return record.summary(), record

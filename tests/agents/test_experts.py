@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from kerb.agents.experts import PController, PControllerConfig
-from kerb.cli import expert_drive
+from kerb.drive import expert_drive
 from kerb.sim import layouts, torcs_xml
 from kerb.sim.scr_fields import COL, N_SENSORS
 
