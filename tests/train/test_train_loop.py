@@ -188,7 +188,9 @@ real_save_arrays = checkpoint.save_arrays
 
 def dying_save_arrays(path, arrays):
     calls.append(path)
-    if len(calls) == 5:  # the buffer of the third checkpoint: agent.safetensors is written
+    # Each checkpoint saves the buffer and the env state; the 7th call is the buffer of the
+    # checkpoint at step 1500 (after those of steps 0, 500 and 1000): agent.safetensors is written.
+    if len(calls) == 7:
         os.kill(os.getpid(), signal.SIGKILL)
     real_save_arrays(path, arrays)
 
