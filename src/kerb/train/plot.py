@@ -7,6 +7,7 @@ its rolling mean with a +-1 rolling standard deviation band over the raw values.
 
 from __future__ import annotations
 
+import textwrap
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -22,6 +23,10 @@ from kerb.train.config import CONFIG_FILE
 from kerb.train.logger import read_metrics
 
 GRID_POINTS = 200
+
+
+LABEL_CHARS = 70
+"""Legend labels (the config differences of a run) are shortened to this many characters."""
 
 
 def _run_identity(run_dir: Path) -> tuple[str, str]:
@@ -111,7 +116,8 @@ def plot_curves(
             mean, std = _rolling(ys, w)
             smoothed.append((xs, mean, std))
         n = len(curves)
-        label = f"{group['label']} ({n} run{'s' if n > 1 else ''})"
+        label = textwrap.shorten(group["label"], LABEL_CHARS, placeholder=" ...")
+        label = f"{label} ({n} run{'s' if n > 1 else ''})"
         if n == 1:
             xs, mean, std = smoothed[0]
             ax.plot(xs, mean, color=colour, lw=1.6, label=label)
