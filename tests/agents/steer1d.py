@@ -7,7 +7,9 @@ episodes truncate after 50 steps.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -74,3 +76,25 @@ def evaluate(
         total += r * alive
         alive &= ~(te | tr)
     return float(total.mean())
+
+
+def interrupted_run(
+    make: Callable[[Any], tuple[Agent, Steer1D]], cfg: Any, other_seed: int
+) -> tuple[Agent, Agent, np.ndarray, np.ndarray]:
+    """Train 400 steps straight, and 200 + 200 with a save/load (through safetensors bytes) into
+    a fresh agent built with another seed in between; (straight agent, resumed agent, the
+    straight run's actions, the interrupted run's actions)."""
+    from safetensors.torch import load as st_load
+    from safetensors.torch import save as st_save
+
+    straight, env1 = make(cfg)
+    acts_straight = run(straight, env1, 400)
+    first, env2 = make(cfg)
+    acts_first = run(first, env2, 200)
+    state = st_load(st_save(first.state_dict()))
+    buffer = {k: v.copy() for k, v in first.buffer_state().items()}
+    fresh, _ = make(dataclasses.replace(cfg, seed=other_seed))
+    fresh.load_state_dict(state)
+    fresh.load_buffer_state(buffer)
+    acts_second = run(fresh, env2, 200)
+    return straight, fresh, np.stack(acts_straight), np.stack(acts_first + acts_second)

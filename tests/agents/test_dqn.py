@@ -8,9 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
-from safetensors.torch import load as st_load
-from safetensors.torch import save as st_save
-from steer1d import Steer1D, evaluate, run
+from steer1d import Steer1D, evaluate, interrupted_run, run
 
 import kerb
 from kerb.agents.base import Agent
@@ -115,19 +113,8 @@ def test_same_seed_same_actions_and_updates_other_seed_differs() -> None:
 def test_state_round_trip_continues_identically(replay: bool) -> None:
     cfg = small_config(learning_starts=100, replay=replay, target_update="hard")
     cfg = replace(cfg, target_update_every=50)
-    straight, env1 = make(cfg)
-    acts_straight = run(straight, env1, 400)
-
-    first, env2 = make(cfg)
-    acts_first = run(first, env2, 200)
-    state = st_load(st_save(first.state_dict()))
-    buffer = {k: v.copy() for k, v in first.buffer_state().items()}
-    fresh, _ = make(replace(cfg, seed=99))
-    fresh.load_state_dict(state)
-    fresh.load_buffer_state(buffer)
-    acts_second = run(fresh, env2, 200)
-
-    np.testing.assert_array_equal(np.stack(acts_straight), np.stack(acts_first + acts_second))
+    straight, fresh, acts_straight, acts_split = interrupted_run(make, cfg, other_seed=99)
+    np.testing.assert_array_equal(acts_straight, acts_split)
     assert fresh.updates == straight.updates > 0
     for p, q in zip(params(straight), params(fresh), strict=True):
         torch.testing.assert_close(p, q, rtol=0, atol=0)
