@@ -22,6 +22,7 @@ from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
+import yaml
 
 import kerb  # noqa: F401  (registers the env ids)
 from kerb.demo import DEMO_ENV, VALIDATION_TRACK, held_out_tracks
@@ -34,12 +35,29 @@ from kerb.train.loop import train
 ENV_ID = "kerb/LaneKeeping-v0"
 
 
+ENV_OVERRIDES: dict[str, Any] = {}
+"""``--env key=value`` changes to the training env (and to the evaluation env)."""
+AGENT_OVERRIDES: dict[str, str] = {}
+"""``--agent key=value`` changes to kerb's agent config."""
+
+
 def train_env(algo: str) -> dict[str, Any]:
     """The demo's training env; DQN's tiles already keep throttle and brake apart (no pedal)."""
     env = dict(DEMO_ENV)
     if algo == "dqn":
         env.pop("pedal")
+    env.update(ENV_OVERRIDES)
     return env
+
+
+def _key_values(items: list[str], convert: bool) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"expected key=value, got {item!r}")
+        out[key] = yaml.safe_load(value) if convert else value
+    return out
 
 
 class SB3Policy:
@@ -77,7 +95,7 @@ def kerb_run(
         "time_limit_s": 0.0 if steps else minutes * 60.0,
     }
     cfg = make_train_config(algo, ENV_ID, fields, train_env(algo))
-    summary = train(cfg, {}, out, progress=False)
+    summary = train(cfg, dict(AGENT_OVERRIDES), out, progress=False)
     if summary["interrupted"]:
         raise SystemExit(f"training of seed {seed} was interrupted by {summary['interrupted']}")
     evals = {
@@ -135,13 +153,22 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=None, help="a fixed budget instead of time")
     parser.add_argument("--sb3", action="store_true", help="also train the SB3 counterpart")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
+    parser.add_argument(
+        "--keep-runs", type=Path, default=None, help="keep the run dirs here (default: deleted)"
+    )
+    parser.add_argument("--tag", default="", help="a name for this variant in the result file")
+    parser.add_argument("--env", nargs="*", default=[], help="training env key=value")
+    parser.add_argument("--agent", nargs="*", default=[], help="kerb agent key=value")
     args = parser.parse_args()
+    ENV_OVERRIDES.update(_key_values(args.env, convert=True))
+    AGENT_OVERRIDES.update(_key_values(args.agent, convert=False))
     rows = []
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     with tempfile.TemporaryDirectory() as tmp:
+        runs_root = args.keep_runs or Path(tmp)
         for seed in seeds:
             row: dict[str, Any] = {"seed": seed}
-            run_dir = Path(tmp) / f"seed{seed}"
+            run_dir = runs_root / f"{args.algo}_seed{seed}"
             row["kerb"] = kerb_run(args.algo, seed, args.minutes, run_dir, args.steps)
             if args.sb3:
                 row["sb3"] = sb3_run(args.algo, seed, row["kerb"]["train"]["steps"])
@@ -154,6 +181,7 @@ def main() -> None:
         "minutes": None if args.steps else args.minutes,
         "steps": args.steps,
         "train_env": train_env(args.algo),
+        "agent_overrides": dict(AGENT_OVERRIDES),
         "tracks": tracks,
         "seeds_lapping_all_held_out_tracks": int(sum(success)),
         "seeds": list(seeds),
@@ -164,7 +192,8 @@ def main() -> None:
         result["sb3_wall_time_over_kerb_same_steps"] = float(np.mean(ratios))
     args.out.mkdir(parents=True, exist_ok=True)
     budget = f"{args.steps}steps" if args.steps else f"{args.minutes:g}min"
-    name = f"learning_{args.algo}_{budget}_seeds{seeds[0]}-{seeds[-1]}.json"
+    tag = f"_{args.tag}" if args.tag else ""
+    name = f"learning_{args.algo}{tag}_{budget}_seeds{seeds[0]}-{seeds[-1]}.json"
     atomic_write_text(args.out / name, json.dumps(result, indent=2))
     print(json.dumps({k: v for k, v in result.items() if k != "runs"}, indent=2))
 

@@ -19,7 +19,11 @@ SRC = str(Path(__file__).resolve().parents[1] / "src")
 FAST = ["num_envs=2", "log_every=500", "eval_max_laps=1",
         "checkpoint_every_s=0", "env.track=oval", "batch_size=32", "learning_starts=300",
         "buffer_size=5000"]  # fmt: skip
-NETS = {"dqn": ["hidden=32,32"], "ddac": ["actor_hidden=32,32", "critic_hidden=32,32"]}
+NETS = {
+    "dqn": ["hidden=32,32"],
+    "ddac": ["actor_hidden=32,32", "critic_hidden=32,32"],
+    "drqn": ["hidden=16", "rnn_hidden=16", "seq_len=4"],
+}
 
 
 def run(capsys: pytest.CaptureFixture, *argv: str) -> tuple[int, str, str]:
@@ -28,7 +32,7 @@ def run(capsys: pytest.CaptureFixture, *argv: str) -> tuple[int, str, str]:
     return code, out.out, out.err
 
 
-@pytest.mark.parametrize("algo", ["dqn", "ddac"])
+@pytest.mark.parametrize("algo", ["dqn", "ddac", "drqn"])
 def test_train_eval_render_plot(capsys: pytest.CaptureFixture, tmp_path, algo: str) -> None:
     out = tmp_path / "run"
     code, text, err = run(capsys, "train", "--algo", algo, "--env", "kerb/LaneKeeping-v0",

@@ -257,6 +257,26 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_profile(args: argparse.Namespace) -> int:
+    from kerb.train.profile import profile_run
+
+    result = profile_run(args.run_dir, args.checkpoint)
+    if args.json:
+        _print_json(result)
+    else:
+        kind = "recurrent" if result["recurrent"] else "feed-forward"
+        print(f"{result['algo']} net={result['net']} ({kind}) on {result['env_id']}:")
+        print(
+            f"  {result['macs_per_decision']:,} multiply-accumulates per decision, "
+            f"{result['params']:,} parameters"
+        )
+        print(
+            f"  {result['latency_ms_cpu']:.3f} ms per decision on one CPU thread "
+            f"(p90 {result['latency_ms_cpu_p90']:.3f} ms)"
+        )
+    return 0
+
+
 def cmd_render(args: argparse.Namespace) -> int:
     from kerb.train.evaluate import render_episode
 
@@ -358,6 +378,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--json", action="store_true")
     ev.set_defaults(func=cmd_eval)
+
+    prof = sub.add_parser("profile", help="compute cost of one decision of a run's policy")
+    prof.add_argument("run_dir", type=Path)
+    prof.add_argument("--checkpoint", default="latest")
+    prof.add_argument("--json", action="store_true")
+    prof.set_defaults(func=cmd_profile)
 
     rnd = sub.add_parser("render", help="a GIF of one deterministic episode of a run")
     rnd.add_argument("run_dir", type=Path)

@@ -32,6 +32,14 @@ class Agent(Protocol):
         """Actions for observations (B, ...); ``explore`` adds the exploration policy."""
         ...
 
+    def start_episodes(self, starts: np.ndarray) -> None:
+        """Mark the sub-environments (B,) bool whose next observation begins an episode: a
+        recurrent agent starts them from the zero state at its next ``act``; feed-forward agents
+        keep nothing between steps and ignore it. ``observe`` marks ended episodes itself; the
+        training loop and evaluation call this after a reset. (Plain policies handed to
+        :func:`kerb.train.evaluate.evaluate` may leave it out.)"""
+        ...
+
     def observe(
         self,
         obs: np.ndarray,

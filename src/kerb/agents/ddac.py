@@ -243,6 +243,9 @@ class DDACAgent:
         noisy = action + self.noise.sample()
         return np.clip(noisy, self.low, self.high).astype(np.float32)
 
+    def start_episodes(self, starts: np.ndarray) -> None:
+        """Nothing to reset: the policy keeps no state between steps."""
+
     def observe(
         self,
         obs: np.ndarray,

@@ -195,6 +195,9 @@ class DQNAgent:
         random_tiles = self.rng.integers(0, self.num_actions, size=b)
         return np.where(coin, random_tiles, greedy).astype(np.int64, copy=False)
 
+    def start_episodes(self, starts: np.ndarray) -> None:
+        """Nothing to reset: the policy keeps no state between steps."""
+
     def observe(
         self,
         obs: np.ndarray,

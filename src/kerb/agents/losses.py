@@ -121,3 +121,67 @@ def actor_loss(
     action = actor(obs)
     loss = -critic(obs, action).mean()
     return loss, {"losses/actor": loss.detach()}
+
+
+def _masked_mean(values: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """Mean of ``values`` over the entries where ``mask`` is nonzero (all when None)."""
+    if mask is None:
+        return values.mean()
+    weights = mask.to(values.dtype)
+    return (values * weights).sum() / weights.sum().clamp(min=1.0)
+
+
+def reinforce_loss(
+    log_prob: torch.Tensor,
+    returns: torch.Tensor,
+    baseline: torch.Tensor,
+    mask: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, Metrics]:
+    """REINFORCE with a learnt baseline (RAM's location network), all tensors (T, B) or (N,).
+
+    Policy gradient ``-mean(log_prob * (returns - baseline))`` with the advantage detached,
+    plus the baseline regression ``mean((baseline - returns)^2)`` with the returns detached;
+    means over the entries where ``mask`` (bool or float, same shape) is nonzero.
+    """
+    shapes = {tuple(t.shape) for t in (log_prob, returns, baseline)}
+    if mask is not None:
+        shapes.add(tuple(mask.shape))
+    if len(shapes) != 1:
+        raise ValueError(f"log_prob, returns, baseline and mask need one shape, got {shapes}")
+    returns = returns.detach()
+    advantage = (returns - baseline).detach()
+    policy = -_masked_mean(log_prob * advantage, mask)
+    regression = _masked_mean((baseline - returns) ** 2, mask)
+    metrics = {
+        "losses/reinforce": policy.detach(),
+        "losses/baseline": regression.detach(),
+        "charts/advantage_mean": _masked_mean(advantage, mask),
+    }
+    return policy + regression, metrics
+
+
+def masked_td_loss(
+    q: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, huber: bool = True
+) -> torch.Tensor:
+    """Mean over the entries where ``mask`` is 1 of the Huber (delta 1) or squared error
+    between ``q`` and ``target`` (same shape; sequence losses mask out burn-in steps)."""
+    if q.shape != target.shape or q.shape != mask.shape:
+        raise ValueError(
+            f"q, target and mask need one shape, got {tuple(q.shape)}, {tuple(target.shape)} "
+            f"and {tuple(mask.shape)}"
+        )
+    err = F.smooth_l1_loss(q, target, reduction="none") if huber else (q - target) ** 2
+    return (err * mask).sum() / mask.sum().clamp_min(1.0)
+
+
+def window_returns(
+    reward: torch.Tensor, done: torch.Tensor, bootstrap: torch.Tensor, gamma: float
+) -> torch.Tensor:
+    """Discounted returns (T, N) inside windows of T steps: ``R_t = r_t + gamma (1 - done_t)
+    R_{t+1}``, with ``R_{T-1}`` = ``bootstrap`` (N,) (the last step's TD target)."""
+    steps = reward.shape[0]
+    out = torch.empty_like(reward)
+    out[steps - 1] = bootstrap
+    for t in range(steps - 2, -1, -1):
+        out[t] = reward[t] + gamma * (1.0 - done[t]) * out[t + 1]
+    return out

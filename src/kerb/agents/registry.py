@@ -19,12 +19,15 @@ import gymnasium as gym
 from kerb.agents.base import Agent
 from kerb.agents.ddac import DDACAgent, DDACConfig
 from kerb.agents.dqn import DQNAgent, DQNConfig
+from kerb.agents.drqn import DARQNAgent, DARQNConfig, DRQNAgent, DRQNConfig
 from kerb.agents.tabular import QLearningAgent, QLearningConfig
 
 ALGOS: dict[str, tuple[type, type]] = {
     "qlearning": (QLearningConfig, QLearningAgent),
     "dqn": (DQNConfig, DQNAgent),
     "ddac": (DDACConfig, DDACAgent),
+    "drqn": (DRQNConfig, DRQNAgent),
+    "darqn": (DARQNConfig, DARQNAgent),
 }
 """Every algorithm ``kerb train --algo`` knows; :func:`register_algo` adds more."""
 

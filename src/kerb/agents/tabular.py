@@ -981,6 +981,9 @@ class QLearningAgent:
         explore_mask = self.rng.random(states.shape[0]) < self.epsilon(self.steps)
         return np.where(explore_mask, random, greedy).astype(np.int64)
 
+    def start_episodes(self, starts: np.ndarray) -> None:
+        """Nothing to reset: the policy keeps no state between steps."""
+
     def observe(
         self,
         obs: np.ndarray,

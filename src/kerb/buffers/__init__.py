@@ -1,5 +1,7 @@
-"""Experience replay (uniform, circular); sequence replay for recurrent agents comes later."""
+"""Experience replay: uniform transitions (ReplayBuffer) and windows of consecutive steps for
+recurrent agents (SequenceReplay)."""
 
 from kerb.buffers.replay import ReplayBuffer
+from kerb.buffers.sequence import SequenceReplay
 
-__all__ = ["ReplayBuffer"]
+__all__ = ["ReplayBuffer", "SequenceReplay"]

@@ -114,6 +114,9 @@ def run_episode(
     from kerb.drive import drive
 
     table = env.tiling.table if agent.discrete else None
+    start_episodes = getattr(agent, "start_episodes", None)
+    if start_episodes is not None:
+        start_episodes(np.ones(1, dtype=np.bool_))
     rec = drive(
         env,
         lambda obs, _env: agent.act(obs[None], explore=False)[0],

@@ -259,6 +259,7 @@ class _Trainer:
             venv = TiledVectorActions(venv, action_tiling(self.agent))
         self.venv = venv
         self.obs, _ = venv.reset(seed=cfg.seed)
+        self.agent.start_episodes(np.ones(cfg.num_envs, dtype=np.bool_))
         self.state = LoopState(ep_return=[0.0] * cfg.num_envs, ep_length=[0] * cfg.num_envs)
         self.env_restored = True
         self.last_checkpoint: Path | None = None

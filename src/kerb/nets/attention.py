@@ -1,0 +1,310 @@
+"""Attention cores: DARQN's soft attention and RAM's hard glimpses, under the core contract.
+
+Both cores follow the contract of :mod:`kerb.nets.recurrent` (time-major input (T, B, ...),
+one state tensor (B, ``state_size``), episode ``starts`` (T, B) resetting the state through
+:func:`~kerb.nets.recurrent.reset_where`, ``info`` of per-step tensors (T, B, ...)).
+
+- :class:`SoftAttentionCore` (DARQN, Sorokin et al. 2015): a CNN feature map (C, N) is
+  weighted by a softmax over its N positions conditioned on the previous LSTM state, and the
+  context vector (C,) feeds an LSTM cell.
+- :class:`GlimpseCore` (RAM, Mnih et al. 2014): a retina (:func:`glimpse`) reads a few
+  multi-resolution patches of the raw image around a location; a glimpse network embeds them
+  with the location, an LSTM cell integrates them, and a Gaussian location network picks the
+  next location. The location is a discrete choice trained by REINFORCE
+  (:func:`kerb.agents.losses.reinforce_loss`), detached from the main loss.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from kerb.nets.recurrent import reset_where
+
+
+def _flatten_positions(features: torch.Tensor, batch_dims: int) -> torch.Tensor:
+    """(..., C, H, W) to (..., C, H*W); (..., C, N) unchanged (``batch_dims`` leading dims)."""
+    if features.ndim == batch_dims + 3:
+        return features.flatten(batch_dims + 1)
+    if features.ndim != batch_dims + 2:
+        raise ValueError(
+            f"expected a feature map with {batch_dims} batch dim(s) then (C, N) or (C, H, W), "
+            f"got shape {tuple(features.shape)}"
+        )
+    return features
+
+
+def _module_device(module: nn.Module) -> torch.device:
+    """The device of a module's first parameter."""
+    return next(module.parameters()).device
+
+
+class SoftAttention(nn.Module):
+    """DARQN's soft attention over a feature map conditioned on a recurrent state.
+
+    Scores ``s_n = w^T tanh(W_f f_n + W_h h)`` for the N feature vectors f_n (C,), weights
+    ``a = softmax_n(s)`` and context ``z = sum_n a_n f_n``.
+    """
+
+    def __init__(self, channels: int, hidden: int, attn_dim: int = 64) -> None:
+        super().__init__()
+        if min(channels, hidden, attn_dim) < 1:
+            raise ValueError(f"widths must be positive, got {channels}, {hidden}, {attn_dim}")
+        self.channels = int(channels)
+        self.hidden = int(hidden)
+        self.w_f = nn.Linear(self.channels, attn_dim)
+        self.w_h = nn.Linear(self.hidden, attn_dim, bias=False)
+        self.w = nn.Linear(attn_dim, 1, bias=False)
+
+    def forward(self, features: torch.Tensor, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Features (B, C, N) or (B, C, H, W) and state h (B, hidden) to the context z (B, C)
+        and the attention weights a (B, N) (rows sum to 1; N = H*W for a 4-d map)."""
+        f = _flatten_positions(features, 1)
+        if f.shape[1] != self.channels:
+            raise ValueError(f"expected {self.channels} channels, got {f.shape[1]}")
+        f_nc = f.transpose(1, 2)
+        scores = self.w(torch.tanh(self.w_f(f_nc) + self.w_h(h).unsqueeze(1))).squeeze(-1)
+        weights = torch.softmax(scores, dim=1)
+        context = torch.bmm(f, weights.unsqueeze(-1)).squeeze(-1)
+        return context, weights
+
+
+class SoftAttentionCore(nn.Module):
+    """The DARQN core: per step, soft attention over the map conditioned on h_{t-1}, then an
+    LSTM cell on the context. State ``[h, c]`` (B, 2*hidden); output y_t = h_t (B, hidden).
+
+    ``info``: ``"states"`` (T, B, 2*hidden) and ``"attention"`` (T, B, N), the weights used at
+    every step.
+    """
+
+    def __init__(self, channels: int, positions: int, hidden: int = 128, attn_dim: int = 64):
+        super().__init__()
+        if positions < 1:
+            raise ValueError(f"positions must be positive, got {positions}")
+        self.channels = int(channels)
+        self.positions = int(positions)
+        self.hidden = int(hidden)
+        self.attention = SoftAttention(self.channels, self.hidden, attn_dim)
+        self.cell = nn.LSTMCell(self.channels, self.hidden)
+
+    @property
+    def out_dim(self) -> int:
+        """Width of the output y_t: ``hidden``."""
+        return self.hidden
+
+    @property
+    def state_size(self) -> int:
+        """Width of the state ``[h, c]``: ``2 * hidden``."""
+        return 2 * self.hidden
+
+    def initial_state(
+        self, batch_size: int, device: torch.device | str | None = None
+    ) -> torch.Tensor:
+        """The zero state (B, 2*hidden), on ``device`` (default: the parameters' device)."""
+        device = _module_device(self) if device is None else device
+        return torch.zeros(batch_size, self.state_size, device=device)
+
+    def forward(
+        self, x: torch.Tensor, state: torch.Tensor | None, starts: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """Feature maps x (T, B, C, N) or (T, B, C, H, W), state (B, 2*hidden) (None: zero),
+        starts (T, B) bool to y (T, B, hidden), the final state and ``info``."""
+        maps = _flatten_positions(x, 2)
+        steps, batch = maps.shape[:2]
+        if maps.shape[2:] != (self.channels, self.positions):
+            raise ValueError(
+                f"expected maps (T, B, {self.channels}, {self.positions}), got {tuple(x.shape)}"
+            )
+        if state is None:
+            state = self.initial_state(batch, maps.device)
+        outputs, states, weights = [], [], []
+        for t in range(steps):
+            state = reset_where(state, starts[t])
+            h, c = state.split(self.hidden, dim=-1)
+            context, a = self.attention(maps[t], h)
+            h, c = self.cell(context, (h, c))
+            state = torch.cat([h, c], dim=-1)
+            outputs.append(h)
+            states.append(state)
+            weights.append(a)
+        info = {"states": torch.stack(states), "attention": torch.stack(weights)}
+        return torch.stack(outputs), state, info
+
+
+def glimpse(images: torch.Tensor, loc: torch.Tensor, patch: int, scales: int) -> torch.Tensor:
+    """RAM's retina: ``scales`` square patches of images (B, C, H, W) centred at loc (B, 2),
+    stacked along channels (B, scales*C, patch, patch), the finest first.
+
+    ``loc`` is (x, y) in [-1, 1]: -1 the left/top edge of the image, +1 the right/bottom edge,
+    (0, 0) the centre. The k-th patch has a side of ``patch * 2**k`` pixels. Each is read with
+    ``F.grid_sample`` (bilinear, ``align_corners=False``, zeros outside the image) at one
+    sample per pixel, then average-pooled by ``2**k``: every output cell is the mean of the
+    ``2**k x 2**k`` pixels it covers (exact when loc falls on the pixel grid), so a bright
+    pixel is never skipped at the coarse scales. Nothing outside the patches is read.
+    """
+    if images.ndim != 4 or loc.shape != (images.shape[0], 2):
+        raise ValueError(
+            f"expected images (B, C, H, W) and loc (B, 2), got {tuple(images.shape)} and "
+            f"{tuple(loc.shape)}"
+        )
+    if patch < 1 or scales < 1:
+        raise ValueError(f"patch and scales must be positive, got {patch} and {scales}")
+    height, width = images.shape[-2:]
+    size = torch.tensor([width, height], dtype=images.dtype, device=images.device)
+    patches = []
+    for k in range(scales):
+        side = patch * 2**k
+        offsets = 2 * torch.arange(side, dtype=images.dtype, device=images.device) + 1 - side
+        off_y, off_x = torch.meshgrid(offsets, offsets, indexing="ij")
+        grid_offsets = torch.stack([off_x, off_y], dim=-1) / size
+        grid = loc.to(images.dtype)[:, None, None, :] + grid_offsets
+        sampled = F.grid_sample(
+            images, grid, mode="bilinear", padding_mode="zeros", align_corners=False
+        )
+        patches.append(F.avg_pool2d(sampled, 2**k) if k else sampled)
+    return torch.cat(patches, dim=1)
+
+
+class GlimpseCore(nn.Module):
+    """The RAM core: glimpse network, LSTM core, Gaussian location network and baseline.
+
+    Per step t, after the reset: the retina reads ``scales`` patches of the image x_t around
+    the previous location l_{t-1} (detached; the zero state puts it at the centre); the
+    glimpse network gives ``g_t = relu(W_g conv(patches) + W_l l_{t-1})``; the LSTM cell gives
+    h_t = y_t; the location network gives ``mu_t = tanh(W_mu h_t)`` and, when
+    :attr:`stochastic`, samples ``l_t = clamp(mu_t + loc_std * eps, -1, 1)`` (else
+    ``l_t = mu_t``); the baseline is ``b_t = W_b h_t``. The location network and baseline read
+    h_t detached: only the REINFORCE loss trains them, and the main loss never reaches them.
+
+    State ``[h, c, l]`` (B, 2*hidden + 2). ``info``: ``"states"`` (T, B, S), ``"location"``
+    l_{t-1} used for the glimpse (T, B, 2), ``"next_location"`` l_t (T, B, 2), ``"log_prob"``
+    (T, B) of the unclamped sample under N(mu_t, loc_std) summed over (x, y), and
+    ``"baseline"`` b_t (T, B).
+    """
+
+    def __init__(
+        self,
+        image_shape: Sequence[int] = (64, 64, 3),
+        patch: int = 8,
+        scales: int = 3,
+        glimpse_dim: int = 128,
+        hidden: int = 128,
+        loc_std: float = 0.15,
+        conv_channels: int = 16,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        super().__init__()
+        if len(image_shape) != 3 or min(image_shape) < 1:
+            raise ValueError(f"image_shape must be (H, W, C), got {tuple(image_shape)}")
+        if loc_std <= 0:
+            raise ValueError(f"loc_std must be positive, got {loc_std}")
+        self.image_shape = tuple(int(d) for d in image_shape)
+        self.patch = int(patch)
+        self.scales = int(scales)
+        self.hidden = int(hidden)
+        self.loc_std = float(loc_std)
+        self.generator = generator
+        self.stochastic = True
+        channels = self.image_shape[2]
+        self.conv = nn.Conv2d(self.scales * channels, conv_channels, 3, stride=1, padding=1)
+        self.what = nn.Linear(conv_channels * self.patch * self.patch, glimpse_dim)
+        self.where = nn.Linear(2, glimpse_dim)
+        self.cell = nn.LSTMCell(glimpse_dim, self.hidden)
+        self.location = nn.Linear(self.hidden, 2)
+        self.baseline = nn.Linear(self.hidden, 1)
+
+    @property
+    def out_dim(self) -> int:
+        """Width of the output y_t: ``hidden``."""
+        return self.hidden
+
+    @property
+    def state_size(self) -> int:
+        """Width of the state ``[h, c, l]``: ``2 * hidden + 2``."""
+        return 2 * self.hidden + 2
+
+    def set_stochastic(self, stochastic: bool) -> GlimpseCore:
+        """Sample the locations (training) or follow the mean mu_t (evaluation); returns self."""
+        self.stochastic = bool(stochastic)
+        return self
+
+    def initial_state(
+        self, batch_size: int, device: torch.device | str | None = None
+    ) -> torch.Tensor:
+        """The zero state (B, 2*hidden + 2): h = c = 0 and the location at the image centre."""
+        device = _module_device(self) if device is None else device
+        return torch.zeros(batch_size, self.state_size, device=device)
+
+    def _noise(self, like: torch.Tensor) -> torch.Tensor:
+        """Standard normal noise shaped like ``like``, from the generator or the global RNG."""
+        if self.generator is None:
+            return torch.randn_like(like)
+        eps = torch.randn(
+            like.shape, generator=self.generator, device=self.generator.device, dtype=like.dtype
+        )
+        return eps.to(like.device)
+
+    def _images(self, x: torch.Tensor) -> torch.Tensor:
+        """(T, B, H, W, C) uint8 (or float already in [0, 1]) to float (T, B, C, H, W)."""
+        if x.ndim != 5 or tuple(x.shape[2:]) != self.image_shape:
+            raise ValueError(
+                f"expected images (T, B, {', '.join(map(str, self.image_shape))}), "
+                f"got {tuple(x.shape)}"
+            )
+        images = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
+        return images.permute(0, 1, 4, 2, 3)
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        state: torch.Tensor | None,
+        starts: torch.Tensor,
+        locations: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """Images x (T, B, H, W, C), state (B, 2*hidden + 2) (None: zero), starts (T, B) bool
+        to y (T, B, hidden), the final state and ``info``.
+
+        ``locations`` (T, B, 2), when given, replaces the sampled l_t by the locations an actor
+        chose (replayed sequences): ``log_prob`` is then theirs under the current N(mu_t,
+        loc_std), so REINFORCE credits the glimpses that earned the replayed rewards."""
+        images = self._images(x)
+        steps, batch = images.shape[:2]
+        if locations is not None and tuple(locations.shape) != (steps, batch, 2):
+            raise ValueError(
+                f"locations must be ({steps}, {batch}, 2), got {tuple(locations.shape)}"
+            )
+        if state is None:
+            state = self.initial_state(batch, images.device)
+        keys = ("states", "location", "next_location", "log_prob", "baseline")
+        records: dict[str, list[torch.Tensor]] = {key: [] for key in keys}
+        outputs = []
+        for t in range(steps):
+            state = reset_where(state, starts[t])
+            h, c, loc = state.split([self.hidden, self.hidden, 2], dim=-1)
+            loc = loc.detach()
+            patches = glimpse(images[t], loc, self.patch, self.scales)
+            what = self.what(torch.relu(self.conv(patches)).flatten(1))
+            g = torch.relu(what + self.where(loc))
+            h, c = self.cell(g, (h, c))
+            mu = torch.tanh(self.location(h.detach()))
+            if locations is not None:
+                sample = next_loc = locations[t].detach().to(mu.dtype)
+            elif self.stochastic:
+                sample = mu.detach() + self.loc_std * self._noise(mu)
+                next_loc = sample.clamp(-1.0, 1.0)
+            else:
+                sample = next_loc = mu.detach()
+            log_prob = torch.distributions.Normal(mu, self.loc_std).log_prob(sample).sum(-1)
+            state = torch.cat([h, c, next_loc], dim=-1)
+            outputs.append(h)
+            for key, value in zip(
+                keys,
+                (state, loc, next_loc, log_prob, self.baseline(h.detach()).squeeze(-1)),
+                strict=True,
+            ):
+                records[key].append(value)
+        info = {key: torch.stack(values) for key, values in records.items()}
+        return torch.stack(outputs), state, info

@@ -1,0 +1,237 @@
+"""Network compositions by name: ``kerb train ... net=NAME`` picks encoder + core.
+
+Feed-forward (an encoder whose features go straight to the head):
+
+- ``mlp``: an MLP over the flattened observation (sensor vector or image).
+- ``fusion``: every sensor group (rangefinders, opponents, car state) through its own branch
+  (1-D CNN for arrays, MLP for scalars), fused into one vector (:class:`SensorFusion`).
+- ``cnn``: the 2-D CNN over the egocentric image (pixel envs); on a sensor vector, the same as
+  ``fusion`` (its arrays go through 1-D CNNs).
+
+Recurrent (an encoder, then a core that carries a state across steps):
+
+- ``lstm`` / ``gru``: the ``mlp`` encoder (``cnn`` on images), then an LSTM or GRU (DRQN).
+- ``soft_attention``: DARQN's soft attention over a feature map conditioned on the LSTM state:
+  the CNN map of the image, or on a sensor vector the embeddings of the sensor groups.
+- ``glimpse``: RAM's glimpse network on images: the CNN only sees the glimpse patches, a
+  location network trained with REINFORCE picks where the next glimpse goes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import nn
+
+from kerb.envs.observations import PRESETS, ObservationSpec
+from kerb.nets.attention import GlimpseCore, SoftAttentionCore
+from kerb.nets.cnn import ImageCNN
+from kerb.nets.fusion import SensorFusion, sensor_groups
+from kerb.nets.mlp import MLPEncoder, activation_module
+from kerb.nets.recurrent import RecurrentCore, SequenceEncoder
+
+FEEDFORWARD_NETS = ("mlp", "fusion", "cnn")
+RECURRENT_NETS = ("lstm", "gru", "soft_attention", "glimpse")
+NETS = FEEDFORWARD_NETS + RECURRENT_NETS
+
+
+@dataclass(frozen=True)
+class NetSpec:
+    """What a composition needs besides the observation shape."""
+
+    name: str = "mlp"
+    """One of :data:`NETS`."""
+    hidden: tuple[int, ...] = (128, 128)
+    """Encoder widths: MLP hidden layers; the last one is the feature width of every encoder."""
+    activation: str = "relu"
+    """Hidden activation."""
+    obs_keys: str = "auto"
+    """SCR sensors of a sensor-vector observation, for ``fusion`` and ``soft_attention``: a
+    preset name, comma-separated sensor names, or ``auto`` (the preset of that size)."""
+    rnn_hidden: int = 128
+    """Width of the recurrent state h (an LSTM's state holds h and c)."""
+    glimpse_patch: int = 8
+    """Side of the finest glimpse patch [px]."""
+    glimpse_scales: int = 3
+    """Patches per glimpse, each twice the side of the previous one."""
+    glimpse_loc_std: float = 0.15
+    """Standard deviation of the location policy (in image half-widths)."""
+
+    def __post_init__(self) -> None:
+        if self.name not in NETS:
+            raise ValueError(f"unknown net {self.name!r}; choose one of {', '.join(NETS)}")
+        if not self.hidden or any(h < 1 for h in self.hidden):
+            raise ValueError(f"hidden needs at least one positive width, got {self.hidden}")
+        if self.rnn_hidden < 1 or self.glimpse_patch < 1 or self.glimpse_scales < 1:
+            raise ValueError("rnn_hidden, glimpse_patch and glimpse_scales must be positive")
+        if not self.glimpse_loc_std > 0:
+            raise ValueError(f"glimpse_loc_std must be > 0, got {self.glimpse_loc_std}")
+
+    @property
+    def recurrent(self) -> bool:
+        return self.name in RECURRENT_NETS
+
+
+def is_image(obs_shape: Sequence[int]) -> bool:
+    """True for (H, W, C) image observations, False for sensor vectors."""
+    return len(obs_shape) == 3
+
+
+def observation_keys(spec: NetSpec, obs_size: int) -> str | tuple[str, ...]:
+    """The SCR sensor keys of a sensor vector of ``obs_size`` values (see ``NetSpec.obs_keys``)."""
+    if spec.obs_keys != "auto":
+        keys: str | tuple[str, ...] = spec.obs_keys
+        if spec.obs_keys not in PRESETS:
+            keys = tuple(k.strip() for k in spec.obs_keys.split(",") if k.strip())
+        size = ObservationSpec.from_keys(keys).size
+        if size != obs_size:
+            raise ValueError(f"obs_keys={spec.obs_keys!r} give {size} values, the env {obs_size}")
+        return keys
+    matches = [p for p in PRESETS if ObservationSpec.from_keys(p).size == obs_size]
+    if not matches:
+        raise ValueError(
+            f"no observation preset has {obs_size} values; set obs_keys= to the env's sensors"
+        )
+    return matches[0]
+
+
+class _ImageFeatures(nn.Module):
+    """An :class:`ImageCNN` then a linear layer to ``width`` features."""
+
+    def __init__(self, image_shape: Sequence[int], width: int, activation: str) -> None:
+        super().__init__()
+        self.cnn = ImageCNN(image_shape, activation=activation)
+        self.proj = nn.Sequential(nn.Linear(self.cnn.out_dim, width), activation_module(activation))
+        self.out_dim = int(width)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.proj(self.cnn(obs))
+
+
+class _ImageMap(nn.Module):
+    """The CNN feature map (B, C', H' * W') of images (B, H, W, C)."""
+
+    def __init__(self, image_shape: Sequence[int], activation: str) -> None:
+        super().__init__()
+        self.cnn = ImageCNN(image_shape, activation=activation)
+        c, h, w = self.cnn.map_shape
+        self.channels, self.positions = c, h * w
+        self.out_dim = c * h * w
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.cnn.feature_map(obs).flatten(2)
+
+
+class _GroupTokens(nn.Module):
+    """The sensor-group embeddings of :class:`SensorFusion` as a map (B, embed, groups)."""
+
+    def __init__(self, fusion: SensorFusion) -> None:
+        super().__init__()
+        self.fusion = fusion
+        self.channels, self.positions = fusion.embed_dim, len(fusion.branch_names)
+        self.out_dim = self.channels * self.positions
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.fusion.embeddings(obs).transpose(1, 2)
+
+
+def _fusion(spec: NetSpec, obs_size: int) -> SensorFusion:
+    groups = sensor_groups(observation_keys(spec, obs_size))
+    return SensorFusion(obs_size, groups, out_dim=spec.hidden[-1], activation=spec.activation)
+
+
+def build_encoder(spec: NetSpec, obs_shape: Sequence[int]) -> nn.Module:
+    """The feed-forward encoder of ``spec`` (also the per-step encoder of ``lstm``/``gru``):
+    observations (B, *obs_shape) to features (B, ``out_dim``)."""
+    shape = tuple(int(d) for d in obs_shape)
+    name = spec.name
+    if name in ("lstm", "gru"):
+        name = "cnn" if is_image(shape) else "mlp"
+    if name == "mlp":
+        return MLPEncoder(shape, spec.hidden, spec.activation)
+    if is_image(shape):
+        if name == "fusion":
+            raise ValueError("net=fusion needs a sensor-vector observation; use net=cnn on images")
+        return _ImageFeatures(shape, spec.hidden[-1], spec.activation)
+    if len(shape) != 1:
+        raise ValueError(f"net={spec.name} needs a sensor vector or an image, got shape {shape}")
+    return _fusion(spec, shape[0])
+
+
+def build_recurrent(spec: NetSpec, obs_shape: Sequence[int]) -> tuple[nn.Module, nn.Module]:
+    """(sequence encoder, core) of a recurrent ``spec``: the encoder maps (T, B, *obs_shape) to
+    what the core reads, the core follows the contract of :mod:`kerb.nets.recurrent`."""
+    shape = tuple(int(d) for d in obs_shape)
+    if spec.name in ("lstm", "gru"):
+        enc = build_encoder(spec, shape)
+        return SequenceEncoder(enc), RecurrentCore(enc.out_dim, spec.rnn_hidden, spec.name)
+    if spec.name == "soft_attention":
+        if is_image(shape):
+            mapper: _ImageMap | _GroupTokens = _ImageMap(shape, spec.activation)
+        else:
+            mapper = _GroupTokens(_fusion(spec, shape[0]))
+        core = SoftAttentionCore(mapper.channels, mapper.positions, spec.rnn_hidden)
+        return SequenceEncoder(mapper), core
+    if spec.name == "glimpse":
+        if not is_image(shape):
+            raise ValueError("net=glimpse needs an image observation (kerb/LaneKeepingPixels-v0)")
+        core = GlimpseCore(
+            shape,
+            patch=spec.glimpse_patch,
+            scales=spec.glimpse_scales,
+            glimpse_dim=spec.hidden[-1],
+            hidden=spec.rnn_hidden,
+            loc_std=spec.glimpse_loc_std,
+        )
+        return nn.Identity(), core
+    raise ValueError(f"net={spec.name} is feed-forward; use build_encoder")
+
+
+class RecurrentQNetwork(nn.Module):
+    """``encoder -> core -> Q head`` over time-major sequences: observations (T, B, ...) to
+    Q-values (T, B, num_actions), the final state and the core's per-step info."""
+
+    def __init__(self, encoder: nn.Module, core: nn.Module, head: nn.Module) -> None:
+        super().__init__()
+        self.encoder = encoder
+        self.core = core
+        self.head = head
+
+    @property
+    def state_size(self) -> int:
+        return int(self.core.state_size)
+
+    def initial_state(self, batch_size: int) -> torch.Tensor:
+        return self.core.initial_state(batch_size)
+
+    def forward(
+        self, obs: torch.Tensor, state: torch.Tensor, starts: torch.Tensor, **core_kwargs: Any
+    ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """``core_kwargs`` go to the core (the replayed ``locations`` of a glimpse core)."""
+        y, state, info = self.core(self.encoder(obs), state, starts, **core_kwargs)
+        return self.head(y), state, info
+
+    def step_from(self, obs: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
+        """Q-values (N, num_actions) of single observations (N, ...) each read from its own
+        state (N, state_size), with no episode start in between."""
+        starts = torch.zeros(1, obs.shape[0], dtype=torch.bool)
+        q, _, _ = self.forward(obs.unsqueeze(0), states, starts)
+        return q[0]
+
+
+class RecurrentPolicy(nn.Module):
+    """One decision of a recurrent network, for profiling and export: observations (B, ...) and
+    the state (B, S) to outputs (B, ...) and the next state; the caller resets the state to zero
+    at an episode start."""
+
+    def __init__(self, net: RecurrentQNetwork) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, obs: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        starts = torch.zeros(1, obs.shape[0], dtype=torch.bool)
+        out, state, _ = self.net(obs.unsqueeze(0), state, starts)
+        return out[0], state
