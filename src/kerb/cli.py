@@ -287,6 +287,7 @@ def cmd_render(args: argparse.Namespace) -> int:
         checkpoint=args.checkpoint,
         seed=args.seed,
         max_laps=args.max_laps,
+        attention=args.attention,
     )
     if args.json:
         _print_json(result)
@@ -391,6 +392,9 @@ def build_parser() -> argparse.ArgumentParser:
     rnd.add_argument("--track", default=None, help="default: the run's eval_track")
     rnd.add_argument("--checkpoint", default="latest")
     rnd.add_argument("--max-laps", type=int, default=1)
+    rnd.add_argument(
+        "--attention", action="store_true", help="show the soft attention or glimpse locations"
+    )
     rnd.add_argument("--seed", type=int, default=0)
     rnd.add_argument("--json", action="store_true")
     rnd.set_defaults(func=cmd_render)

@@ -24,11 +24,11 @@ DEMO_ENV: dict[str, Any] = {
     "track": "random",
     "new_track_every": 2000,
     "pedal": True,
-    "speed_limit_kmh": 110.0,
+    "speed_limit_kmh": 90.0,
     "reward_weights": {"speed_limit": 3.0},
 }
 """Training env: a new procedural circuit every 2000 vector steps (never a held-out track), one
-pedal axis, and the default lane-keeping reward plus a penalty for exceeding 110 km/h."""
+pedal axis, and the default lane-keeping reward plus a penalty for exceeding 90 km/h."""
 DEMO_TIME_LIMIT_S = 540.0
 """Training stops after 9 minutes of wall time even if the step budget is not spent."""
 VALIDATION_TRACK = "training"

@@ -26,6 +26,7 @@ def evaluate_tiles(act, num_envs: int = 64) -> float:  # noqa: ANN001
 def small_config(**kw: object) -> DQNConfig:
     base = DQNConfig(
         hidden=(32, 32),
+        lr=1e-3,
         batch_size=64,
         learning_starts=400,
         train_every=2,

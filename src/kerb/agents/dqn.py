@@ -25,7 +25,8 @@ from kerb.agents import common
 from kerb.agents.losses import dqn_loss
 from kerb.buffers.replay import ReplayBuffer
 from kerb.envs.actions import ActionTiling
-from kerb.nets.mlp import ACTIVATIONS, QNetwork, mlp_q_network
+from kerb.nets.compose import FEEDFORWARD_NETS, NetSpec, build_encoder
+from kerb.nets.mlp import ACTIVATIONS, QHead, QNetwork, mlp_q_network
 
 _TILING = ActionTiling()
 
@@ -36,12 +37,17 @@ class DQNConfig:
 
     seed: int = 0
     """Seed of every random draw: weights, epsilon-greedy, replay sampling."""
+    net: str = "mlp"
+    """Feed-forward network (``kerb.nets.compose``): ``mlp``, ``fusion`` (sensor groups) or
+    ``cnn`` (images); recurrent nets train with ``--algo drqn``/``darqn``."""
+    obs_keys: str = "auto"
+    """SCR sensors of the observation vector for ``fusion`` (``auto``: the preset of its size)."""
     hidden: tuple[int, ...] = (128, 128)
     """Widths of the MLP encoder's hidden layers."""
     activation: str = "relu"
     """Hidden activation (see ``kerb.nets.ACTIVATIONS``)."""
-    lr: float = 1e-3
-    """Adam learning rate."""
+    lr: float = 3e-4
+    """Adam learning rate (1e-3 learnt lane keeping, then collapsed to crawling within 10 min)."""
     gamma: float = 0.99
     """Discount per env step (50 Hz: a horizon of about 2 s)."""
     batch_size: int = 256
@@ -101,6 +107,17 @@ class DQNConfig:
         if self.grad_clip is not None and self.grad_clip <= 0:
             raise ValueError(f"grad_clip must be > 0 or None, got {self.grad_clip}")
         ActionTiling(steer=self.steer_tiles, pedal=self.pedal_tiles)  # raises on bad tiles
+        if self.net_spec.recurrent:
+            raise ValueError(
+                f"net={self.net} is recurrent: train it with --algo drqn (or darqn); dqn takes "
+                f"{', '.join(FEEDFORWARD_NETS)}"
+            )
+
+    @property
+    def net_spec(self) -> NetSpec:
+        return NetSpec(
+            name=self.net, hidden=self.hidden, activation=self.activation, obs_keys=self.obs_keys
+        )
 
     @property
     def tiling(self) -> ActionTiling:
@@ -149,9 +166,13 @@ class DQNAgent:
         self.obs_shape = tuple(obs_space.shape)
         self.rng, _ = common.make_generators(cfg.seed)
         with common.seeded_init(cfg.seed):
-            self.q_net: QNetwork = mlp_q_network(
-                self.obs_shape, self.num_actions, cfg.hidden, cfg.activation
-            )
+            if cfg.net == "mlp":
+                self.q_net: QNetwork = mlp_q_network(
+                    self.obs_shape, self.num_actions, cfg.hidden, cfg.activation
+                )
+            else:
+                encoder = build_encoder(cfg.net_spec, self.obs_shape)
+                self.q_net = QNetwork(encoder, QHead(encoder.out_dim, self.num_actions))
         self.target_net = common.frozen_copy(self.q_net)
         self.optimizer = torch.optim.Adam(self.q_net.parameters(), lr=cfg.lr, fused=True)
         capacity = cfg.buffer_size if cfg.replay else max(cfg.train_every, self.num_envs)

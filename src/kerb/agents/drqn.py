@@ -52,6 +52,10 @@ from kerb.nets.recurrent import reset_where
 
 _TILING = ActionTiling()
 
+ATTENTION_KEYS = ("attention", "location")
+"""Per-step core outputs :attr:`DRQNAgent.last_attention` keeps for drawing: soft attention
+weights (B, N) over the feature map positions, or the glimpse location (B, 2) in [-1, 1]."""
+
 
 @dataclass(frozen=True)
 class DRQNConfig:
@@ -252,6 +256,8 @@ class DRQNAgent:
 
     def _reset_acting(self, batch: int) -> None:
         """Fresh acting state for ``batch`` sub-environments, all starting an episode."""
+        self.last_attention: dict[str, np.ndarray] = {}
+        """What the last ``act`` attended to (see :data:`ATTENTION_KEYS`)."""
         self._state = self.q_net.initial_state(batch)
         self._state_in = np.zeros((batch, self.state_size), dtype=np.float32)
         self._starts = np.ones(batch, dtype=np.bool_)
@@ -280,9 +286,10 @@ class DRQNAgent:
         starts = torch.from_numpy(self._starts.copy())
         with torch.no_grad():
             state_in = reset_where(self._state, starts)
-            q, self._state, _ = self.q_net(
+            q, self._state, info = self.q_net(
                 torch.as_tensor(obs).unsqueeze(0), state_in, torch.zeros(1, b, dtype=torch.bool)
             )
+        self.last_attention = {k: info[k][0].numpy() for k in ATTENTION_KEYS if k in info}
         self._state_in = state_in.numpy()
         self._starts[:] = False
         greedy = q[0].argmax(dim=1).numpy().astype(np.int64)

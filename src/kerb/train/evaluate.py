@@ -7,7 +7,7 @@ the env's step limit). The metrics are those of DESIGN.md's ``kerb eval``.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -108,18 +108,31 @@ def make_eval_env(
 
 
 def run_episode(
-    agent: Agent, env: gym.Env, seed: int, *, frame_every: int = 0
+    agent: Agent,
+    env: gym.Env,
+    seed: int,
+    *,
+    frame_every: int = 0,
+    after_act: Callable[[np.ndarray, Any], None] | None = None,
 ) -> tuple[dict[str, Any], list[np.ndarray]]:
-    """Drive one deterministic episode; (per-episode record, frames every ``frame_every``)."""
+    """Drive one deterministic episode; (per-episode record, frames every ``frame_every``).
+    ``after_act(obs, base_env)`` runs after every decision, before the step."""
     from kerb.drive import drive
 
     table = env.tiling.table if agent.discrete else None
     start_episodes = getattr(agent, "start_episodes", None)
     if start_episodes is not None:
         start_episodes(np.ones(1, dtype=np.bool_))
+
+    def controller(obs: np.ndarray, base: Any) -> np.ndarray:
+        action = agent.act(obs[None], explore=False)[0]
+        if after_act is not None:
+            after_act(obs, base)
+        return action
+
     rec = drive(
         env,
-        lambda obs, _env: agent.act(obs[None], explore=False)[0],
+        controller,
         seed=seed,
         record_every=frame_every,
         steer_of=(lambda a: float(table[int(a), 0])) if table is not None else None,
@@ -228,13 +241,28 @@ def render_episode(
     max_laps: int = 1,
     frame_every: int = 4,
     fps: float = 12.0,
+    attention: bool = False,
     factory: AgentFactory | None = None,
 ) -> dict[str, Any]:
     """Drive one deterministic episode of a run's checkpoint and write it as a GIF (the env's
-    ``rgb_array`` frames, every ``frame_every``-th step); the episode record plus ``out``."""
+    ``rgb_array`` frames, every ``frame_every``-th step); the episode record plus ``out``.
+    ``attention``: each frame also shows the egocentric image with what the agent attended to
+    (:mod:`kerb.viz.attention`; ValueError for a run without attention)."""
     from kerb.sim.render import write_gif
+    from kerb.viz.attention import attention_frame, attention_layout
 
     agent, cfg, step = _load(run_dir, checkpoint, factory)
+    layout = attention_layout(agent) if attention else None
+    overlays: list[np.ndarray] = []
+    decisions = [0]
+
+    def draw_attention(obs: np.ndarray, base: Any) -> None:
+        if decisions[0] % frame_every == 0:
+            ego = obs if obs.ndim == 3 else base.task.render_ego()[0]
+            seen = {k: v[0] for k, v in agent.last_attention.items()}
+            overlays.append(attention_frame(base.render(), ego, seen, layout))
+        decisions[0] += 1
+
     track = track or cfg.eval_track
     env = make_eval_env(
         cfg.env_id,
@@ -245,7 +273,11 @@ def render_episode(
         render=True,
     )
     try:
-        record, frames = run_episode(agent, env, seed, frame_every=frame_every)
+        if layout is None:
+            record, frames = run_episode(agent, env, seed, frame_every=frame_every)
+        else:
+            record, _ = run_episode(agent, env, seed, after_act=draw_attention)
+            frames = overlays
         if not frames:
             frames = [env.unwrapped.render()]
     finally:
