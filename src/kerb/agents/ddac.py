@@ -26,7 +26,17 @@ import torch
 from kerb.agents import common
 from kerb.agents.losses import actor_loss, critic_loss
 from kerb.buffers.replay import ReplayBuffer
-from kerb.nets.mlp import ACTIVATIONS, Actor, Critic, mlp_actor, mlp_critic
+from kerb.buffers.sequence import MODES
+from kerb.nets.compose import NetSpec, build_encoder
+from kerb.nets.mlp import (
+    ACTIVATIONS,
+    Actor,
+    ActorHead,
+    Critic,
+    CriticHead,
+    mlp_actor,
+    mlp_critic,
+)
 
 
 @dataclass(frozen=True)
@@ -35,6 +45,20 @@ class DDACConfig:
 
     seed: int = 0
     """Seed of every random draw: weights, exploration noise, smoothing noise, replay."""
+    net: str = "mlp"
+    """Network composition (``kerb.nets.compose``): feed-forward ``mlp``, ``fusion``, ``cnn``;
+    recurrent ``lstm``, ``gru``, ``soft_attention`` (the recurrent DDAC, sequence replay)."""
+    obs_keys: str = "auto"
+    """SCR sensors of the observation vector for ``fusion`` and attention (``auto``: the preset
+    of the observation's size)."""
+    rnn_hidden: int = 128
+    """Width of the recurrent state h (recurrent nets)."""
+    seq_len: int = 16
+    """Learning steps per replayed window (recurrent nets)."""
+    burn_in: int = 0
+    """Steps before them that only warm the recurrent state up (recurrent nets)."""
+    seq_mode: str = "zero"
+    """Windows start from the zero state (``zero``) or the actor's stored state (``stored``)."""
     actor_hidden: tuple[int, ...] = (128, 128)
     """Hidden widths of the actor's MLP encoder."""
     critic_hidden: tuple[int, ...] = (128, 128)
@@ -117,6 +141,55 @@ class DDACConfig:
                 raise ValueError(f"{name} needs at least one positive width, got {widths}")
         if self.grad_clip is not None and self.grad_clip <= 0:
             raise ValueError(f"grad_clip must be > 0 or None, got {self.grad_clip}")
+        if self.net == "glimpse":
+            raise ValueError(
+                "net=glimpse trains its location network with REINFORCE inside Q-learning: "
+                "use --algo darqn net=glimpse"
+            )
+        if self.seq_mode not in MODES:
+            raise ValueError(f"seq_mode must be one of {', '.join(MODES)}, got {self.seq_mode!r}")
+        if self.seq_len < 1 or self.burn_in < 0:
+            raise ValueError(
+                f"need seq_len >= 1 and burn_in >= 0, got {self.seq_len}, {self.burn_in}"
+            )
+        self.actor_spec  # noqa: B018  (validates the network fields)
+
+    def _spec(self, hidden: tuple[int, ...]) -> NetSpec:
+        return NetSpec(
+            name=self.net,
+            hidden=hidden,
+            activation=self.activation,
+            obs_keys=self.obs_keys,
+            rnn_hidden=self.rnn_hidden,
+        )
+
+    @property
+    def actor_spec(self) -> NetSpec:
+        """The actor's network: encoder widths ``actor_hidden``."""
+        return self._spec(self.actor_hidden)
+
+    @property
+    def critic_spec(self) -> NetSpec:
+        """Each critic's encoder (its last ``critic_hidden`` width is the feature width)."""
+        return self._spec(self.critic_hidden)
+
+
+def _actor(cfg: DDACConfig, obs_shape: tuple[int, ...], low: np.ndarray, high: np.ndarray) -> Actor:
+    """The actor of ``cfg.net``: the MLP of TD3, or a fusion/CNN encoder and a tanh head."""
+    if cfg.net == "mlp":
+        return mlp_actor(obs_shape, low, high, cfg.actor_hidden, cfg.activation)
+    encoder = build_encoder(cfg.actor_spec, obs_shape)
+    return Actor(encoder, ActorHead(encoder.out_dim, len(low)), low, high)
+
+
+def _critic(cfg: DDACConfig, obs_shape: tuple[int, ...], action_dim: int) -> Critic:
+    """A critic of ``cfg.net``: [observation, action] into an MLP (TD3's layout), or the
+    fusion/CNN features of the observation concatenated with the action."""
+    if cfg.net == "mlp":
+        return mlp_critic(obs_shape, action_dim, cfg.critic_hidden, cfg.activation)
+    encoder = build_encoder(cfg.critic_spec, obs_shape)
+    head = CriticHead(encoder.out_dim, action_dim, cfg.critic_hidden, cfg.activation)
+    return Critic(encoder, head)
 
 
 class DDACAgent:
@@ -160,13 +233,15 @@ class DDACAgent:
         self.low_t, self.high_t = torch.from_numpy(low), torch.from_numpy(high)
         self.rng, self.torch_rng = common.make_generators(cfg.seed)
         n_critics = 2 if cfg.twin_critics else 1
-        with common.seeded_init(cfg.seed):
-            self.actor: Actor = mlp_actor(
-                self.obs_shape, low, high, cfg.actor_hidden, cfg.activation
+        if cfg.actor_spec.recurrent:
+            raise ValueError(
+                f"net={cfg.net} is recurrent: build the agent with kerb.agents.registry "
+                "(RecurrentDDACAgent)"
             )
+        with common.seeded_init(cfg.seed):
+            self.actor: Actor = _actor(cfg, self.obs_shape, low, high)
             self.critics: list[Critic] = [
-                mlp_critic(self.obs_shape, a_dim, cfg.critic_hidden, cfg.activation)
-                for _ in range(n_critics)
+                _critic(cfg, self.obs_shape, a_dim) for _ in range(n_critics)
             ]
         if cfg.initial_action:
             self._set_initial_action(np.asarray(cfg.initial_action, dtype=np.float32))
