@@ -94,17 +94,30 @@ def main() -> None:
     parser.add_argument("--algos", nargs="+", default=list(ALGOS), choices=ALGOS)
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     parser.add_argument("--keep-runs", type=Path, default=None)
+    parser.add_argument(
+        "--combine", nargs="+", type=Path, default=None,
+        help="merge result files of the same budget (seeds run in parallel) instead of training",
+    )  # fmt: skip
     args = parser.parse_args()
-    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     runs: dict[str, list[dict[str, Any]]] = {a: [] for a in args.algos}
-    with tempfile.TemporaryDirectory() as tmp:
-        root = args.keep_runs or Path(tmp)
-        for seed in seeds:
-            for algo in args.algos:
-                row = run(algo, seed, args.steps, args.episodes, root / f"{algo}_seed{seed}")
-                runs[algo].append({"seed": seed, **row})
-                print(json.dumps({"algo": algo, "seed": seed, "score_laps": row["score_laps"],
-                                  "wall_time_s": row["wall_time_s"]}), flush=True)  # fmt: skip
+    if args.combine:
+        for path in args.combine:
+            part = json.loads(path.read_text())
+            if part["steps"] != args.steps:
+                raise SystemExit(f"{path}: budget {part['steps']} steps, not {args.steps}")
+            for algo, rows in part["runs"].items():
+                runs.setdefault(algo, []).extend(rows)
+        seeds = sorted({r["seed"] for rows in runs.values() for r in rows})
+    else:
+        seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+        with tempfile.TemporaryDirectory() as tmp:
+            root = args.keep_runs or Path(tmp)
+            for seed in seeds:
+                for algo in args.algos:
+                    row = run(algo, seed, args.steps, args.episodes, root / f"{algo}_seed{seed}")
+                    runs[algo].append({"seed": seed, **row})
+                    line = {"algo": algo, "seed": seed, "score_laps": row["score_laps"]}
+                    print(json.dumps({**line, "wall_time_s": row["wall_time_s"]}), flush=True)
     scores = {a: [r["score_laps"] for r in rows] for a, rows in runs.items()}
     result: dict[str, Any] = {
         "env_id": ENV_ID,

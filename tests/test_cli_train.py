@@ -108,3 +108,23 @@ def test_sigint_saves_a_checkpoint_and_resume_finishes(capsys, tmp_path) -> None
     assert json.loads(text)["resumed_from"] == stopped
     steps = [r["step"] for r in read_metrics(out)]
     assert steps == sorted(set(steps)) and steps[-1] == stopped + 600
+
+
+def test_recurrent_ddac_train_eval_resume(capsys: pytest.CaptureFixture, tmp_path) -> None:
+    out = tmp_path / "run"
+    code, text, err = run(capsys, "train", "--algo", "ddac", "--env", "kerb/LaneKeepingFlicker-v0",
+                          "--steps", 1500, "--seed", 1, "--out", out, "--json", *FAST,
+                          "eval_every=0", "net=lstm", "rnn_hidden=16", "seq_len=4", "burn_in=2",
+                          "seq_mode=stored", "actor_hidden=16", "critic_hidden=16")  # fmt: skip
+    assert code == 0, err
+    summary = json.loads(text)
+    assert summary["steps"] == 1500 and summary["algo"] == "ddac"
+    code, text, err = run(capsys, "eval", out, "--track", "oval", "--episodes", 1, "--json")
+    assert code == 0, err
+    result = json.loads(text)
+    assert result["checkpoint_step"] == 1500 and isinstance(result["mean_return"], float)
+    code, text, err = run(capsys, "train", "--resume", out, "--steps", 2000, "--json")
+    assert code == 0, err
+    assert json.loads(text)["resumed_from"] == 1500
+    steps = [r["step"] for r in read_metrics(out)]
+    assert steps == sorted(set(steps)) and steps[-1] == 2000

@@ -1,4 +1,7 @@
-"""Algorithm names -> (config class, agent class), and agents built from ``key=value`` overrides.
+"""Algorithm names -> (config class, agent factory), and agents built from ``key=value``
+overrides. An agent factory is an agent class or a function with its signature,
+``(obs_space, action_space, config, num_envs) -> Agent`` (``ddac`` picks the feed-forward or the
+recurrent DDAC by ``net``).
 
 ``kerb train --algo NAME key=value ...`` goes through :func:`make_agent`: each override is
 converted to its config field's type (int, float, bool, str, ``X | None``, tuples written as
@@ -11,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 import types
 import typing
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -20,20 +23,41 @@ from kerb.agents.base import Agent
 from kerb.agents.ddac import DDACAgent, DDACConfig
 from kerb.agents.dqn import DQNAgent, DQNConfig
 from kerb.agents.drqn import DARQNAgent, DARQNConfig, DRQNAgent, DRQNConfig
+from kerb.agents.recurrent_ddac import RecurrentDDACAgent
 from kerb.agents.tabular import QLearningAgent, QLearningConfig
 
-ALGOS: dict[str, tuple[type, type]] = {
+AgentFactory = Callable[..., Agent]
+"""An agent class, or a function with its signature: (obs_space, action_space, config,
+num_envs) -> Agent."""
+
+
+def ddac_agent(
+    obs_space: gym.Space,
+    action_space: gym.Space,
+    config: DDACConfig | None = None,
+    num_envs: int = 1,
+) -> DDACAgent | RecurrentDDACAgent:
+    """``--algo ddac``: :class:`DDACAgent` for a feed-forward ``net`` (mlp, fusion, cnn),
+    :class:`RecurrentDDACAgent` for a recurrent one (lstm, gru, soft_attention)."""
+    cfg = config or DDACConfig()
+    if cfg.actor_spec.recurrent:
+        return RecurrentDDACAgent(obs_space, action_space, cfg, num_envs)
+    return DDACAgent(obs_space, action_space, cfg, num_envs)
+
+
+ALGOS: dict[str, tuple[type, AgentFactory]] = {
     "qlearning": (QLearningConfig, QLearningAgent),
     "dqn": (DQNConfig, DQNAgent),
-    "ddac": (DDACConfig, DDACAgent),
+    "ddac": (DDACConfig, ddac_agent),
     "drqn": (DRQNConfig, DRQNAgent),
     "darqn": (DARQNConfig, DARQNAgent),
 }
 """Every algorithm ``kerb train --algo`` knows; :func:`register_algo` adds more."""
 
 
-def register_algo(name: str, config_cls: type, agent_cls: type) -> None:
-    """Add an algorithm under ``name``; the config class must be a dataclass."""
+def register_algo(name: str, config_cls: type, agent_cls: AgentFactory) -> None:
+    """Add an algorithm under ``name``; the config class must be a dataclass, ``agent_cls`` an
+    agent class or factory function (see :data:`AgentFactory`)."""
     if not dataclasses.is_dataclass(config_cls):
         raise TypeError(f"the config of {name!r} must be a dataclass, got {config_cls!r}")
     if name in ALGOS and ALGOS[name] != (config_cls, agent_cls):

@@ -130,6 +130,8 @@ class _GroupTokens(nn.Module):
 
     def __init__(self, fusion: SensorFusion) -> None:
         super().__init__()
+        # The attention stage replaces the fusion layer: only the branch embeddings are used.
+        fusion.fuse = nn.Identity()
         self.fusion = fusion
         self.channels, self.positions = fusion.embed_dim, len(fusion.branch_names)
         self.out_dim = self.channels * self.positions
