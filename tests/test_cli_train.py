@@ -128,3 +128,22 @@ def test_recurrent_ddac_train_eval_resume(capsys: pytest.CaptureFixture, tmp_pat
     assert json.loads(text)["resumed_from"] == 1500
     steps = [r["step"] for r in read_metrics(out)]
     assert steps == sorted(set(steps)) and steps[-1] == 2000
+
+
+@pytest.mark.parametrize("algo", ["dagger", "bc"])
+def test_apprenticeship_trains_with_the_pcontroller(capsys, tmp_path, algo: str) -> None:
+    out = tmp_path / algo
+    code, text, err = run(capsys, "train", "--algo", algo, "--expert", "pcontroller", "--env",
+                          "kerb/LaneKeeping-v0", "--steps", 1600, "--out", out, "--json",
+                          "num_envs=2", "eval_every=0", "checkpoint_every_s=0", "env.track=oval",
+                          "rounds=2", "round_steps=800", "hidden=16", "epochs=5")  # fmt: skip
+    assert code == 0, err
+    assert json.loads(text)["steps"] == 1600
+    metrics = [m for m in read_metrics(out) if "charts/expert_share" in m]
+    shares = [m["charts/expert_share"] for m in metrics]
+    assert shares[0] == 1.0 and (shares[-1] == 1.0 if algo == "bc" else shares[-1] < 0.2)
+    code, text, err = run(capsys, "eval", out, "--track", "oval", "--max-laps", 1, "--json")
+    assert code == 0, err
+    assert json.loads(text)["checkpoint_step"] == 1600
+    code, _, err = run(capsys, "train", "--resume", out, "--expert", "pcontroller")
+    assert code == 2 and "--expert" in err

@@ -168,7 +168,9 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     progress = not args.no_progress
     if args.resume is not None:
-        given = [f for f in ("algo", "env", "out", "seed") if getattr(args, f) is not None]
+        given = [
+            f for f in ("algo", "env", "out", "seed", "expert") if getattr(args, f) is not None
+        ]
         if given or args.overrides:
             extra = [f"--{f}" for f in given] + list(args.overrides)
             raise ConfigError(
@@ -193,6 +195,10 @@ def cmd_train(args: argparse.Namespace) -> int:
             fields["steps"] = default_steps(args.algo, args.env)
         if args.seed is not None:
             fields["seed"] = args.seed
+        if args.expert is not None:
+            if "expert" in agent:
+                raise ConfigError("expert is given both as --expert and as expert=")
+            agent["expert"] = args.expert
         cfg = make_train_config(args.algo, args.env, fields, env)
         summary = train(cfg, agent, args.out, progress=progress)
     if args.json:
@@ -358,6 +364,9 @@ def build_parser() -> argparse.ArgumentParser:
     trn.add_argument("--seed", type=int, default=None)
     trn.add_argument("--out", type=Path, default=None, help="new run directory")
     trn.add_argument("--resume", type=Path, default=None, metavar="DIR", help="continue a run")
+    trn.add_argument(
+        "--expert", default=None, help="demonstrator of bc/dagger (pcontroller, the default)"
+    )
     trn.add_argument("--no-progress", action="store_true", help="no progress bar")
     trn.add_argument("--json", action="store_true")
     trn.add_argument(

@@ -20,6 +20,7 @@ from typing import Any
 import gymnasium as gym
 
 from kerb.agents.base import Agent
+from kerb.agents.dagger import BCAgent, CloningConfig, DAggerAgent, DAggerConfig
 from kerb.agents.ddac import DDACAgent, DDACConfig
 from kerb.agents.dqn import DQNAgent, DQNConfig
 from kerb.agents.drqn import DARQNAgent, DARQNConfig, DRQNAgent, DRQNConfig
@@ -51,6 +52,8 @@ ALGOS: dict[str, tuple[type, AgentFactory]] = {
     "ddac": (DDACConfig, ddac_agent),
     "drqn": (DRQNConfig, DRQNAgent),
     "darqn": (DARQNConfig, DARQNAgent),
+    "bc": (CloningConfig, BCAgent),
+    "dagger": (DAggerConfig, DAggerAgent),
 }
 """Every algorithm ``kerb train --algo`` knows; :func:`register_algo` adds more."""
 

@@ -35,6 +35,18 @@ DEFAULT_STEPS: dict[str, dict[str, int]] = {
         "kerb/Traffic-v0": 500_000,
         "kerb/LaneKeepingFlicker-v0": 500_000,
     },
+    "dagger": {
+        "kerb/LaneKeeping-v0": 160_000,
+        "kerb/LaneKeepingPixels-v0": 160_000,
+        "kerb/Traffic-v0": 160_000,
+        "kerb/LaneKeepingFlicker-v0": 160_000,
+    },
+    "bc": {
+        "kerb/LaneKeeping-v0": 160_000,
+        "kerb/LaneKeepingPixels-v0": 160_000,
+        "kerb/Traffic-v0": 160_000,
+        "kerb/LaneKeepingFlicker-v0": 160_000,
+    },
     "ddac": {
         "kerb/LaneKeeping-v0": 200_000,
         "kerb/LaneKeepingPixels-v0": 400_000,

@@ -255,6 +255,11 @@ class _Trainer:
             )
         if run is not None:
             check_agent_config(run, self.agent, out)
+        bind_expert = getattr(self.agent, "bind_expert", None)
+        if bind_expert is not None:
+            from kerb.agents.dagger import expert_source
+
+            bind_expert(expert_source(self.agent.config.expert, venv))
         if self.agent.discrete:
             venv = TiledVectorActions(venv, action_tiling(self.agent))
         self.venv = venv

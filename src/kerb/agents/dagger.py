@@ -1,0 +1,297 @@
+"""The paper's apprenticeship learning as a training-loop agent: DAgger with the epsilon schedule
+(``--algo dagger``) and behaviour cloning from the same number of expert labels (``--algo bc``).
+
+Training runs in ``rounds`` of ``round_steps`` env transitions. In round i the demonstrator
+(the P-controller, reading the SCR sensors of every sub-environment) acts with probability
+epsilon_i and the regression network otherwise (:func:`kerb.agents.imitation.mixed_actions`);
+every visited state is labelled with the demonstrator's action, whoever acted. At the end of
+each round the network is refit on all labels so far (:func:`train_regression`, early stopping
+on a held-out split). DAgger lowers epsilon from 1 to 0 (linear or exponential): in its last
+round the network drives alone while the demonstrator only labels. BC keeps epsilon at 1: the
+demonstrator drives throughout, so the network only ever sees the demonstrator's states.
+
+The training loop binds the demonstrator (:meth:`DAggerAgent.bind_expert`); evaluation uses the
+network alone.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import ClassVar
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from kerb.agents import common
+from kerb.agents.imitation import (
+    BCConfig,
+    DAggerAggregate,
+    MixingSchedule,
+    mixed_actions,
+    predict_actions,
+    train_regression,
+)
+from kerb.nets.mlp import mlp_actor
+
+EXPERTS = ("pcontroller",)
+"""Demonstrators ``--expert`` accepts."""
+SCHEDULES = ("linear", "exponential", "expert")
+
+
+@dataclass(frozen=True)
+class DAggerConfig:
+    """Hyper-parameters of :class:`DAggerAgent` (``kerb train --algo dagger key=value``)."""
+
+    seed: int = 0
+    """Seed of the mixing draws, the validation split and the network's weights."""
+    expert: str = "pcontroller"
+    """The demonstrator (``--expert``)."""
+    rounds: int = 8
+    """Rounds of data collection, each followed by a refit."""
+    round_steps: int = 20_000
+    """Env transitions (over all sub-environments) per round."""
+    schedule: str = "linear"
+    """Epsilon per round: ``linear`` or ``exponential`` from 1 to 0, or ``expert`` (always 1:
+    behaviour cloning)."""
+    decay: float = 0.5
+    """Per-round factor of the exponential schedule."""
+    hidden: tuple[int, ...] = (64, 64)
+    """Hidden widths of the regression network."""
+    lr: float = 1e-3
+    """AdamW learning rate of each refit."""
+    batch_size: int = 256
+    """Labels per gradient step."""
+    epochs: int = 30
+    """Most epochs per refit."""
+    val_fraction: float = 0.1
+    """Share of the labels held out for early stopping."""
+    patience: int = 4
+    """Epochs without a better validation loss before a refit stops."""
+    weight_decay: float = 0.0
+    """AdamW weight decay."""
+
+    def __post_init__(self) -> None:
+        if self.expert not in EXPERTS:
+            raise ValueError(f"unknown expert {self.expert!r}; choose one of {', '.join(EXPERTS)}")
+        if self.schedule not in SCHEDULES:
+            raise ValueError(
+                f"schedule must be one of {', '.join(SCHEDULES)}, got {self.schedule!r}"
+            )
+        if self.rounds < 2 or self.round_steps < 1:
+            raise ValueError(f"need rounds >= 2 and round_steps >= 1, got {self.rounds}, "
+                             f"{self.round_steps}")  # fmt: skip
+        self.bc  # noqa: B018  (validates the regression fields)
+        if self.schedule != "expert":
+            self.mixing  # noqa: B018
+
+    @property
+    def bc(self) -> BCConfig:
+        """The refit's settings."""
+        return BCConfig(
+            hidden=self.hidden, lr=self.lr, batch_size=self.batch_size, epochs=self.epochs,
+            val_fraction=self.val_fraction, patience=self.patience, seed=self.seed,
+            weight_decay=self.weight_decay,
+        )  # fmt: skip
+
+    @property
+    def mixing(self) -> MixingSchedule:
+        return MixingSchedule(self.rounds, self.schedule, self.decay)
+
+    def epsilon(self, round_index: int) -> float:
+        """Probability that the demonstrator acts in round ``round_index``."""
+        return 1.0 if self.schedule == "expert" else self.mixing(round_index)
+
+
+@dataclass(frozen=True)
+class CloningConfig(DAggerConfig):
+    """:class:`DAggerConfig` with the demonstrator driving throughout: behaviour cloning."""
+
+    schedule: str = "expert"
+    """``expert``: epsilon stays 1 (see :class:`DAggerConfig`)."""
+
+
+def expert_source(name: str, venv: object) -> Callable[[], np.ndarray]:
+    """The demonstrator ``name`` driving a kerb vector env: its actions (B, A) in the env's
+    action space for the current states, from the SCR sensors (the P-controller keeps the
+    env's speed limit, 90 km/h when the env has none)."""
+    from kerb.agents.demos import DEFAULT_SPEED_LIMIT_KMH, expert_to_env_actions
+    from kerb.agents.experts import PController, PControllerConfig
+
+    if name not in EXPERTS:
+        raise ValueError(f"unknown expert {name!r}; choose one of {', '.join(EXPERTS)}")
+    task_config = venv.task.config
+    limit = task_config.speed_limit_kmh
+    limit = limit if limit and math.isfinite(limit) else DEFAULT_SPEED_LIMIT_KMH
+    expert = PController(
+        PControllerConfig(speed_limit_kmh=limit), track_angles_deg=task_config.track_angles_deg
+    )
+    pedal = bool(task_config.pedal)
+
+    def actions() -> np.ndarray:
+        return expert_to_env_actions(expert.act(venv.scr_sensors()), pedal=pedal)
+
+    return actions
+
+
+class DAggerAgent:
+    """DAgger / behaviour cloning on B sub-environments (see the module docstring)."""
+
+    algo: ClassVar[str] = "dagger"
+    discrete: ClassVar[bool] = False
+
+    def __init__(
+        self,
+        obs_space: gym.Space,
+        action_space: gym.Space,
+        config: DAggerConfig | None = None,
+        num_envs: int = 1,
+    ) -> None:
+        self.config = cfg = config or DAggerConfig()
+        if not isinstance(obs_space, gym.spaces.Box) or not isinstance(
+            action_space, gym.spaces.Box
+        ):
+            raise ValueError(f"{self.algo} needs Box observations and actions, got "
+                             f"{obs_space} and {action_space}")  # fmt: skip
+        self.num_envs = int(num_envs)
+        self.obs_shape = tuple(obs_space.shape)
+        self.low = np.asarray(action_space.low, dtype=np.float32)
+        self.high = np.asarray(action_space.high, dtype=np.float32)
+        self.rng, _ = common.make_generators(cfg.seed)
+        with common.seeded_init(cfg.seed):
+            self.model = mlp_actor(self.obs_shape, self.low, self.high, cfg.hidden)
+        self.labels = DAggerAggregate(self.obs_shape, int(self.low.shape[0]))
+        self._expert: Callable[[], np.ndarray] | None = None
+        self.env_steps = 0
+        """Transitions observed (summed over sub-environments)."""
+        self.round = 0
+        """The current round (== ``rounds`` once training is complete)."""
+        self.refits = 0
+        self._round_expert = 0
+        self._round_steps = 0
+
+    def bind_expert(self, expert_actions: Callable[[], np.ndarray]) -> None:
+        """The demonstrator's actions (B, A) in env units for the sub-environments' current
+        states (the training loop binds the P-controller on the vector env's SCR sensors)."""
+        self._expert = expert_actions
+
+    @property
+    def epsilon(self) -> float:
+        return self.config.epsilon(min(self.round, self.config.rounds - 1))
+
+    def start_episodes(self, starts: np.ndarray) -> None:
+        """Nothing to reset: the network keeps no state between steps."""
+
+    def act(self, obs: np.ndarray, *, explore: bool) -> np.ndarray:
+        """The network's actions; while training (``explore``), each sub-environment's action is
+        the demonstrator's with probability epsilon, and its state gets the expert label."""
+        model = predict_actions(self.model, obs)
+        if not explore:
+            return model
+        if self._expert is None:
+            raise ValueError(f"{self.algo} needs a demonstrator: train with --expert pcontroller")
+        expert = np.asarray(self._expert(), dtype=np.float32)
+        if expert.shape != model.shape:
+            raise ValueError(f"expert actions {expert.shape}, the policy's {model.shape}")
+        actions, used = mixed_actions(expert, model, self.epsilon, self.rng)
+        self.labels.append(np.asarray(obs), np.clip(expert, self.low, self.high), self.round)
+        self._round_expert += int(used.sum())
+        return actions.astype(np.float32)
+
+    def observe(
+        self,
+        obs: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        next_obs: np.ndarray,
+        terminated: np.ndarray,
+        truncated: np.ndarray,
+    ) -> None:
+        """Count the transitions of the round (the labels were taken in ``act``)."""
+        b = len(obs)
+        self.env_steps += b
+        self._round_steps += b
+
+    def update(self) -> dict[str, float]:
+        """At the end of a round: refit the network on every label; metrics of the round."""
+        cfg = self.config
+        if self.round >= cfg.rounds or self._round_steps < cfg.round_steps:
+            return {}
+        obs, labels = self.labels.as_arrays()
+        model, history = train_regression(obs, labels, cfg.bc, self.low, self.high)
+        self.model.load_state_dict(model.state_dict())
+        metrics = {
+            "charts/epsilon": self.epsilon,
+            "charts/expert_share": self._round_expert / max(self._round_steps, 1),
+            "charts/labels": float(len(self.labels)),
+            "charts/round": float(self.round),
+            "losses/bc_train": float(history.train_loss[history.best_epoch]),
+            "losses/bc_val": float(history.best_val_loss),
+            "charts/updates": float(self.refits + 1),
+        }
+        self.round += 1
+        self.refits += 1
+        self._round_expert = 0
+        self._round_steps = 0
+        return metrics
+
+    def policy(self) -> torch.nn.Module:
+        """The regression network: observations (B, ...) -> actions (B, A) in the box."""
+        return self.model
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """The network, counters and the mixing generator, as flat tensors."""
+        state = common.module_state(self.model, "model")
+        state["counters"] = torch.tensor(
+            [self.env_steps, self.round, self.refits, self._round_expert, self._round_steps],
+            dtype=torch.int64,
+        )
+        state["rng"] = common.generator_state_tensor(self.rng)
+        return state
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        """Restore :meth:`state_dict`; a missing key or a shape mismatch raises ValueError."""
+        weights = common.check_module_state(self.model, state, "model")
+        common.check_entry_shape(state, "counters", (5,))
+        common.check_entry_shape(state, "rng", (6,))
+        self.model.load_state_dict(weights)
+        c = [int(v) for v in state["counters"]]
+        self.env_steps, self.round, self.refits, self._round_expert, self._round_steps = c
+        common.set_generator_state_tensor(self.rng, state["rng"])
+
+    def buffer_state(self) -> dict[str, np.ndarray]:
+        """The labels collected so far (observations, expert actions, rounds)."""
+        obs, labels = self.labels.as_arrays()
+        return {"obs": obs, "labels": labels, "rounds": self.labels.rounds}
+
+    def load_buffer_state(self, state: dict[str, np.ndarray]) -> None:
+        """Restore :meth:`buffer_state`."""
+        for key in ("obs", "labels", "rounds"):
+            if key not in state:
+                raise ValueError(f"label store has no entry {key!r}")
+        self.labels = DAggerAggregate(self.obs_shape, int(self.low.shape[0]))
+        obs, labels, rounds = state["obs"], state["labels"], state["rounds"]
+        for r in np.unique(rounds):
+            sel = rounds == r
+            self.labels.append(obs[sel], labels[sel], int(r))
+
+    def __repr__(self) -> str:
+        n_params = sum(math.prod(p.shape) for p in self.model.parameters())
+        return f"{type(self).__name__}(params={n_params}, config={self.config})"
+
+
+class BCAgent(DAggerAgent):
+    """Behaviour cloning: the demonstrator drives every round (``--algo bc``)."""
+
+    algo: ClassVar[str] = "bc"
+
+    def __init__(
+        self,
+        obs_space: gym.Space,
+        action_space: gym.Space,
+        config: DAggerConfig | None = None,
+        num_envs: int = 1,
+    ) -> None:
+        super().__init__(obs_space, action_space, config or CloningConfig(), num_envs)
