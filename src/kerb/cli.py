@@ -263,6 +263,37 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_demos_record(args: argparse.Namespace) -> int:
+    from kerb.agents.demos import record_expert
+    from kerb.train.config import split_overrides
+
+    if not args.expert:
+        raise ValueError("kerb demos record: only --expert (the P-controller) can drive for now")
+    fields, env, agent = split_overrides([f"env.{o}" for o in args.env_options])
+    data = record_expert(
+        args.env, args.episodes, args.seed, env_kwargs=env, max_steps=args.max_steps,
+        speed_limit_kmh=args.speed_limit,
+    )  # fmt: skip
+    path = data.save(args.out)
+    result = {
+        "out": str(path),
+        "env_id": args.env,
+        "episodes": data.num_episodes,
+        "steps": data.num_steps,
+        "obs_shape": list(data.obs_shape),
+        "action_shape": list(data.action_shape),
+        "mean_reward": float(data.rewards.mean()),
+    }
+    if args.json:
+        _print_json(result)
+    else:
+        print(
+            f"recorded {data.num_episodes} episode(s), {data.num_steps:,} steps of the "
+            f"P-controller on {args.env} -> {path}"
+        )
+    return 0
+
+
 def cmd_profile(args: argparse.Namespace) -> int:
     from kerb.train.profile import profile_run
 
@@ -388,6 +419,20 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--json", action="store_true")
     ev.set_defaults(func=cmd_eval)
+
+    demos = sub.add_parser("demos", help="demonstration datasets")
+    demos_sub = demos.add_subparsers(dest="demos_cmd", required=True)
+    rec = demos_sub.add_parser("record", help="record the P-controller's driving")
+    rec.add_argument("--expert", action="store_true", help="the P-controller drives")
+    rec.add_argument("--env", default="kerb/LaneKeeping-v0")
+    rec.add_argument("--episodes", type=int, default=5)
+    rec.add_argument("--seed", type=int, default=0)
+    rec.add_argument("--max-steps", type=int, default=None, help="per episode")
+    rec.add_argument("--speed-limit", type=float, default=None, help="km/h (default: the env's)")
+    rec.add_argument("--out", type=Path, required=True)
+    rec.add_argument("--json", action="store_true")
+    rec.add_argument("env_options", nargs="*", metavar="KEY=VALUE", help="env options (track=...)")
+    rec.set_defaults(func=cmd_demos_record)
 
     prof = sub.add_parser("profile", help="compute cost of one decision of a run's policy")
     prof.add_argument("run_dir", type=Path)
