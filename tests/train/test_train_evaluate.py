@@ -73,9 +73,11 @@ def test_evaluate_the_expert_gives_sane_driving_metrics() -> None:
 
 def test_plot_writes_a_png(run_dirs, tmp_path) -> None:
     out = tmp_path / "curves.png"
-    result = plot_curves(run_dirs, out)
+    # Throughput is logged by every run (an episode return only once an episode ends).
+    result = plot_curves(run_dirs, out, metric="charts/steps_per_s")
     assert out.read_bytes()[:8] == PNG
     assert sorted(g["runs"] for g in result["groups"]) == [1, 2]
+    plot_curves(run_dirs, tmp_path / "returns.png")
     plot_curves(run_dirs[:1], tmp_path / "t.png", metric="losses/td", x="wall_time_s")
     with pytest.raises(ValueError, match="no run has logged"):
         plot_curves(run_dirs, tmp_path / "x.png", metric="charts/nope")
@@ -99,3 +101,8 @@ def test_logger_merges_a_step_and_cuts_back_on_resume(tmp_path) -> None:
     assert [r["step"] for r in read_metrics(tmp_path)] == [10, 20, 25]
     with pytest.raises(ValueError, match="exists already"):
         Logger(tmp_path, tensorboard=False)
+
+
+def test_evaluating_on_an_env_with_other_observations_is_a_named_error(run_dirs) -> None:
+    with pytest.raises(ValueError, match=r"shape \(29,\).*kerb/Traffic-v0 gives \(65,\)"):
+        evaluate(run_dirs[0], env_id="kerb/Traffic-v0", track="oval", max_laps=1)

@@ -107,6 +107,17 @@ def make_eval_env(
     return env
 
 
+def check_observations(agent: Agent, env: gym.Env, env_id: str | None) -> None:
+    """ValueError when ``env``'s observations do not have the shape the agent was built for."""
+    expected = getattr(agent, "obs_shape", None)
+    got = tuple(env.observation_space.shape or ())
+    if expected is not None and tuple(expected) != got:
+        raise ValueError(
+            f"the policy reads observations of shape {tuple(expected)}, but {env_id or 'the env'} "
+            f"gives {got}: evaluate on the env it was trained on (or one with its observations)"
+        )
+
+
 def run_episode(
     agent: Agent,
     env: gym.Env,
@@ -214,6 +225,7 @@ def evaluate(
             env_id, env_kwargs=env_kwargs, track=track, max_laps=max_laps, agent=agent
         )
     try:
+        check_observations(agent, env, env_id)
         records = [run_episode(agent, env, seed + i)[0] for i in range(episodes)]
     finally:
         if own_env:
