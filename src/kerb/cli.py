@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 from kerb.fileio import atomic_write_text
 from kerb.sim.track import TrackError
@@ -155,6 +156,36 @@ def _fmt(x: object, spec: str = ".2f") -> str:
     return "-" if x is None else format(x, spec)
 
 
+IRL = "irl"
+
+
+def _irl(cfg: Any, options: Any, out: Path, args: argparse.Namespace, progress: bool) -> int:
+    """``kerb train --algo irl``: the IRL driver (not a single-agent training loop)."""
+    from kerb.agents.registry import config_from_overrides
+    from kerb.train.irl_driver import IRLConfig, irl_train
+
+    irl = config_from_overrides(IRLConfig, IRL, {k: _plain(v) for k, v in dict(options).items()})
+    log = irl_train(cfg, irl, out, progress=progress)
+    if args.json:
+        _print_json(log)
+    else:
+        print(
+            f"IRL: {len(log['iterations'])} RL problem(s), margins "
+            f"{', '.join(f'{m:.2f}' for m in log['margins'])}, converged: {log['converged']}"
+        )
+        weights = dict(zip(log["features"], log["learnt_weights"], strict=True))
+        print("  learnt reward weights: " + ", ".join(f"{k} {v:+.3f}" for k, v in weights.items()))
+        print(f"  closest to the expert: {log['closest_run_dir']} (kerb eval it)")
+    return 0
+
+
+def _plain(value: Any) -> Any:
+    """A config value read back from YAML as the string the overrides parser takes."""
+    if isinstance(value, list | tuple):
+        return ",".join(str(v) for v in value)
+    return value
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from kerb.train.config import (
         ConfigError,
@@ -177,9 +208,12 @@ def cmd_train(args: argparse.Namespace) -> int:
                 f"kerb train --resume takes only --steps (got {' '.join(extra)}); "
                 "the run's config.yaml holds the rest"
             )
+        run = read_run_config(args.resume)
+        if run.train.algo == IRL:
+            return _irl(run.train, run.agent, args.resume, args, progress)
         cfg = None
         if args.steps is not None:
-            cfg = with_steps(read_run_config(args.resume).train, args.steps)
+            cfg = with_steps(run.train, args.steps)
         summary = train(cfg, None, args.resume, resume=True, progress=progress)
     else:
         missing = [f"--{f}" for f in ("algo", "env", "out") if getattr(args, f) is None]
@@ -189,6 +223,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         for flag in ("steps", "seed"):
             if flag in fields and getattr(args, flag) is not None:
                 raise ConfigError(f"{flag} is given both as --{flag} and as {flag}=")
+        if args.algo == IRL:
+            if args.expert is not None:
+                agent["expert"] = args.expert
+            fields.setdefault("steps", 1)
+            cfg = make_train_config(IRL, args.env, fields, env)
+            return _irl(cfg, agent, args.out, args, progress)
         if args.steps is not None:
             fields["steps"] = args.steps
         elif "steps" not in fields:

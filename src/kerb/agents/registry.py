@@ -153,6 +153,14 @@ def make_config(algo: str, overrides: Mapping[str, Any] | None = None) -> Any:
     if algo not in ALGOS:
         raise ValueError(f"unknown algorithm {algo!r}; choose one of {', '.join(sorted(ALGOS))}")
     config_cls, _ = ALGOS[algo]
+    return config_from_overrides(config_cls, algo, overrides)
+
+
+def config_from_overrides(
+    config_cls: type, name: str, overrides: Mapping[str, Any] | None = None
+) -> Any:
+    """``config_cls()`` with ``overrides`` converted to its field types (``name`` in errors)."""
+    algo = name
     types_ = config_fields(config_cls)
     parsed: dict[str, Any] = {}
     for key, value in (overrides or {}).items():

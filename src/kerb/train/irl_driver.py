@@ -1,0 +1,192 @@
+"""``kerb train --algo irl``: apprenticeship learning via inverse RL (Abbeel and Ng 2004,
+projection method) with DDAC as the RL solver, on the simulator's named reward terms.
+
+The reward is linear in state features: the env's own reward terms ``speed_along`` (progress
+along the track), ``off_centre`` (speed times distance from the lane centre), ``lateral_speed``
+(speed across the track axis: the heading error), ``speed_limit`` (speed over the limit) and
+``off_track``, so the env computes ``w . phi`` natively (``reward_weights``). Feature
+expectations are discounted sums of these terms over deterministic rollouts from the start line
+of the feature tracks (the demonstrator's for mu_E). Each iteration trains a fresh DDAC in
+``DIR/iter_<i>`` (a normal run directory: ``kerb eval DIR/iter_<i>``) on the current weights,
+measures its feature expectations, and projects (:class:`kerb.agents.irl.ProjectionIRL`) until
+the margin ``t = ||mu_E - mu_bar||`` drops below ``tolerance``. ``DIR/irl.json`` holds the
+weights, margins and feature expectations of every iteration, rewritten atomically after each;
+a killed run started again reuses the finished iterations and resumes the unfinished one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from kerb.agents.irl import ProjectionIRL
+from kerb.envs.rewards import TERMS
+from kerb.fileio import atomic_write_text
+from kerb.train.checkpoint import CHECKPOINTS_DIR
+from kerb.train.config import TrainConfig, write_run_config
+
+IRL_FEATURES = ("speed_along", "off_centre", "lateral_speed", "speed_limit", "off_track")
+"""Reward terms the learnt reward weighs (the features phi)."""
+IRL_FILE = "irl.json"
+
+
+@dataclass(frozen=True)
+class IRLConfig:
+    """Options of ``kerb train --algo irl key=value`` (the solver is DDAC with its defaults)."""
+
+    seed: int = 0
+    """Seed of the initial random weights (the DDAC runs use the run's seed)."""
+    expert: str = "pcontroller"
+    """The demonstrator whose feature expectations the learnt reward must reproduce."""
+    iterations: int = 6
+    """Most RL problems solved (after the initial one)."""
+    iteration_steps: int = 200_000
+    """DDAC training budget per RL problem [env steps]."""
+    tolerance: float = 1.0
+    """Stop when the margin ||mu_E - mu_bar|| is below this (discounted feature sums)."""
+    gamma: float = 0.99
+    """Discount of the feature expectations (per 20 ms step)."""
+    rollout_steps: int = 3000
+    """Steps of each feature rollout (60 s; fewer if the car leaves the road)."""
+    tracks: tuple[str, ...] = ("training",)
+    """Tracks of the feature rollouts (from the start line)."""
+
+    def __post_init__(self) -> None:
+        if self.expert != "pcontroller":
+            raise ValueError(f"unknown expert {self.expert!r}; choose pcontroller")
+        if self.iterations < 1 or self.iteration_steps < 1 or self.rollout_steps < 1:
+            raise ValueError("iterations, iteration_steps and rollout_steps must be >= 1")
+        if not self.tolerance > 0 or not 0.0 < self.gamma <= 1.0:
+            raise ValueError(f"need tolerance > 0 and gamma in (0, 1], got {self.tolerance}, "
+                             f"{self.gamma}")  # fmt: skip
+        if not self.tracks:
+            raise ValueError("tracks needs at least one track")
+
+
+def reward_weights(w: np.ndarray) -> dict[str, float]:
+    """The env's reward weights for feature weights ``w`` (IRL_FEATURES order): every other
+    term weighs 0."""
+    out = {name: 0.0 for name in TERMS}
+    out.update({name: float(v) for name, v in zip(IRL_FEATURES, w, strict=True)})
+    return out
+
+
+def rollout_features(
+    env_id: str,
+    env_kwargs: dict[str, Any],
+    track: str,
+    act: Any,
+    steps: int,
+    gamma: float,
+) -> np.ndarray:
+    """Discounted sums (k,) of the IRL features over one deterministic rollout of ``act(obs,
+    base_env)`` from the start line of ``track``."""
+    kwargs = {k: v for k, v in env_kwargs.items() if k not in ("new_track_every", "reward_weights")}
+    kwargs.update(track=track, start="start_line", max_steps=steps)
+    env = gym.make(env_id, disable_env_checker=True, **kwargs)
+    try:
+        obs, _ = env.reset(seed=0)
+        base = env.unwrapped
+        total = np.zeros(len(IRL_FEATURES))
+        discount = 1.0
+        for _ in range(steps):
+            obs, _, terminated, truncated, info = env.step(act(obs, base))
+            terms = info["reward_terms"]
+            total += discount * np.array([terms[name] for name in IRL_FEATURES])
+            discount *= gamma
+            if terminated or truncated:
+                break
+        return total
+    finally:
+        env.close()
+
+
+def _expert_act(env_kwargs: dict[str, Any]) -> Any:
+    from kerb.agents.demos import DEFAULT_SPEED_LIMIT_KMH, expert_to_env_actions
+    from kerb.agents.experts import PController, PControllerConfig
+
+    limit = env_kwargs.get("speed_limit_kmh")
+    limit = float(limit) if limit and math.isfinite(float(limit)) else DEFAULT_SPEED_LIMIT_KMH
+    expert = PController(PControllerConfig(speed_limit_kmh=limit))
+    pedal = bool(env_kwargs.get("pedal", False))
+    return lambda _obs, base: expert_to_env_actions(
+        expert.act(base.scr_sensors()[None]), pedal=pedal
+    )[0]
+
+
+def _policy_act(run_dir: Path) -> Any:
+    from kerb.train.evaluate import load_agent
+
+    agent, _ = load_agent(run_dir)
+    return lambda obs, _base: agent.act(obs[None], explore=False)[0]
+
+
+def _finished(run_dir: Path, steps: int) -> bool:
+    latest = run_dir / CHECKPOINTS_DIR / "latest"
+    return latest.is_file() and latest.read_text().strip() == f"step_{steps:09d}"
+
+
+def irl_train(
+    cfg: TrainConfig, irl: IRLConfig, out: str | Path, *, progress: bool = True
+) -> dict[str, Any]:
+    """Run (or continue) IRL into ``out``; the summary also written to ``out/irl.json``."""
+    from kerb.train.loop import train
+
+    root = Path(out)
+    root.mkdir(parents=True, exist_ok=True)
+    write_run_config(root, cfg, {}, irl)
+    env = cfg.env_options
+    mean = lambda act: np.mean(  # noqa: E731
+        [rollout_features(cfg.env_id, env, t, act, irl.rollout_steps, irl.gamma)
+         for t in irl.tracks], axis=0,
+    )  # fmt: skip
+    mu_expert = mean(_expert_act(env))
+    log: dict[str, Any] = {"features": list(IRL_FEATURES), "mu_expert": mu_expert.tolist(),
+                           "iterations": []}  # fmt: skip
+
+    def solve(w: np.ndarray) -> Path:
+        i = len(log["iterations"])
+        run_dir = root / f"iter_{i}"
+        env_i = {**env, "reward_weights": reward_weights(w)}
+        sub = dataclasses.replace(
+            cfg, algo="ddac", steps=irl.iteration_steps, env_kwargs=tuple(sorted(env_i.items()))
+        )
+        if not _finished(run_dir, irl.iteration_steps):
+            resume = (run_dir / CHECKPOINTS_DIR / "latest").is_file()
+            summary = train(None if resume else sub, {}, run_dir, resume=resume,
+                            progress=progress)  # fmt: skip
+            if summary["interrupted"]:
+                raise KeyboardInterrupt(summary["interrupted"])
+        log["iterations"].append({"weights": w.tolist(), "run_dir": str(run_dir)})
+        return run_dir
+
+    def evaluate(run_dir: Path) -> np.ndarray:
+        mu = mean(_policy_act(run_dir))
+        entry = log["iterations"][-1]
+        entry["mu"] = mu.tolist()
+        entry["distance_to_expert"] = float(np.linalg.norm(mu - mu_expert))
+        atomic_write_text(root / IRL_FILE, json.dumps(log, indent=2))
+        return mu
+
+    result = ProjectionIRL(
+        solve, evaluate, mu_expert, tolerance=irl.tolerance, max_iters=irl.iterations,
+        seed=irl.seed,
+    ).run()  # fmt: skip
+    best = int(np.argmin(result.distances))
+    log.update(
+        margins=result.margins.tolist(),
+        converged=bool(result.converged),
+        mixture=result.mixture.tolist(),
+        closest_iteration=best,
+        closest_run_dir=log["iterations"][best]["run_dir"],
+        learnt_weights=log["iterations"][-1]["weights"],
+    )
+    atomic_write_text(root / IRL_FILE, json.dumps(log, indent=2))
+    return log

@@ -1,0 +1,52 @@
+"""kerb train --algo irl: the projection-method driver over DDAC on the env's reward terms."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from kerb.cli import main
+from kerb.envs.rewards import TERMS, V_REF_MPS
+from kerb.train.irl_driver import IRL_FEATURES, _expert_act, reward_weights, rollout_features
+
+ENV = {"track": "oval", "pedal": True, "speed_limit_kmh": 90.0}
+
+
+def test_reward_weights_weigh_only_the_features() -> None:
+    w = reward_weights(np.array([1.0, -0.5, -0.25, -2.0, -3.0]))
+    assert set(w) == set(TERMS)
+    assert [w[f] for f in IRL_FEATURES] == [1.0, -0.5, -0.25, -2.0, -3.0]
+    assert all(v == 0.0 for k, v in w.items() if k not in IRL_FEATURES)
+
+
+def test_expert_feature_expectations_are_discounted_progress_on_the_road() -> None:
+    mu = rollout_features("kerb/LaneKeeping-v0", ENV, "oval", _expert_act(ENV), 400, 0.99)
+    along, off_centre, lateral, over, off = mu
+    # Progress: at most sum_t 0.99^t * v / V_ref with v below the 90 km/h limit.
+    bound = (1 - 0.99**400) / (1 - 0.99) * (90 / 3.6) / V_REF_MPS
+    assert 0.0 < along < bound
+    assert off == 0.0 and over > -0.05 and off_centre <= 0.0 and lateral <= 0.0
+
+
+def test_irl_runs_resumes_and_reports_weights(capsys, tmp_path) -> None:
+    out = tmp_path / "irl"
+    argv = ["train", "--algo", "irl", "--expert", "pcontroller", "--env", "kerb/LaneKeeping-v0",
+            "--out", str(out), "--json", "iterations=1", "iteration_steps=600",
+            "rollout_steps=100", "num_envs=2", "eval_every=0", "checkpoint_every_s=0",
+            "env.track=oval", "env.pedal=true", "env.speed_limit_kmh=90"]  # fmt: skip
+    assert main(argv) == 0
+    log = json.loads(capsys.readouterr().out)
+    assert log["features"] == list(IRL_FEATURES) and len(log["margins"]) == 2
+    assert len(log["iterations"]) == 2 and len(log["learnt_weights"]) == len(IRL_FEATURES)
+    assert np.linalg.norm(log["learnt_weights"]) == pytest.approx(1.0)
+    saved = json.loads((out / "irl.json").read_text())
+    assert saved["margins"] == log["margins"]
+    latest = out / "iter_0" / "checkpoints" / "latest"
+    stamp = latest.stat().st_mtime_ns
+    # Started again, it reuses the finished RL problems and reproduces the same result.
+    assert main(["train", "--resume", str(out), "--json"]) == 0
+    again = json.loads(capsys.readouterr().out)
+    assert again["margins"] == log["margins"] and latest.stat().st_mtime_ns == stamp
+    assert main(["eval", str(out / "iter_1"), "--track", "oval", "--max-laps", "1"]) == 0
