@@ -9,7 +9,7 @@ alone; BC lets the demonstrator drive every round. The final networks then drive
 held-out track (``test``, g-track-1) alone, from the start line.
 
 Run: ``.venv/bin/python benchmarks/apprenticeship.py --seeds 3``. Writes
-``benchmarks/results/apprenticeship_seeds<A>-<B>.json``.
+``benchmarks/results/apprenticeship_<labels>labels_seeds<A>-<B>.json``.
 """
 
 from __future__ import annotations
@@ -70,6 +70,8 @@ def run(algo: str, seed: int, rounds: int, round_steps: int, out: Path) -> dict[
             "laps": rec["laps"],
             "off_track": rec["off_track"],
             "mean_speed_kmh": e["mean_speed_kmh"],
+            "max_speed_kmh": e["max_speed_kmh"],
+            "within_5pct_of_limit": e["max_speed_kmh"] <= 1.05 * SPEED_LIMIT_KMH,
             "mean_abs_track_pos": e["mean_abs_track_pos"],
             "steer_jerk": e["steer_jerk"],
         }
@@ -131,7 +133,8 @@ def main() -> None:
         "runs": runs,
     }
     args.out.mkdir(parents=True, exist_ok=True)
-    name = f"apprenticeship_seeds{seeds[0]}-{seeds[-1]}.json"
+    labels = args.rounds * args.round_steps
+    name = f"apprenticeship_{labels}labels_seeds{seeds[0]}-{seeds[-1]}.json"
     atomic_write_text(args.out / name, json.dumps(result, indent=2))
     print(json.dumps(summary, indent=2))
 

@@ -159,6 +159,7 @@ def run_episode(
         "truncated": rec.truncated,
         "mean_abs_track_pos": rec.mean_abs_track_pos,
         "mean_speed_kmh": rec.mean_speed_kmh,
+        "max_speed_kmh": rec.max_speed_kmh,
         "steer_jerk": rec.steer_jerk,
         "lateral_accel_mean": rec.lateral_accel_mean,
     }
@@ -175,6 +176,7 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
         "off_track_rate": sum(r["off_track"] for r in records) / n,
         "mean_abs_track_pos": float(np.mean([r["mean_abs_track_pos"] for r in records])),
         "mean_speed_kmh": float(np.mean([r["mean_speed_kmh"] for r in records])),
+        "max_speed_kmh": float(np.max([r["max_speed_kmh"] for r in records])),
         "steer_jerk": float(np.mean([r["steer_jerk"] for r in records])),
         "lateral_accel_mean": float(np.mean([r["lateral_accel_mean"] for r in records])),
     }
