@@ -506,6 +506,10 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--steps", type=int, default=None, help="training budget [env steps]")
     demo.add_argument("--seed", type=int, default=0)
     demo.set_defaults(func=cmd_demo)
+
+    from kerb.scr.commands import add_serve_parser
+
+    add_serve_parser(sub)
     return parser
 
 

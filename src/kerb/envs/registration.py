@@ -10,6 +10,11 @@ ENV_IDS: dict[str, dict[str, object]] = {
     "kerb/Traffic-v0": {"num_opponents": 5, "obs_keys": "traffic"},
     "kerb/LaneKeepingFlicker-v0": {"flicker_p": 0.5},
 }
+"""The envs on the embedded simulator (each also natively batched through ``kerb.make_vec``)."""
+
+SCR_ENV_ID = "kerb/TorcsSCR-v0"
+"""The lane-keeping task over an SCR server (real TORCS or ``kerb serve``); one env, no
+native vector env."""
 
 
 def register_envs() -> None:
@@ -23,3 +28,5 @@ def register_envs() -> None:
             kwargs=dict(kwargs),
             vector_entry_point="kerb.envs.vector_env:DrivingVectorEnv",
         )
+    if SCR_ENV_ID not in gym.registry:
+        gym.register(id=SCR_ENV_ID, entry_point="kerb.envs.scr_env:TorcsSCREnv")

@@ -1,0 +1,465 @@
+"""The embedded simulator behind the SCR protocol: a UDP server that TORCS clients can drive.
+
+:class:`SCRServer` holds one world with ``cars`` cars on one track (they race each other: the
+opponents sensor sees them, they collide). Car k listens on UDP port ``port + k`` (``port=0``:
+one free port per car, see :attr:`SCRServer.ports`), like TORCS's ``scr_server`` robots 0..9 on
+3001..3010. Each client identifies with ``SCR(init a1 ... a19)`` and gets ``***identified***``;
+its car's rangefinders then point along its own 19 angles (the world's default set, -90..90
+every 10 degrees, costs nothing extra; any other set is recomputed for that car after each step).
+
+The race is synchronous, as in TORCS: once every car is identified, the server sends each
+client its sensors, waits for every reply and advances the world by one control period (0.02 s
+of simulated time, ten 0.002 s physics sub-steps). With ``timeout_ms=None`` (the default) it
+waits for each reply as long as it takes, so a slow learner loses no step; with
+``timeout_ms=10`` it mimics TORCS: a client that has not answered in time keeps its previous
+controls for that step and the timeout is counted (a late reply then answers the next step's
+sensors, as in TORCS). Identification always blocks, as in TORCS.
+
+A reply with ``meta 1`` gets ``***restart***``: that car's client must identify again, and its
+car starts a new episode from its grid slot (car 0: the start line, centred, at rest, which is
+the embedded envs' ``start="start_line"``). An ``SCR(init ...)`` from an identified car's client
+(a client that restarted) also starts a new episode. The race ends after ``laps`` laps of the
+leading car or ``max_steps`` steps: every client gets ``***shutdown***`` and a new race waits for
+identifications (``single_race=True``: the server stops instead). :meth:`SCRServer.stop` also
+sends ``***shutdown***``.
+
+Datagrams over 1000 bytes, datagrams without any valid action group and datagrams from an
+address other than the car's identified client are dropped and counted (:attr:`stats`), never
+used as a reply.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import select
+import socket
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from kerb.scr import DEFAULT_HOST, DEFAULT_PORT, MAX_CARS, codec
+from kerb.sim import car as car_model
+from kerb.sim import sensors as scr_sensors
+from kerb.sim.layouts import DEFAULT_TRACK
+from kerb.sim.scr_fields import COL, MAX_RANGE_M, SLICES
+from kerb.sim.track import Track
+from kerb.sim.world import World, WorldConfig
+
+NO_FOCUS_DEG = 360.0
+"""Focus request of a car whose client asked for none (outside [-90, 90])."""
+_RECV_BYTES = 65536
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    """Settings of an :class:`SCRServer`."""
+
+    host: str = DEFAULT_HOST
+    """Address to bind (``0.0.0.0``: every interface)."""
+    port: int = DEFAULT_PORT
+    """UDP port of car 0; car k uses ``port + k``. 0: a free port per car."""
+    cars: int = 1
+    """Cars in the race, one client (port) each, 1..10."""
+    track: str = DEFAULT_TRACK
+    """Built-in layout, TORCS track name or track XML path (``random`` is not served)."""
+    laps: int | None = None
+    """The race ends when the leading car completes this many laps (None: no lap limit)."""
+    max_steps: int | None = None
+    """The race ends after this many steps of 0.02 s (None: no step limit)."""
+    timeout_ms: float | None = None
+    """Wait per reply [ms]; on timeout the car keeps its previous controls (None: wait forever).
+    TORCS: 10 ms, vtorcs: 100 ms."""
+    auto_gear: bool = False
+    """Shift with the simulator's automatic gearbox and ignore the clients' gear (TORCS: the
+    client's gear is used)."""
+    client_id: str = codec.DEFAULT_ID
+    """Id prefix a handshake must start with."""
+    single_race: bool = False
+    """Stop serving when the first race ends (as ``torcs -r``) instead of starting a new one."""
+    grid_spacing_m: float = 10.0
+    """Distance between consecutive grid slots along the track [m]; car 0 is on the line."""
+    poll_s: float = 0.05
+    """Longest blocking wait before the server checks whether it was stopped [s]."""
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.cars <= MAX_CARS:
+            raise ValueError(f"cars must be in 1..{MAX_CARS}, got {self.cars}")
+        if not 0 <= self.port <= 65535 or (self.port and self.port + self.cars - 1 > 65535):
+            raise ValueError(f"port must be 0 or leave room for {self.cars} ports, got {self.port}")
+        if self.laps is not None and self.laps < 1:
+            raise ValueError(f"laps must be >= 1 or None, got {self.laps}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1 or None, got {self.max_steps}")
+        if self.timeout_ms is not None and not (
+            math.isfinite(self.timeout_ms) and self.timeout_ms > 0
+        ):
+            raise ValueError(f"timeout_ms must be > 0 or None, got {self.timeout_ms}")
+        if self.track == "random":
+            raise ValueError("the SCR server needs a fixed track (a name or an XML path)")
+        if not self.client_id:
+            raise ValueError("client_id must be non-empty")
+        if not self.grid_spacing_m > 0:
+            raise ValueError(f"grid_spacing_m must be > 0, got {self.grid_spacing_m}")
+        if not 0 < self.poll_s <= 1.0:
+            raise ValueError(f"poll_s must be in (0, 1] s, got {self.poll_s}")
+
+
+@dataclass
+class CarStats:
+    """Counters of one car (port)."""
+
+    port: int
+    identifications: int = 0
+    """Handshakes answered with ``***identified***`` (duplicates excluded)."""
+    restarts: int = 0
+    """``meta 1`` replies answered with ``***restart***``."""
+    replies: int = 0
+    """Action replies used for a step."""
+    timeouts: int = 0
+    """Steps in which the client did not answer within ``timeout_ms`` (previous controls kept)."""
+
+
+@dataclass
+class _Car:
+    index: int
+    sock: socket.socket
+    stats: CarStats
+    addr: tuple[str, int] | None = None
+    identified: bool = False
+    angles_deg: tuple[float, ...] = ()
+    angles_rad: np.ndarray | None = None
+    sent: bool = False
+    deadline: float = math.inf
+    pending: codec.Actions | None = None
+    last: codec.Actions = field(default_factory=codec.Actions)
+    replied: bool = False
+
+
+class SCRServer:
+    """The embedded simulator served over SCR/UDP (see the module docstring).
+
+    Use it as a context manager (``with SCRServer(port=0) as srv:`` serves in a thread and stops
+    on exit), call :meth:`start` / :meth:`stop`, or :meth:`serve_forever` in the foreground.
+    Keywords override fields of :class:`ServerConfig`.
+    """
+
+    def __init__(self, config: ServerConfig | None = None, **overrides: Any) -> None:
+        cfg = config or ServerConfig()
+        if overrides:
+            cfg = ServerConfig(**{**asdict(cfg), **overrides})
+        self.config = cfg
+        self.track = Track.load(cfg.track)
+        self.world = World(self.track, num_groups=1, cars_per_group=cfg.cars, config=WorldConfig())
+        self.world.auto_gear[:] = 1 if cfg.auto_gear else 0
+        self.world.focus_request_deg[:] = NO_FOCUS_DEG
+        self._default_angles = tuple(float(a) for a in self.world.config.track_angles_deg)
+        self._track_out = np.empty((1, SLICES["track"].stop - SLICES["track"].start))
+        self._cars: list[_Car] = []
+        try:
+            for k in range(cfg.cars):
+                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                port = cfg.port + k if cfg.port else 0
+                try:
+                    sock.bind((cfg.host, port))
+                except OSError as err:
+                    sock.close()
+                    raise OSError(
+                        err.errno, f"cannot bind UDP {cfg.host}:{port} for car {k}: {err.strerror}"
+                    ) from err
+                sock.setblocking(False)
+                stats = CarStats(port=sock.getsockname()[1])
+                self._cars.append(_Car(k, sock, stats, angles_deg=self._default_angles))
+        except OSError:
+            self._close_sockets()
+            raise
+        self.ports: list[int] = [c.stats.port for c in self._cars]
+        """The UDP port of each car."""
+        self.steps = 0
+        """Steps of the current race."""
+        self.total_steps = 0
+        """Steps of every race served."""
+        self.races = 0
+        """Races that ended (laps or steps done)."""
+        names = ("datagrams", "oversized", "rejected", "ignored", "unknown_groups")
+        self.counters = dict.fromkeys((*names, "malformed_groups", "send_errors"), 0)
+        """Datagrams received, dropped as over 1000 bytes, dropped for lacking any valid action
+        group, ignored (not an init and not from the car's identified client), and the unknown
+        and malformed groups skipped inside used replies, and failed sends."""
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self._serving = False
+        self._closed = False
+        self._place_all()
+
+    # --- life cycle ----------------------------------------------------------------------------
+
+    def __enter__(self) -> SCRServer:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def start(self) -> SCRServer:
+        """Serve in a daemon thread; returns at once (the ports are already bound)."""
+        if self._thread is not None or self._closed:
+            raise RuntimeError("an SCRServer serves once: make a new one")
+        self._thread = threading.Thread(
+            target=self.serve_forever, name=f"kerb-scr-server-{self.ports[0]}", daemon=True
+        )
+        self._thread.start()
+        return self
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Stop serving: every identified client gets ``***shutdown***``, the sockets close.
+        Waits up to ``timeout_s`` [s] for the serving thread."""
+        self._stop.set()
+        thread = self._thread
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(timeout_s)
+            if thread.is_alive():
+                raise RuntimeError(f"SCR server thread did not stop within {timeout_s} s")
+        if not self._serving:
+            self._close()
+
+    @property
+    def running(self) -> bool:
+        """True while the server loop runs."""
+        return self._serving
+
+    def serve_forever(self) -> None:
+        """Serve until :meth:`stop` (or the end of the race with ``single_race``)."""
+        with self._lock:
+            if self._serving or self._closed:
+                raise RuntimeError("this SCRServer is already serving or was stopped")
+            self._serving = True
+        try:
+            while not self._stop.is_set():
+                if self._race_over():
+                    self._end_race()
+                    if self.config.single_race:
+                        break
+                    continue
+                self._send_due()
+                if all(c.identified and c.pending is not None for c in self._cars):
+                    self._step()
+                else:
+                    self._wait_and_read()
+        finally:
+            self._close()
+            self._serving = False
+
+    @property
+    def stats(self) -> dict[str, Any]:
+        """Counters as plain JSON-able values."""
+        return {
+            "track": self.track.name,
+            "track_length_m": round(float(self.track.length), 2),
+            "host": self.config.host,
+            "ports": list(self.ports),
+            "cars": self.config.cars,
+            "steps": self.steps,
+            "total_steps": self.total_steps,
+            "races": self.races,
+            "timeout_ms": self.config.timeout_ms,
+            "timeouts": sum(c.stats.timeouts for c in self._cars),
+            "restarts": sum(c.stats.restarts for c in self._cars),
+            **self.counters,
+            "per_car": [asdict(c.stats) for c in self._cars],
+        }
+
+    # --- the race ------------------------------------------------------------------------------
+
+    def _grid_slot(self, k: int) -> tuple[float, float]:
+        """(s [m], t [m]) of grid slot k: car 0 on the line, the others behind, left/right."""
+        if k == 0:
+            return 0.0, 0.0
+        width = float(self.track.width_at(np.zeros(1))[0])
+        side = 1.0 if k % 2 else -1.0
+        return -k * self.config.grid_spacing_m, side * 0.25 * width
+
+    def _reset_car(self, car: _Car) -> None:
+        s, t = self._grid_slot(car.index)
+        idx = np.array([car.index])
+        self.world.place(idx, np.array([s]), np.array([t]), np.zeros(1), 0.0)
+        self.world.focus_request_deg[car.index] = NO_FOCUS_DEG
+        car.last = codec.Actions()
+        car.pending = None
+        car.sent = False
+        car.replied = False
+        self._refresh_rangefinders()
+
+    def _place_all(self) -> None:
+        for car in self._cars:
+            self._reset_car(car)
+
+    def _race_over(self) -> bool:
+        cfg = self.config
+        if cfg.max_steps is not None and self.steps >= cfg.max_steps:
+            return True
+        return cfg.laps is not None and int(self.world.best_laps.max()) >= cfg.laps
+
+    def _end_race(self) -> None:
+        self._shutdown_clients()
+        self.races += 1
+        self.steps = 0
+        self._place_all()
+
+    def _shutdown_clients(self) -> None:
+        for car in self._cars:
+            if car.identified and car.addr is not None:
+                self._send(car, codec.SHUTDOWN + b"\x00")
+            car.identified = False
+            car.pending = None
+            car.sent = False
+
+    def _step(self) -> None:
+        w = self.world
+        for car in self._cars:
+            a = car.pending
+            assert a is not None
+            k = car.index
+            w.actions[k, car_model.A_STEER] = a.steer
+            w.actions[k, car_model.A_ACCEL] = a.accel
+            w.actions[k, car_model.A_BRAKE] = a.brake
+            w.actions[k, car_model.A_GEAR] = a.gear
+            w.actions[k, car_model.A_CLUTCH] = a.clutch
+            w.focus_request_deg[k] = a.focus if -90.0 <= a.focus <= 90.0 else NO_FOCUS_DEG
+            car.last = a
+            car.pending = None
+            car.sent = False
+        w.step()
+        self._refresh_rangefinders()
+        self.steps += 1
+        self.total_steps += 1
+
+    def _refresh_rangefinders(self) -> None:
+        """Recompute the track rangefinders of cars whose client asked for other angles."""
+        w = self.world
+        st = w.state
+        for car in self._cars:
+            if car.angles_rad is None:
+                continue
+            i = slice(car.index, car.index + 1)
+            scr_sensors.track_sensors_serial(
+                w.sensor_table, w.piece[i], st[i, car_model.X], st[i, car_model.Y],
+                st[i, car_model.YAW], w.sensors[i, COL["trackPos"]], car.angles_rad,
+                MAX_RANGE_M, self._track_out,
+            )  # fmt: skip
+            w.sensors[car.index, SLICES["track"]] = self._track_out[0]
+
+    # --- messages ------------------------------------------------------------------------------
+
+    def _send(self, car: _Car, msg: bytes) -> None:
+        if car.addr is None:
+            return
+        try:
+            car.sock.sendto(msg, car.addr)
+        except OSError:
+            self.counters["send_errors"] += 1
+
+    def _send_due(self) -> None:
+        """Send the current sensors to every identified client that has not had them."""
+        now = time.monotonic()
+        timeout = self.config.timeout_ms
+        for car in self._cars:
+            if car.identified and not car.sent:
+                self._send(car, codec.format_sensors(self.world.sensors[car.index]))
+                car.sent = True
+                car.deadline = math.inf if timeout is None else now + timeout / 1000.0
+
+    def _wants_input(self, car: _Car) -> bool:
+        return not car.identified or (car.sent and car.pending is None)
+
+    def _wait_and_read(self) -> None:
+        wait = self.config.poll_s
+        now = time.monotonic()
+        for car in self._cars:
+            if car.identified and car.sent and car.pending is None:
+                wait = min(wait, car.deadline - now)
+        socks = [c.sock for c in self._cars if self._wants_input(c)]
+        if wait > 0 and socks:
+            try:
+                readable, _, _ = select.select(socks, [], [], wait)
+            except (OSError, ValueError):
+                readable = []
+            for sock in readable:
+                car = next(c for c in self._cars if c.sock is sock)
+                try:
+                    data, addr = sock.recvfrom(_RECV_BYTES)
+                except (BlockingIOError, InterruptedError):
+                    continue
+                except OSError:
+                    self.counters["send_errors"] += 1
+                    continue
+                self._handle(car, data, addr)
+        self._expire(time.monotonic())
+
+    def _expire(self, now: float) -> None:
+        """Cars past their reply deadline keep their previous controls for this step."""
+        for car in self._cars:
+            if car.identified and car.sent and car.pending is None and now >= car.deadline:
+                car.pending = car.last
+                car.stats.timeouts += 1
+
+    def _handle(self, car: _Car, data: bytes, addr: tuple[str, int]) -> None:
+        c = self.counters
+        c["datagrams"] += 1
+        if len(data) > codec.MAX_DATAGRAM:
+            c["oversized"] += 1
+            return
+        if codec.is_init(data, self.config.client_id):
+            if car.identified and addr == car.addr and not car.replied:
+                self._send(car, codec.IDENTIFIED + b"\x00")
+                return
+            _, angles = codec.parse_init(data)
+            self._identify(car, addr, angles)
+            return
+        if not car.identified or addr != car.addr:
+            c["ignored"] += 1
+            return
+        acts, report = codec.parse_actions_with_report(data)
+        if report.groups == 0:
+            c["rejected"] += 1
+            return
+        c["unknown_groups"] += report.unknown
+        c["malformed_groups"] += report.malformed
+        car.replied = True
+        if acts.meta == 1:
+            self._send(car, codec.RESTART + b"\x00")
+            car.identified = False
+            car.sent = False
+            car.pending = None
+            car.stats.restarts += 1
+            return
+        car.pending = acts
+        car.stats.replies += 1
+
+    def _identify(self, car: _Car, addr: tuple[str, int], angles: tuple[float, ...]) -> None:
+        car.addr = addr
+        car.identified = True
+        car.angles_deg = tuple(float(a) for a in angles)
+        if car.angles_deg == self._default_angles:
+            car.angles_rad = None
+        else:
+            car.angles_rad = scr_sensors.client_angles_to_rad(car.angles_deg)
+        car.stats.identifications += 1
+        self._reset_car(car)
+        self._send(car, codec.IDENTIFIED + b"\x00")
+
+    def _close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._shutdown_clients()
+            self._close_sockets()
+            self._closed = True
+
+    def _close_sockets(self) -> None:
+        for car in self._cars:
+            with contextlib.suppress(OSError):
+                car.sock.close()
