@@ -508,8 +508,10 @@ def build_parser() -> argparse.ArgumentParser:
     demo.set_defaults(func=cmd_demo)
 
     from kerb.scr.commands import add_serve_parser
+    from kerb.torcs.commands import add_torcs_parser
 
     add_serve_parser(sub)
+    add_torcs_parser(sub)
     return parser
 
 

@@ -1,0 +1,484 @@
+/*
+ * kerb_scr: a TORCS 1.3.x robot module that hands its cars to SCR clients over UDP.
+ *
+ * Car i (robot index i, 0..9) listens on UDP HOST:PORT+i. At each race start it blocks until a
+ * client identifies ("<id>(init a1 .. a19)" -> "***identified***"); then at every robot call
+ * (every 0.02 s of simulated time) it sends the SCR sensors, waits for the client's actions and
+ * applies them. "(meta 1)" ends the race ("***restart***", or "***shutdown***" when the race file
+ * holds no further race); the end of the race for any other reason sends "***shutdown***" and
+ * quits TORCS. Settings come from the environment (see torcs/README.md):
+ *   KERB_SCR_HOST (127.0.0.1), KERB_SCR_PORT (3001), KERB_SCR_ID ("SCR", empty: any id),
+ *   KERB_SCR_TIMEOUT_MS (-1: wait for every answer; N >= 0: reuse the last actions after N ms),
+ *   KERB_SCR_RACES (races in the race file, 1), KERB_SCR_IDLE_EXIT_S (0: never; N: quit TORCS
+ *   after N s without a client datagram), KERB_SCR_VERBOSE (0).
+ *
+ * The module is linked with -z nodelete: TORCS unloads robot modules after every race, and
+ * keeping this one resident keeps its sockets (and datagrams queued in them) across restarts.
+ *
+ * Copyright (C) 2026 the kerb authors
+ * SPDX-License-Identifier: GPL-2.0-or-later
+ */
+#include <arpa/inet.h>
+#include <errno.h>
+#include <math.h>
+#include <netinet/in.h>
+#include <poll.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/socket.h>
+#include <time.h>
+#include <unistd.h>
+
+#include <car.h>
+#include <raceman.h>
+#include <robot.h>
+#include <robottools.h>
+#include <tgf.h>
+#include <track.h>
+
+#include "scr_proto.h"
+#include "scr_sensors.h"
+
+namespace {
+
+const int NBBOTS = 10;
+const double MAX_RANGE = 200.0;      /* [m] track, focus and opponents sensors */
+const double FOCUS_COOLDOWN = 1.0;   /* [s] between two focus readings */
+const double RAD_TO_RPM = 60.0 / (2.0 * M_PI);
+const double MS_TO_KMH = 3.6;
+
+struct Config {
+    char host[64];
+    int port;
+    char id[64];
+    int timeout_ms;     /* < 0: wait for the answer */
+    int races;          /* races in the race file */
+    double idle_exit_s; /* <= 0: never */
+    int verbose;
+};
+
+struct Bot {
+    int sock;
+    bool identified;
+    sockaddr_in client;
+    double angles_deg[scr::N_TRACK];
+    scr::Actions act;      /* the actions in force */
+    double focus_next;     /* [s] simulated time of the next allowed focus reading */
+    double dist_raced;     /* [m] accumulated along the track since the race start */
+    double prev_from_start;
+    bool have_prev;
+    bool done;             /* restart or shutdown sent: no more talk this race */
+    tTrack *track;
+    long steps;
+    long timeouts;
+    double last_rx;        /* monotonic time of the last datagram (or of the socket's opening) */
+};
+
+Config g_cfg;
+bool g_cfg_loaded = false;
+Bot g_bots[NBBOTS];
+bool g_bots_init = false;
+int g_race_no = 0;              /* races started since TORCS started */
+bool g_race_active = false;
+bool g_restart_requested = false;
+
+void load_config() {
+    if (g_cfg_loaded) return;
+    g_cfg_loaded = true;
+    const char *v;
+    snprintf(g_cfg.host, sizeof g_cfg.host, "%s", (v = getenv("KERB_SCR_HOST")) && *v ? v : "127.0.0.1");
+    g_cfg.port = (v = getenv("KERB_SCR_PORT")) && *v ? atoi(v) : 3001;
+    v = getenv("KERB_SCR_ID");
+    snprintf(g_cfg.id, sizeof g_cfg.id, "%s", v ? v : "SCR");
+    g_cfg.timeout_ms = (v = getenv("KERB_SCR_TIMEOUT_MS")) && *v ? atoi(v) : -1;
+    g_cfg.races = (v = getenv("KERB_SCR_RACES")) && *v ? atoi(v) : 1;
+    if (g_cfg.races < 1) g_cfg.races = 1;
+    g_cfg.idle_exit_s = (v = getenv("KERB_SCR_IDLE_EXIT_S")) && *v ? atof(v) : 0.0;
+    g_cfg.verbose = (v = getenv("KERB_SCR_VERBOSE")) && *v ? atoi(v) : 0;
+}
+
+void init_bots() {
+    if (g_bots_init) return;
+    g_bots_init = true;
+    for (int i = 0; i < NBBOTS; i++) {
+        memset(&g_bots[i], 0, sizeof(Bot));
+        g_bots[i].sock = -1;
+        scr::default_angles(g_bots[i].angles_deg);
+        scr::default_actions(&g_bots[i].act);
+    }
+}
+
+double now_s() {
+    timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return ts.tv_sec + ts.tv_nsec * 1e-9;
+}
+
+void open_socket(int index) {
+    Bot &b = g_bots[index];
+    if (b.sock >= 0) return;
+    int fd = socket(AF_INET, SOCK_DGRAM | SOCK_CLOEXEC, 0);
+    if (fd < 0) {
+        fprintf(stderr, "kerb_scr: socket: %s\n", strerror(errno));
+        exit(1);
+    }
+    int one = 1;
+    setsockopt(fd, SOL_SOCKET, SO_REUSEADDR, &one, sizeof one);
+    sockaddr_in addr;
+    memset(&addr, 0, sizeof addr);
+    addr.sin_family = AF_INET;
+    addr.sin_port = htons((unsigned short)(g_cfg.port + index));
+    if (inet_pton(AF_INET, g_cfg.host, &addr.sin_addr) != 1) {
+        fprintf(stderr, "kerb_scr: KERB_SCR_HOST %s is not an IPv4 address\n", g_cfg.host);
+        exit(1);
+    }
+    if (bind(fd, (sockaddr *)&addr, sizeof addr) < 0) {
+        fprintf(stderr, "kerb_scr: cannot bind UDP %s:%d: %s\n", g_cfg.host, g_cfg.port + index,
+                strerror(errno));
+        exit(1);
+    }
+    b.sock = fd;
+    b.last_rx = now_s();
+    printf("kerb_scr: car %d listening on UDP %s:%d\n", index, g_cfg.host, g_cfg.port + index);
+    fflush(stdout);
+}
+
+void send_text(Bot &b, const char *text) {
+    sendto(b.sock, text, strlen(text) + 1, 0, (sockaddr *)&b.client, sizeof b.client);
+}
+
+/* Waits up to timeout_ms (< 0: without limit) for a datagram; quits TORCS when the client has
+ * been silent for KERB_SCR_IDLE_EXIT_S (counted from its last datagram, across steps).
+ * Returns its length (text stripped and NUL-terminated) and its sender, 0 on timeout. */
+int receive(Bot &b, char *buf, size_t cap, int timeout_ms, sockaddr_in *sender) {
+    double start = now_s();
+    for (;;) {
+        int wait_ms = timeout_ms;
+        if (g_cfg.idle_exit_s > 0) {
+            double left = g_cfg.idle_exit_s - (now_s() - b.last_rx);
+            if (left <= 0) {
+                fprintf(stderr, "kerb_scr: no client datagram for %.0f s (KERB_SCR_IDLE_EXIT_S), quitting TORCS\n",
+                        g_cfg.idle_exit_s);
+                fflush(stderr);
+                exit(3);
+            }
+            int left_ms = (int)ceil(left * 1000.0);
+            if (wait_ms < 0 || left_ms < wait_ms) wait_ms = left_ms;
+        }
+        pollfd p = {b.sock, POLLIN, 0};
+        int r = poll(&p, 1, wait_ms);
+        if (r < 0) {
+            if (errno == EINTR) continue;
+            fprintf(stderr, "kerb_scr: poll: %s\n", strerror(errno));
+            return 0;
+        }
+        if (r == 0) {
+            if (timeout_ms >= 0 && (now_s() - start) * 1000.0 >= timeout_ms - 0.5) return 0;
+            continue; /* the idle check above decides */
+        }
+        sockaddr_in from;
+        socklen_t fromlen = sizeof from;
+        ssize_t n = recvfrom(b.sock, buf, cap - 1, 0, (sockaddr *)&from, &fromlen);
+        if (n < 0) {
+            if (errno == EINTR || errno == EAGAIN) continue;
+            fprintf(stderr, "kerb_scr: recvfrom: %s\n", strerror(errno));
+            return 0;
+        }
+        b.last_rx = now_s();
+        buf[n] = '\0';
+        size_t len = (size_t)n;
+        scr::strip(buf, &len);
+        if (len == 0) continue;
+        *sender = from;
+        return (int)len;
+    }
+}
+
+/* Handles an identification message: replies ***identified***. */
+bool try_identify(Bot &b, int index, const char *msg, const sockaddr_in &from) {
+    if (!scr::parse_init(msg, g_cfg.id, b.angles_deg)) return false;
+    b.client = from;
+    b.identified = true;
+    send_text(b, "***identified***");
+    if (g_cfg.verbose) {
+        fprintf(stderr, "kerb_scr: car %d identified a client (race %d)\n", index, g_race_no);
+    }
+    return true;
+}
+
+void wait_identified(int index) {
+    Bot &b = g_bots[index];
+    char buf[scr::MAX_MSG + 1];
+    printf("kerb_scr: car %d waiting for a client on UDP %s:%d (race %d)\n", index, g_cfg.host,
+           g_cfg.port + index, g_race_no);
+    fflush(stdout);
+    while (!b.identified) {
+        sockaddr_in from;
+        if (receive(b, buf, sizeof buf, -1, &from) <= 0) continue;
+        try_identify(b, index, buf, from); /* anything else (stale actions) is dropped */
+    }
+}
+
+void compute_sensors(Bot &b, tCarElt *car, tSituation *s, char *out, size_t cap) {
+    tTrkLocPos &pos = car->_trkPos;
+    tTrackSeg *seg = pos.seg;
+    double half_width = seg->width / 2.0;
+    double track_pos = half_width > 0 ? pos.toMiddle / half_width : 0.0;
+
+    double angle = RtTrackSideTgAngleL(&pos) - car->_yaw;
+    angle = remainder(angle, 2.0 * M_PI);
+
+    double from_start = car->_distFromStartLine;
+    if (b.have_prev && b.track) {
+        double d = from_start - b.prev_from_start;
+        double len = b.track->length;
+        if (d > len / 2) d -= len;
+        if (d < -len / 2) d += len;
+        b.dist_raced += d;
+    }
+    b.prev_from_start = from_start;
+    b.have_prev = true;
+
+    double opponents[scr::N_OPPONENTS];
+    for (int k = 0; k < scr::N_OPPONENTS; k++) opponents[k] = MAX_RANGE;
+    const int gone = RM_CAR_STATE_DNF | RM_CAR_STATE_PULLUP | RM_CAR_STATE_PULLSIDE | RM_CAR_STATE_PULLDN;
+    for (int i = 0; i < s->_ncars; i++) {
+        tCarElt *o = s->cars[i];
+        if (o == car || (o->_state & gone)) continue;
+        double dx = o->_pos_X - car->_pos_X, dy = o->_pos_Y - car->_pos_Y;
+        double d = sqrt(dx * dx + dy * dy);
+        if (d >= MAX_RANGE) continue;
+        int k = scr::opponent_sector(atan2(dy, dx) - car->_yaw);
+        if (d < opponents[k]) opponents[k] = d;
+    }
+
+    bool on_track = fabs(track_pos) <= 1.0;
+    double track[scr::N_TRACK];
+    for (int j = 0; j < scr::N_TRACK; j++) {
+        track[j] = on_track ? scr::ray_to_edge(seg, car->_pos_X, car->_pos_Y,
+                                               car->_yaw - b.angles_deg[j] * M_PI / 180.0, MAX_RANGE)
+                            : -1.0;
+    }
+
+    double focus[scr::N_FOCUS];
+    double f = b.act.focus;
+    if (on_track && f >= -90.0 && f <= 90.0 && s->currentTime >= b.focus_next - 1e-9) {
+        for (int j = 0; j < scr::N_FOCUS; j++) {
+            double a = f + (j - scr::N_FOCUS / 2);
+            focus[j] = scr::ray_to_edge(seg, car->_pos_X, car->_pos_Y, car->_yaw - a * M_PI / 180.0,
+                                        MAX_RANGE);
+        }
+        b.focus_next = s->currentTime + FOCUS_COOLDOWN;
+    } else {
+        for (int j = 0; j < scr::N_FOCUS; j++) focus[j] = -1.0;
+    }
+
+    /* SCR's order: front-left, front-right, rear-left, rear-right. */
+    double spin[4] = {car->_wheelSpinVel(FRNT_LFT), car->_wheelSpinVel(FRNT_RGT),
+                      car->_wheelSpinVel(REAR_LFT), car->_wheelSpinVel(REAR_RGT)};
+
+    scr::Writer w(out, cap);
+    w.add("angle", angle);
+    w.add("curLapTime", car->_curLapTime);
+    w.add("damage", car->_dammage);
+    w.add("distFromStart", from_start);
+    w.add("distRaced", b.dist_raced);
+    w.add("fuel", car->_fuel);
+    w.add_int("gear", car->_gear);
+    w.add("lastLapTime", car->_lastLapTime);
+    w.add("opponents", opponents, scr::N_OPPONENTS);
+    w.add_int("racePos", car->_pos);
+    w.add("rpm", car->_enginerpm * RAD_TO_RPM);
+    w.add("speedX", car->_speed_x * MS_TO_KMH);
+    w.add("speedY", car->_speed_y * MS_TO_KMH);
+    w.add("speedZ", car->_speed_z * MS_TO_KMH);
+    w.add("track", track, scr::N_TRACK);
+    w.add("trackPos", track_pos);
+    w.add("wheelSpinVel", spin, 4);
+    w.add("z", car->_pos_Z - RtTrackHeightL(&pos));
+    w.add("focus", focus, scr::N_FOCUS);
+    if (!w.ok()) fprintf(stderr, "kerb_scr: sensor message truncated at %zu bytes\n", w.length());
+}
+
+void apply_actions(const Bot &b, tCarElt *car) {
+    int top = car->_gearNb > 1 ? car->_gearNb - 1 : 6; /* _gearNb counts neutral and 1..top */
+    int gear = b.act.gear;
+    if (gear > top) gear = top;
+    if (gear < -1) gear = -1;
+    car->_steerCmd = (tdble)b.act.steer;
+    car->_accelCmd = (tdble)b.act.accel;
+    car->_brakeCmd = (tdble)b.act.brake;
+    car->_clutchCmd = (tdble)b.act.clutch;
+    car->_gearCmd = gear;
+}
+
+void hold_car(tCarElt *car) {
+    car->_steerCmd = 0;
+    car->_accelCmd = 0;
+    car->_brakeCmd = 1;
+    car->_clutchCmd = 0;
+}
+
+/* A client asked for a restart: tell every client, end the race for every car. */
+void end_race_on_request(tSituation *s) {
+    g_restart_requested = true;
+    bool last = g_race_no >= g_cfg.races;
+    for (int i = 0; i < NBBOTS; i++) {
+        Bot &o = g_bots[i];
+        if (o.sock >= 0 && o.identified && !o.done) {
+            send_text(o, last ? "***shutdown***" : "***restart***");
+            o.done = true;
+            o.identified = false;
+        }
+    }
+    for (int i = 0; i < s->_ncars; i++) s->cars[i]->_state |= RM_CAR_STATE_FINISH;
+    s->_raceState = RM_RACE_ENDED;
+    if (last) {
+        fprintf(stderr, "kerb_scr: restart asked in the last race of the race file (KERB_SCR_RACES=%d): "
+                        "sent ***shutdown***\n", g_cfg.races);
+    }
+}
+
+/* ---- the robot interface ---------------------------------------------------------------- */
+
+void rb_new_track(int index, tTrack *track, void * /*carHandle*/, void **carParmHandle,
+                  tSituation * /*s*/) {
+    g_bots[index].track = track;
+    *carParmHandle = NULL; /* the car's default setup */
+}
+
+void rb_new_race(int index, tCarElt *car, tSituation * /*s*/) {
+    if (!g_race_active) {
+        g_race_active = true;
+        g_race_no++;
+        g_restart_requested = false;
+    }
+    Bot &b = g_bots[index];
+    b.dist_raced = 0.0;
+    b.have_prev = false;
+    b.focus_next = -1e30; /* a focus reading is allowed at once, also before the start */
+    b.done = false;
+    b.steps = 0;
+    b.timeouts = 0;
+    scr::default_actions(&b.act);
+    open_socket(index);
+    wait_identified(index);
+    hold_car(car);
+}
+
+void rb_drive(int index, tCarElt *car, tSituation *s) {
+    Bot &b = g_bots[index];
+    if (b.done || !b.identified || g_restart_requested) {
+        hold_car(car);
+        return;
+    }
+    char out[scr::MAX_MSG];
+    char in[scr::MAX_MSG + 1];
+    compute_sensors(b, car, s, out, sizeof out);
+    send_text(b, out);
+    b.steps++;
+    const double deadline = now_s() + g_cfg.timeout_ms / 1000.0;
+    for (;;) {
+        int wait_ms = g_cfg.timeout_ms;
+        if (wait_ms >= 0) { /* one budget for the step, whatever else arrives meanwhile */
+            double left_ms = (deadline - now_s()) * 1000.0;
+            wait_ms = left_ms > 0 ? (int)ceil(left_ms) : 0;
+        }
+        sockaddr_in from;
+        int n = receive(b, in, sizeof in, wait_ms, &from);
+        if (n == 0) {
+            b.timeouts++;
+            fprintf(stderr, "Timeout for client answer\n");
+            break; /* the previous actions stay in force */
+        }
+        if (try_identify(b, index, in, from)) {
+            send_text(b, out); /* a client that (re)identifies gets this step's sensors */
+            continue;
+        }
+        scr::Actions a;
+        if (scr::parse_actions(in, &a) == 0) continue; /* not an action message */
+        b.act = a;
+        b.client = from;
+        break;
+    }
+    apply_actions(b, car);
+    if (b.act.meta) {
+        hold_car(car);
+        end_race_on_request(s);
+        return;
+    }
+    if (car->_state & RM_CAR_STATE_FINISH) {
+        /* The race is over for this car (laps done): the last sensors went out above. */
+        send_text(b, "***shutdown***");
+        b.done = true;
+        b.identified = false;
+    }
+}
+
+int rb_pit_cmd(int /*index*/, tCarElt * /*car*/, tSituation * /*s*/) { return ROB_PIT_IM; }
+
+void rb_end_race(int /*index*/, tCarElt * /*car*/, tSituation * /*s*/) {}
+
+void rb_shutdown(int index) {
+    Bot &b = g_bots[index];
+    if (b.sock >= 0 && b.identified && !b.done) {
+        send_text(b, g_restart_requested ? "***restart***" : "***shutdown***");
+        b.identified = false;
+    }
+    b.done = true;
+    if (g_cfg.verbose) {
+        fprintf(stderr, "kerb_scr: car %d race %d ended after %ld steps, %ld timeouts\n", index,
+                g_race_no, b.steps, b.timeouts);
+    }
+    g_race_active = false;
+}
+
+int init_func_pt(int index, void *pt) {
+    tRobotItf *itf = (tRobotItf *)pt;
+    itf->rbNewTrack = rb_new_track;
+    itf->rbNewRace = rb_new_race;
+    itf->rbDrive = rb_drive;
+    itf->rbPitCmd = rb_pit_cmd;
+    itf->rbEndRace = rb_end_race;
+    itf->rbShutdown = rb_shutdown;
+    itf->index = index;
+    load_config();
+    init_bots();
+    open_socket(index); /* as early as possible, so that a client's first init is queued */
+    return 0;
+}
+
+}  // namespace
+
+#define KERB_SCR_EXPORT extern "C" __attribute__((visibility("default")))
+
+/* Module entry point: TORCS looks it up by the library's file name. */
+KERB_SCR_EXPORT int kerb_scr(tModInfo *modInfo) {
+    load_config();
+    init_bots();
+    memset(modInfo, 0, NBBOTS * sizeof(tModInfo));
+    for (int i = 0; i < NBBOTS; i++) {
+        char name[32];
+        snprintf(name, sizeof name, "kerb_scr %d", i);
+        modInfo[i].name = strdup(name);
+        modInfo[i].desc = strdup("SCR bridge: a UDP client drives this car (kerb)");
+        modInfo[i].fctInit = init_func_pt;
+        modInfo[i].gfId = ROB_IDENT;
+        modInfo[i].index = i;
+    }
+    return 0;
+}
+
+/* Called by TORCS before it unloads the module, after the race's rbShutdown calls. */
+KERB_SCR_EXPORT int kerb_scrShut(void) {
+    if (!g_restart_requested && g_race_no < g_cfg.races) {
+        /* The race ended by itself (laps done): ***shutdown*** went out; TORCS would go on with
+         * the race file's next race (kept for restarts), so quit as the protocol says. */
+        printf("kerb_scr: race %d ended, quitting TORCS\n", g_race_no);
+        fflush(stdout);
+        fflush(stderr);
+        exit(0);
+    }
+    return 0;
+}
