@@ -351,6 +351,11 @@ def cmd_profile(args: argparse.Namespace) -> int:
             f"  {result['latency_ms_cpu']:.3f} ms per decision on one CPU thread "
             f"(p90 {result['latency_ms_cpu_p90']:.3f} ms)"
         )
+        if result.get("latency_ms_onnx") is not None:
+            print(
+                f"  {result['latency_ms_onnx']:.3f} ms in onnxruntime "
+                f"(p90 {result['latency_ms_onnx_p90']:.3f} ms)"
+            )
     return 0
 
 
@@ -507,9 +512,11 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=0)
     demo.set_defaults(func=cmd_demo)
 
+    from kerb.export_commands import add_export_parser
     from kerb.scr.commands import add_serve_parser
     from kerb.torcs.commands import add_torcs_parser
 
+    add_export_parser(sub)
     add_serve_parser(sub)
     add_torcs_parser(sub)
     return parser

@@ -106,3 +106,20 @@ def test_logger_merges_a_step_and_cuts_back_on_resume(tmp_path) -> None:
 def test_evaluating_on_an_env_with_other_observations_is_a_named_error(run_dirs) -> None:
     with pytest.raises(ValueError, match=r"shape \(29,\).*kerb/Traffic-v0 gives \(65,\)"):
         evaluate(run_dirs[0], env_id="kerb/Traffic-v0", track="oval", max_laps=1)
+
+
+def test_a_run_saved_by_an_older_kerb_loads_with_its_own_agent_config(run_dirs, tmp_path) -> None:
+    import shutil
+
+    import yaml
+
+    old = tmp_path / "old"
+    shutil.copytree(run_dirs[0], old)
+    doc = yaml.safe_load((old / "config.yaml").read_text())
+    # Written before the `net` field existed, with a learning rate that is no longer the default.
+    del doc["agent"]["net"]
+    doc["agent"]["lr"] = 0.00123
+    (old / "config.yaml").write_text(yaml.safe_dump(doc))
+    agent, _ = load_agent(old)
+    assert agent.config.lr == 0.00123 and agent.config.net == "mlp"
+    assert evaluate(old, track="oval", max_laps=1)["checkpoint_step"] == 1500

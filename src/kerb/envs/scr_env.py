@@ -246,13 +246,14 @@ class TorcsSCREnv(gym.Env):
         return np.clip(a, self._low, self._high)
 
     def _auto_gear(self) -> int:
-        """Client-side automatic gearbox from the rpm sensor."""
+        """Client-side automatic gearbox from the rpm sensor. Before the start (``curLapTime``
+        < 0, when TORCS holds the car in neutral and its engine revs freely) it stays in first."""
         p = self._car
         g = self._gear
         self._since_shift_s += DT_S
         rpm = float(self._rows[0, COL["rpm"]])
         new = g
-        if g < 1:
+        if float(self._rows[0, COL["curLapTime"]]) < 0.0 or g < 1:
             new = 1
         elif self._since_shift_s >= p.shift_hold_s:
             if g < len(p.gear_ratios) and rpm > p.upshift_rpm:

@@ -57,8 +57,11 @@ Model
   exceed the explicit stability bound (the defaults at 2 ms need no raise), so coarser sub-steps
   stay stable too (checked down to one sub-step per control step).
 
-Defaults are close to TORCS's ``car1-stock1``: 1150 kg, 2.6 m wheelbase, 2000 kg m^2 yaw inertia,
-0.33 m tyres, peak friction 1.9, top speed about 280 km/h on the flat (drag limited in 6th).
+Defaults: 1150 kg, 2.6 m wheelbase, 2000 kg m^2 yaw inertia, 0.33 m tyres, peak friction 1.9,
+top speed about 280 km/h on the flat (drag limited in 6th). TORCS's ``car1-stock1`` is heavier
+and stronger (1550 kg, 710 N m, 0.355 m tyres); the P-controller's flying laps agree within 2%
+on g-track-1, aalborg and e-track-2 (``benchmarks/torcs_fidelity.py``), but wheelSpinVel reads
+7% lower in TORCS at the same speed (its larger tyres).
 
 Arrays
 ------

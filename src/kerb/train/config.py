@@ -541,15 +541,24 @@ def action_tiling(agent: Agent) -> Any:
     return tiling if tiling is not None else ActionTiling()
 
 
+def saved_agent_overrides(run: RunConfig) -> dict[str, Any]:
+    """Overrides that rebuild a saved run's agent config as it was: every field saved in
+    ``config.yaml`` (so a later change of kerb's defaults leaves the run's agent unchanged);
+    the run's own overrides when it saved no agent config."""
+    return dict(run.agent) if run.agent else dict(run.agent_overrides)
+
+
 def check_agent_config(run: RunConfig, agent: Agent, path: str | Path) -> None:
-    """ConfigError when the agent the overrides build now differs from the one saved."""
+    """ConfigError when the agent the overrides build now differs from the one saved. A field
+    the saved config lacks (added to kerb after the run was written) must hold its default."""
     if not run.agent:
         return
     now = to_plain(agent.config) if agent.config is not None else {}
+    defaults = to_plain(type(agent.config)()) if agent.config is not None else {}
     diffs = [
-        f"{k}: saved {run.agent.get(k)!r}, now {now.get(k)!r}"
+        f"{k}: saved {run.agent.get(k, '(absent)')!r}, now {now.get(k)!r}"
         for k in sorted(set(now) | set(run.agent))
-        if run.agent.get(k) != now.get(k)
+        if run.agent.get(k, defaults.get(k)) != now.get(k)
     ]
     if diffs:
         raise ConfigError(

@@ -25,6 +25,7 @@ from kerb.train.config import (
     check_agent_config,
     env_spec_kwargs,
     read_run_config,
+    saved_agent_overrides,
 )
 
 METRIC_KEYS = (
@@ -51,7 +52,9 @@ def _load(
         obs_space, action_space = probe.single_observation_space, probe.single_action_space
     finally:
         probe.close()
-    agent = build_agent(cfg, run.agent_overrides, obs_space, action_space, cfg.num_envs, factory)
+    agent = build_agent(
+        cfg, saved_agent_overrides(run), obs_space, action_space, cfg.num_envs, factory
+    )
     check_agent_config(run, agent, run_dir)
     ckpt = load_checkpoint(run_dir, checkpoint, with_buffer=False)
     restore_agent(agent, ckpt, with_buffer=False)

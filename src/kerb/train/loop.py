@@ -49,6 +49,7 @@ from kerb.train.config import (
     build_agent,
     check_agent_config,
     read_run_config,
+    saved_agent_overrides,
     write_run_config,
 )
 from kerb.train.evaluate import METRIC_KEYS, evaluate, make_eval_env
@@ -245,13 +246,15 @@ class _Trainer:
             torch.set_num_threads(cfg.torch_threads)
         venv = kerb.make_vec(cfg.env_id, cfg.num_envs, **cfg.env_options)
         obs_space, action_space = venv.single_observation_space, venv.single_action_space
+        # A resumed run rebuilds the agent config it saved, whatever kerb's defaults are now.
+        build_with = saved_agent_overrides(run) if run is not None else overrides
         self.agent: Agent = build_agent(
-            cfg, overrides, obs_space, action_space, cfg.num_envs, factory
+            cfg, build_with, obs_space, action_space, cfg.num_envs, factory
         )
         self.eval_agent: Agent | None = None
         if cfg.eval_every:
             self.eval_agent = build_agent(
-                cfg, overrides, obs_space, action_space, cfg.num_envs, factory
+                cfg, build_with, obs_space, action_space, cfg.num_envs, factory
             )
         if run is not None:
             check_agent_config(run, self.agent, out)

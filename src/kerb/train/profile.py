@@ -4,7 +4,9 @@ Multiply-accumulates are counted by :func:`kerb.nets.macs.count_macs` (torch's F
 matrix products, convolutions, attention; element-wise work such as activations is not
 counted), over one decision of the deterministic policy for one observation: a feed-forward
 policy's forward pass, or one step of a recurrent policy from its state. Latency is the median
-and 90th percentile wall time of that call with one torch thread.
+and 90th percentile wall time of that call with one torch thread (``latency_ms_cpu``) and, for
+a run, of the same decision exported to ONNX (:mod:`kerb.export`) and run by onnxruntime with
+one intra-op thread (``latency_ms_onnx``).
 """
 
 from __future__ import annotations
@@ -66,7 +68,9 @@ def profile_run(run_dir: str | Path, checkpoint: str | int = "latest") -> dict[s
         space = probe.single_observation_space
     finally:
         probe.close()
-    result = profile_policy(agent.policy(), tuple(space.shape), space.dtype)
+    policy = agent.policy()
+    result = profile_policy(policy, tuple(space.shape), space.dtype)
+    result.update(profile_onnx(policy, tuple(space.shape), space.dtype, agent.discrete))
     net = getattr(agent.config, "net", "mlp")
     return {
         "run_dir": str(run_dir),
@@ -75,4 +79,26 @@ def profile_run(run_dir: str | Path, checkpoint: str | int = "latest") -> dict[s
         "net": net,
         "obs_shape": list(space.shape),
         **result,
+    }
+
+
+def profile_onnx(
+    policy: torch.nn.Module,
+    obs_shape: tuple[int, ...],
+    obs_dtype: Any,
+    discrete: bool,
+    repeats: int = 200,
+) -> dict[str, Any]:
+    """``latency_ms_onnx`` (median) and ``latency_ms_onnx_p90`` of one decision of ``policy``
+    in onnxruntime (batch 1, one intra-op thread); both None and ``onnx_error`` the reason
+    when the policy cannot be exported or onnxruntime is missing."""
+    try:
+        from kerb.export import onnx_latency
+
+        timing = onnx_latency(policy, obs_shape, obs_dtype, discrete, repeats=repeats)
+    except (ImportError, ValueError, RuntimeError) as err:
+        return {"latency_ms_onnx": None, "latency_ms_onnx_p90": None, "onnx_error": str(err)}
+    return {
+        "latency_ms_onnx": round(timing["median"], 4),
+        "latency_ms_onnx_p90": round(timing["p90"], 4),
     }

@@ -1,0 +1,75 @@
+"""``kerb export DIR --onnx policy.onnx [--checkpoint C] [--int8] [--json]`` (see
+:mod:`kerb.export`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+
+def _print_json(obj: object) -> None:
+    print(json.dumps(obj, indent=2, default=float))
+
+
+def _size(n: int) -> str:
+    return f"{n / 1024:.1f} KiB" if n < 1024**2 else f"{n / 1024**2:.2f} MiB"
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from kerb.export import export_run
+
+    result: dict[str, Any] = export_run(
+        args.run_dir, args.onnx, args.checkpoint, int8=args.int8, seed=args.seed
+    )
+    if args.json:
+        _print_json(result)
+        return 0
+    kind = "recurrent" if result["recurrent"] else "feed-forward"
+    parity = result["parity"]
+    print(
+        f"{result['algo']} net={result['net']} ({kind}) of {result['env_id']}, checkpoint step "
+        f"{result['checkpoint_step']:,} -> {result['onnx']} ({_size(result['size_bytes'])}, "
+        f"{result['exporter']} exporter, opset {result['opset']})"
+    )
+    print(f"  inputs {', '.join(result['inputs'])} -> outputs {', '.join(result['outputs'])}")
+    if result["recurrent"]:
+        print(
+            f"  state size {result['state_size']}: feed zeros at an episode start, then each "
+            "step's next_state"
+        )
+    print(
+        f"  parity with PyTorch: max abs difference {parity['max_abs_diff']:.2e} "
+        f"(<= {parity['atol']:g}) over {parity['steps']} steps x {parity['batch']} envs"
+    )
+    q = result.get("int8")
+    if q:
+        line = (
+            f"  int8: {q['onnx']} ({_size(q['size_bytes'])}, x{q['size_ratio']:.2f}), action "
+            f"difference max {q['max_abs_action_diff']:.3g} mean {q['mean_abs_action_diff']:.3g}"
+        )
+        if "argmax_changed_share" in q:
+            line += f", greedy tile changed in {q['argmax_changed_share']:.1%} of decisions"
+        print(line)
+    return 0
+
+
+def add_export_parser(sub: Any) -> None:
+    """Add ``kerb export`` to the subcommands ``sub`` of the ``kerb`` parser."""
+    exp = sub.add_parser(
+        "export", help="export a run's policy to ONNX, checked against PyTorch with onnxruntime"
+    )
+    exp.add_argument("run_dir", type=Path)
+    exp.add_argument(
+        "--onnx", type=Path, default=None, help="output file (default: DIR/policy.onnx)"
+    )
+    exp.add_argument(
+        "--checkpoint", default="latest", help="latest, best, a step or step_XXXXXXXXX"
+    )
+    exp.add_argument(
+        "--int8", action="store_true", help="also write NAME.int8.onnx (dynamic int8 weights)"
+    )
+    exp.add_argument("--seed", type=int, default=0, help="seed of the parity-check rollout")
+    exp.add_argument("--json", action="store_true")
+    exp.set_defaults(func=cmd_export)
