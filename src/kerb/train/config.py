@@ -30,10 +30,22 @@ ENV_PREFIX = "env."
 
 DEFAULT_STEPS: dict[str, dict[str, int]] = {
     "dqn": {
-        "kerb/LaneKeeping-v0": 300_000,
+        "kerb/LaneKeeping-v0": 780_000,
         "kerb/LaneKeepingPixels-v0": 500_000,
         "kerb/Traffic-v0": 500_000,
         "kerb/LaneKeepingFlicker-v0": 500_000,
+    },
+    "drqn": {
+        "kerb/LaneKeeping-v0": 400_000,
+        "kerb/LaneKeepingPixels-v0": 400_000,
+        "kerb/Traffic-v0": 400_000,
+        "kerb/LaneKeepingFlicker-v0": 400_000,
+    },
+    "darqn": {
+        "kerb/LaneKeeping-v0": 400_000,
+        "kerb/LaneKeepingPixels-v0": 400_000,
+        "kerb/Traffic-v0": 400_000,
+        "kerb/LaneKeepingFlicker-v0": 400_000,
     },
     "dagger": {
         "kerb/LaneKeeping-v0": 160_000,
@@ -48,14 +60,14 @@ DEFAULT_STEPS: dict[str, dict[str, int]] = {
         "kerb/LaneKeepingFlicker-v0": 160_000,
     },
     "ddac": {
-        "kerb/LaneKeeping-v0": 200_000,
+        "kerb/LaneKeeping-v0": 450_000,
         "kerb/LaneKeepingPixels-v0": 400_000,
         "kerb/Traffic-v0": 400_000,
         "kerb/LaneKeepingFlicker-v0": 400_000,
     },
 }
 """Default training budget [env steps] of ``kerb train`` without ``--steps``, per algorithm and
-env id."""
+env id: for lane keeping the budgets of the measured benchmarks (README, "Learning to drive")."""
 
 
 class ConfigError(ValueError):
