@@ -139,14 +139,19 @@ def _headline(ev: dict[str, Any]) -> dict[str, Any]:
     return {k: ev[k] for k in keys}
 
 
+def _yes(flag: bool) -> str:
+    return "yes" if flag else "no"
+
+
 def _markdown(r: dict[str, Any]) -> str:
     rows = "\n".join(
-        f"| {t} | {e['laps_mean']:.0f} | {e['off_track_rate']:.0%} | {e['mean_speed_kmh']:.1f} | "
+        f"| {t} | {e['laps_mean']:.0f} | {_yes(e['off_track_rate'] > 0)} | "
+        f"{e['mean_speed_kmh']:.1f} | "
         f"{e['mean_abs_track_pos']:.3f} | {e['steer_jerk']:.4f} |"
         for t, e in r["held_out"].items()
     )
     expert_rows = "\n".join(
-        f"| {t} | {e['laps']} | {e['off_track_steps'] > 0} | {e['mean_speed_kmh']:.1f} | "
+        f"| {t} | {e['laps']} | {_yes(e['off_track_steps'] > 0)} | {e['mean_speed_kmh']:.1f} | "
         f"{e['mean_abs_track_pos']:.3f} | {e['steer_jerk']:.4f} |"
         for t, e in r["expert"].items()
     )
