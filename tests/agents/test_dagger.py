@@ -89,3 +89,11 @@ def test_training_without_a_demonstrator_is_a_clear_error() -> None:
         DAggerConfig(expert="human")
     with pytest.raises(ValueError, match="schedule"):
         DAggerConfig(schedule="cosine")
+
+
+def test_rounds_that_do_not_divide_by_the_batch_keep_their_length() -> None:
+    # 8 sub-environments, rounds of 100 transitions: a round ends mid vector step, and the
+    # overshoot counts towards the next one, so 4 rounds fit exactly in 400 transitions.
+    agent, env = make(dataclasses.replace(CFG, round_steps=100, epochs=2))
+    rounds = drive(agent, env, 50)
+    assert len(rounds) == 4 and agent.round == 4

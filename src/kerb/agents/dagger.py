@@ -234,7 +234,8 @@ class DAggerAgent:
         self.round += 1
         self.refits += 1
         self._round_expert = 0
-        self._round_steps = 0
+        # Transitions past the round's end (a vector step that overshoots it) open the next.
+        self._round_steps -= cfg.round_steps
         return metrics
 
     def policy(self) -> torch.nn.Module:
