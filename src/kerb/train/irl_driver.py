@@ -51,8 +51,9 @@ class IRLConfig:
     """DDAC training budget per RL problem [env steps]."""
     tolerance: float = 1.0
     """Stop when the margin ||mu_E - mu_bar|| is below this (discounted feature sums)."""
-    gamma: float = 0.99
-    """Discount of the feature expectations (per 20 ms step)."""
+    gamma: float = 0.999
+    """Discount of the feature expectations (per 20 ms step: a 20 s horizon; at 0.99 the
+    first 2 s after the start, where every policy looks alike, dominate them)."""
     rollout_steps: int = 3000
     """Steps of each feature rollout (60 s; fewer if the car leaves the road)."""
     tracks: tuple[str, ...] = ("training",)
