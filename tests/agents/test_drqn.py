@@ -57,7 +57,7 @@ def test_acting_state_resets_only_where_an_episode_starts() -> None:
     rng = np.random.default_rng(0)
     for _ in range(5):
         agent.act(rng.uniform(-1, 1, (2, 2)).astype(np.float32), explore=False)
-    carried = agent._state.clone()
+    carried = agent.acting.state.clone()
     assert carried.abs().sum() > 0
     agent.start_episodes(np.array([True, False]))
     obs = rng.uniform(-1, 1, (2, 2)).astype(np.float32)
@@ -66,12 +66,12 @@ def test_acting_state_resets_only_where_an_episode_starts() -> None:
     fresh = DRQNAgent(OBS_SPACE, ACTION_SPACE, SMALL, num_envs=1)
     fresh.q_net.load_state_dict(agent.q_net.state_dict())
     fresh.act(obs[:1], explore=False)
-    torch.testing.assert_close(agent._state[0], fresh._state[0])
+    torch.testing.assert_close(agent.acting.state[0], fresh.acting.state[0])
     # Row 1 carried its state on: it differs from a fresh start on the same observation.
     fresh.start_episodes(np.array([True]))
     fresh.act(obs[1:], explore=False)
-    assert not torch.allclose(agent._state[1], fresh._state[0])
-    assert np.all(agent._state_in[0] == 0.0) and np.any(agent._state_in[1] != 0.0)
+    assert not torch.allclose(agent.acting.state[1], fresh.acting.state[0])
+    assert np.all(agent.acting.state_in[0] == 0.0) and np.any(agent.acting.state_in[1] != 0.0)
 
 
 def test_observe_marks_ended_episodes_for_the_next_act() -> None:
@@ -80,7 +80,7 @@ def test_observe_marks_ended_episodes_for_the_next_act() -> None:
     a = agent.act(obs, explore=True)
     agent.observe(obs, a, np.zeros(2), obs, np.array([True, False]), np.array([False, False]))
     agent.act(obs, explore=True)
-    assert np.all(agent._state_in[0] == 0.0) and np.any(agent._state_in[1] != 0.0)
+    assert np.all(agent.acting.state_in[0] == 0.0) and np.any(agent.acting.state_in[1] != 0.0)
 
 
 def test_evaluation_batches_of_one_get_their_own_state() -> None:
@@ -88,9 +88,9 @@ def test_evaluation_batches_of_one_get_their_own_state() -> None:
     agent.start_episodes(np.ones(1, dtype=np.bool_))
     obs = np.array([[1.0, 0.0]], dtype=np.float32)
     agent.act(obs, explore=False)
-    assert agent._state.shape == (1, agent.state_size)
+    assert agent.acting.state.shape == (1, agent.state_size)
     torch.testing.assert_close(
-        agent._state, _state_after(agent, obs), msg="a batch of one from the zero state"
+        agent.acting.state, _state_after(agent, obs), msg="a batch of one from the zero state"
     )
 
 

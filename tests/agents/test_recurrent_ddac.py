@@ -220,7 +220,7 @@ def test_acting_state_resets_only_where_an_episode_starts() -> None:
     rng = np.random.default_rng(0)
     for _ in range(5):
         agent.act(rng.uniform(-1, 1, (2, 2)).astype(np.float32), explore=False)
-    assert agent._state.abs().sum() > 0
+    assert agent.acting.state.abs().sum() > 0
     agent.start_episodes(np.array([True, False]))
     obs = rng.uniform(-1, 1, (2, 2)).astype(np.float32)
     actions = agent.act(obs, explore=False)
@@ -228,13 +228,13 @@ def test_acting_state_resets_only_where_an_episode_starts() -> None:
     fresh = RecurrentDDACAgent(OBS_SPACE, ACTION_SPACE, SMALL, num_envs=1)
     fresh.actor.load_state_dict(agent.actor.state_dict())
     fresh_actions = fresh.act(obs[:1], explore=False)
-    torch.testing.assert_close(agent._state[0], fresh._state[0])
+    torch.testing.assert_close(agent.acting.state[0], fresh.acting.state[0])
     np.testing.assert_allclose(actions[0], fresh_actions[0], atol=1e-6)
     # Row 1 carried its state on: it differs from a fresh start on the same observation.
     fresh.start_episodes(np.array([True]))
     fresh.act(obs[1:], explore=False)
-    assert not torch.allclose(agent._state[1], fresh._state[0])
-    assert np.all(agent._state_in[0] == 0.0) and np.any(agent._state_in[1] != 0.0)
+    assert not torch.allclose(agent.acting.state[1], fresh.acting.state[0])
+    assert np.all(agent.acting.state_in[0] == 0.0) and np.any(agent.acting.state_in[1] != 0.0)
 
 
 def test_observe_marks_ended_episodes_and_restarts_their_ou_noise() -> None:
@@ -246,7 +246,7 @@ def test_observe_marks_ended_episodes_and_restarts_their_ou_noise() -> None:
     agent.observe(obs, a, np.zeros(2), obs, np.array([True, False]), np.array([False, False]))
     assert agent.noise.x[0, 0] == 0.0 and agent.noise.x[1, 0] != 0.0
     agent.act(obs, explore=True)
-    assert np.all(agent._state_in[0] == 0.0) and np.any(agent._state_in[1] != 0.0)
+    assert np.all(agent.acting.state_in[0] == 0.0) and np.any(agent.acting.state_in[1] != 0.0)
     with pytest.raises(ValueError, match="sub-environment"):
         agent.act(obs[:1], explore=True)
 

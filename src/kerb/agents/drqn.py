@@ -37,6 +37,7 @@ import numpy as np
 import torch
 
 from kerb.agents import common
+from kerb.agents.acting import RecurrentActing
 from kerb.agents.losses import dqn_target, masked_td_loss, reinforce_loss, window_returns
 from kerb.buffers.sequence import MODES, SequenceReplay
 from kerb.envs.actions import ActionTiling
@@ -48,7 +49,6 @@ from kerb.nets.compose import (
     build_recurrent,
 )
 from kerb.nets.mlp import ACTIVATIONS, QHead
-from kerb.nets.recurrent import reset_where
 
 _TILING = ActionTiling()
 
@@ -250,17 +250,12 @@ class DRQNAgent:
         """Gradient steps taken."""
         self._since_round = 0
         self._pending_rounds = 0
-        self._reset_acting(self.num_envs)
-
-    # --- acting ---------------------------------------------------------------------------
-
-    def _reset_acting(self, batch: int) -> None:
-        """Fresh acting state for ``batch`` sub-environments, all starting an episode."""
+        self.acting = RecurrentActing(self.q_net.initial_state, self.state_size, self.num_envs)
+        """The recurrent state the agent acts with, one row per sub-environment."""
         self.last_attention: dict[str, np.ndarray] = {}
         """What the last ``act`` attended to (see :data:`ATTENTION_KEYS`)."""
-        self._state = self.q_net.initial_state(batch)
-        self._state_in = np.zeros((batch, self.state_size), dtype=np.float32)
-        self._starts = np.ones(batch, dtype=np.bool_)
+
+    # --- acting ---------------------------------------------------------------------------
 
     @property
     def epsilon(self) -> float:
@@ -270,28 +265,20 @@ class DRQNAgent:
     def start_episodes(self, starts: np.ndarray) -> None:
         """The marked sub-environments start from the zero state at the next ``act`` (a batch
         of another size gets a fresh acting state: evaluation acts on batches of one)."""
-        starts = np.asarray(starts, dtype=np.bool_).reshape(-1)
-        if starts.shape[0] != self._starts.shape[0]:
-            self._reset_acting(starts.shape[0])
-        self._starts |= starts
+        self.acting.start_episodes(starts)
 
     def act(self, obs: np.ndarray, *, explore: bool) -> np.ndarray:
         """Tile indices (B,) int64 from each sub-environment's recurrent state: greedy, or
         epsilon-greedy when ``explore`` (glimpse locations are sampled only when exploring)."""
         b = obs.shape[0]
-        if b != self._starts.shape[0]:
-            self._reset_acting(b)
         if self.glimpse:
             self.q_net.core.stochastic = explore
-        starts = torch.from_numpy(self._starts.copy())
+        state_in = self.acting.begin_step(b)
         with torch.no_grad():
-            state_in = reset_where(self._state, starts)
-            q, self._state, info = self.q_net(
+            q, self.acting.state, info = self.q_net(
                 torch.as_tensor(obs).unsqueeze(0), state_in, torch.zeros(1, b, dtype=torch.bool)
             )
         self.last_attention = {k: info[k][0].numpy() for k in ATTENTION_KEYS if k in info}
-        self._state_in = state_in.numpy()
-        self._starts[:] = False
         greedy = q[0].argmax(dim=1).numpy().astype(np.int64)
         if not explore:
             return greedy
@@ -310,9 +297,9 @@ class DRQNAgent:
         truncated: np.ndarray,
     ) -> None:
         """Store the B steps with the states the actor read them with; mark ended episodes."""
-        stored = self._state_in if self.config.seq_mode == "stored" else None
+        stored = self.acting.state_in if self.config.seq_mode == "stored" else None
         self.buffer.add(obs, actions, rewards, next_obs, terminated, truncated, stored)
-        self._starts |= np.logical_or(terminated, truncated)
+        self.acting.mark_done(terminated, truncated)
         b = len(obs)
         self.env_steps += b
         self._since_round += b
@@ -418,9 +405,7 @@ class DRQNAgent:
         )
         state["rng"] = common.generator_state_tensor(self.rng)
         state["torch_rng"] = self.torch_rng.get_state()
-        state["acting/state"] = self._state.clone()
-        state["acting/state_in"] = torch.from_numpy(self._state_in.copy())
-        state["acting/starts"] = torch.from_numpy(self._starts.copy())
+        state.update(self.acting.state_dict())
         return state
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
@@ -430,10 +415,7 @@ class DRQNAgent:
         common.check_entry_shape(state, "counters", (4,))
         common.check_entry_shape(state, "rng", (6,))
         common.check_entry_shape(state, "torch_rng", tuple(self.torch_rng.get_state().shape))
-        common.require_keys(state, ("acting/state", "acting/state_in", "acting/starts"))
-        batch = int(state["acting/starts"].shape[0])
-        common.check_entry_shape(state, "acting/state", (batch, self.state_size))
-        common.check_entry_shape(state, "acting/state_in", (batch, self.state_size))
+        self.acting.check_state_dict(state)
         common.load_optimizer_state(self.optimizer, state, "optimizer")
         self.q_net.load_state_dict(q)
         self.target_net.load_state_dict(t)
@@ -441,9 +423,7 @@ class DRQNAgent:
         self.env_steps, self.updates, self._since_round, self._pending_rounds = c
         common.set_generator_state_tensor(self.rng, state["rng"])
         self.torch_rng.set_state(state["torch_rng"].clone())
-        self._state = state["acting/state"].clone().float()
-        self._state_in = state["acting/state_in"].numpy().astype(np.float32)
-        self._starts = state["acting/starts"].numpy().astype(np.bool_)
+        self.acting.load_state_dict(state)
 
     def buffer_state(self) -> dict[str, np.ndarray]:
         """The sequence replay as plain arrays."""

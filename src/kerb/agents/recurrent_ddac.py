@@ -42,12 +42,12 @@ import torch
 from torch import nn
 
 from kerb.agents import common
+from kerb.agents.acting import RecurrentActing
 from kerb.agents.ddac import DDACConfig
 from kerb.agents.losses import masked_td_loss, td_target
 from kerb.buffers.sequence import SequenceReplay
 from kerb.nets.compose import RECURRENT_NETS, RecurrentPolicy, build_recurrent
 from kerb.nets.mlp import ActorHead, CriticHead
-from kerb.nets.recurrent import reset_where
 
 RECURRENT_DDAC_NETS = tuple(n for n in RECURRENT_NETS if n != "glimpse")
 """The recurrent compositions the recurrent DDAC takes (``glimpse`` needs REINFORCE: darqn)."""
@@ -268,7 +268,8 @@ class RecurrentDDACAgent:
         """Critic gradient steps taken."""
         self._since_round = 0
         self._pending_rounds = 0
-        self._reset_acting(self.num_envs)
+        self.acting = RecurrentActing(self.actor.initial_state, self.state_size, self.num_envs)
+        """The actor's recurrent state, one row per sub-environment."""
 
     def _set_initial_action(self, action: np.ndarray) -> None:
         """Point the actor's output bias at ``action`` (A,) in env units (its small last-layer
@@ -284,12 +285,6 @@ class RecurrentDDACAgent:
 
     # --- acting ---------------------------------------------------------------------------
 
-    def _reset_acting(self, batch: int) -> None:
-        """Fresh acting state for ``batch`` sub-environments, all starting an episode."""
-        self._state = self.actor.initial_state(batch)
-        self._state_in = np.zeros((batch, self.state_size), dtype=np.float32)
-        self._starts = np.ones(batch, dtype=np.bool_)
-
     @property
     def noise_sigma(self) -> float:
         """The current exploration noise scale (fraction of the action half-range)."""
@@ -298,10 +293,7 @@ class RecurrentDDACAgent:
     def start_episodes(self, starts: np.ndarray) -> None:
         """The marked sub-environments (B,) bool start from the zero state at the next ``act``
         (a batch of another size gets a fresh acting state: evaluation acts on batches of one)."""
-        starts = np.asarray(starts, dtype=np.bool_).reshape(-1)
-        if starts.shape[0] != self._starts.shape[0]:
-            self._reset_acting(starts.shape[0])
-        self._starts |= starts
+        self.acting.start_episodes(starts)
 
     def act(self, obs: np.ndarray, *, explore: bool) -> np.ndarray:
         """Actions (B, A) float32 in the box from each sub-environment's actor state: the
@@ -311,16 +303,11 @@ class RecurrentDDACAgent:
             raise ValueError(
                 f"exploring needs one observation per sub-environment ({self.num_envs}), got {b}"
             )
-        if b != self._starts.shape[0]:
-            self._reset_acting(b)
-        starts = torch.from_numpy(self._starts.copy())
+        state_in = self.acting.begin_step(b)
         with torch.no_grad():
-            state_in = reset_where(self._state, starts)
-            action, self._state, _ = self.actor(
+            action, self.acting.state, _ = self.actor(
                 torch.as_tensor(obs).unsqueeze(0), state_in, torch.zeros(1, b, dtype=torch.bool)
             )
-        self._state_in = state_in.numpy()
-        self._starts[:] = False
         out = action[0].numpy()
         if not explore:
             return out
@@ -339,10 +326,10 @@ class RecurrentDDACAgent:
     ) -> None:
         """Store the B steps (with the actor states they were read with in stored mode), mark
         ended episodes for the next ``act``, restart their OU noise, count due rounds."""
-        stored = self._state_in if self.config.seq_mode == "stored" else None
+        stored = self.acting.state_in if self.config.seq_mode == "stored" else None
         self.buffer.add(obs, actions, rewards, next_obs, terminated, truncated, stored)
         done = np.logical_or(terminated, truncated)
-        self._starts |= done
+        self.acting.mark_done(terminated, truncated)
         if done.any():
             self.noise.reset(done)
         b = len(obs)
@@ -491,9 +478,7 @@ class RecurrentDDACAgent:
         state["rng"] = common.generator_state_tensor(self.rng)
         state["torch_rng"] = self.torch_rng.get_state()
         state["noise"] = torch.from_numpy(self.noise.state())
-        state["acting/state"] = self._state.clone()
-        state["acting/state_in"] = torch.from_numpy(self._state_in.copy())
-        state["acting/starts"] = torch.from_numpy(self._starts.copy())
+        state.update(self.acting.state_dict())
         return state
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
@@ -507,15 +492,7 @@ class RecurrentDDACAgent:
         common.check_entry_shape(state, "rng", (6,))
         common.check_entry_shape(state, "torch_rng", tuple(self.torch_rng.get_state().shape))
         common.check_entry_shape(state, "noise", self.noise.shape)
-        common.require_keys(state, ("acting/state", "acting/state_in", "acting/starts"))
-        if state["acting/starts"].ndim != 1:
-            raise ValueError(
-                f"state entry 'acting/starts' has shape {tuple(state['acting/starts'].shape)}, "
-                "need (B,)"
-            )
-        batch = int(state["acting/starts"].shape[0])
-        common.check_entry_shape(state, "acting/state", (batch, self.state_size))
-        common.check_entry_shape(state, "acting/state_in", (batch, self.state_size))
+        self.acting.check_state_dict(state)
         common.load_optimizer_state(self.actor_optimizer, state, "actor_optimizer")
         common.load_optimizer_state(self.critic_optimizer, state, "critic_optimizer")
         for name, module in self._modules().items():
@@ -525,9 +502,7 @@ class RecurrentDDACAgent:
         common.set_generator_state_tensor(self.rng, state["rng"])
         self.torch_rng.set_state(state["torch_rng"].to(torch.uint8).clone())
         self.noise.load_state(state["noise"].double().numpy())
-        self._state = state["acting/state"].clone().float()
-        self._state_in = state["acting/state_in"].numpy().astype(np.float32)
-        self._starts = state["acting/starts"].numpy().astype(np.bool_)
+        self.acting.load_state_dict(state)
 
     def buffer_state(self) -> dict[str, np.ndarray]:
         """The sequence replay as plain arrays."""
