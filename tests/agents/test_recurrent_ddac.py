@@ -10,6 +10,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from memory_task import CONTINUOUS_ACTION_SPACE, OBS_SPACE, train_and_score
 from steer1d import Steer1D, interrupted_run
 
 from kerb.agents.base import Agent
@@ -18,8 +19,7 @@ from kerb.agents.recurrent_ddac import RecurrentActor, RecurrentCritic, Recurren
 from kerb.agents.registry import ALGOS, ddac_agent, make_agent, register_algo
 from kerb.nets.compose import RecurrentPolicy
 
-OBS_SPACE = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
-ACTION_SPACE = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+ACTION_SPACE = CONTINUOUS_ACTION_SPACE
 
 SMALL = DDACConfig(
     net="lstm",
@@ -41,72 +41,15 @@ SMALL = DDACConfig(
 )
 
 
-class ContinuousCueTask:
-    """B independent episodes of ``delay + 1`` steps; observation [cue c in {-1, +1} at t = 0
-    else 0, 1 at the answer step else 0]; the 1-D action a is rewarded -(a - c)^2 at the answer
-    step (0 before), where the episode terminates. Without memory the best answer is a = 0,
-    reward -1; remembering the cue gives 0."""
-
-    def __init__(self, num_envs: int, delay: int, seed: int) -> None:
-        self.b, self.delay = num_envs, delay
-        self.rng = np.random.default_rng(seed)
-        self.t = np.zeros(num_envs, dtype=np.int64)
-        self.cue = self.rng.choice([-1.0, 1.0], size=num_envs)
-
-    def obs(self) -> np.ndarray:
-        """Observations (B, 2) float32."""
-        o = np.zeros((self.b, 2), dtype=np.float32)
-        o[:, 0] = np.where(self.t == 0, self.cue, 0.0)
-        o[:, 1] = (self.t == self.delay).astype(np.float32)
-        return o
-
-    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(reward (B,), terminated (B,), final observation, next observation) of actions
-        (B, 1)."""
-        answer = self.t == self.delay
-        reward = np.where(answer, -((actions[:, 0] - self.cue) ** 2), 0.0).astype(np.float32)
-        self.t += 1
-        final = self.obs()
-        self.t[answer] = 0
-        self.cue[answer] = self.rng.choice([-1.0, 1.0], size=int(answer.sum()))
-        return reward, answer, final, self.obs()
-
-
-def train_and_score(
-    agent: DDACAgent | RecurrentDDACAgent, steps: int, delay: int, seed: int = 0
-) -> float:
-    """Train on :class:`ContinuousCueTask` for ``steps`` vector steps; the mean greedy answer
-    reward over 200 fresh episodes (0 perfect, -1 the best constant answer)."""
-    task = ContinuousCueTask(agent.num_envs, delay, seed)
-    agent.start_episodes(np.ones(agent.num_envs, dtype=np.bool_))
-    obs = task.obs()
-    for _ in range(steps):
-        actions = agent.act(obs, explore=True)
-        reward, term, final, nxt = task.step(actions)
-        agent.observe(obs, actions, reward, final, term, np.zeros_like(term))
-        agent.update()
-        obs = nxt
-    test = ContinuousCueTask(agent.num_envs, delay, seed + 1000)
-    agent.start_episodes(np.ones(agent.num_envs, dtype=np.bool_))
-    obs, total, answers = test.obs(), 0.0, 0
-    while answers < 200:
-        actions = agent.act(obs, explore=False)
-        reward, term, _final, obs = test.step(actions)
-        agent.start_episodes(term)
-        total += float(reward[term].sum())
-        answers += int(term.sum())
-    return total / answers
-
-
 def test_recurrent_ddac_remembers_a_continuous_cue_that_ddac_cannot() -> None:
     # Seeds 0-3: -0.002, -0.002, -0.044, -0.006 after 600 vector steps (576 updates).
     agent = RecurrentDDACAgent(OBS_SPACE, ACTION_SPACE, SMALL, num_envs=8)
     assert isinstance(agent, Agent) and agent.algo == "ddac" and not agent.discrete
-    assert train_and_score(agent, 600, delay=3) > -0.2
+    assert train_and_score(agent, 600, delay=3, continuous=True) > -0.2
     ff_cfg = dataclasses.replace(SMALL, net="mlp", actor_hidden=(16, 16), critic_hidden=(16, 16))
     ff = DDACAgent(OBS_SPACE, ACTION_SPACE, dataclasses.replace(ff_cfg, batch_size=64), 8)
     # The answer step looks the same whatever the cue: at best a = 0, reward -1.
-    assert train_and_score(ff, 600, delay=3) < -0.6
+    assert train_and_score(ff, 600, delay=3, continuous=True) < -0.6
 
 
 # --- the losses against a step-by-step reference -----------------------------------------
