@@ -512,11 +512,13 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seed", type=int, default=0)
     demo.set_defaults(func=cmd_demo)
 
+    from kerb.experiments.commands import add_reproduce_parser
     from kerb.export_commands import add_export_parser
     from kerb.scr.commands import add_serve_parser
     from kerb.torcs.commands import add_torcs_parser
 
     add_export_parser(sub)
+    add_reproduce_parser(sub)
     add_serve_parser(sub)
     add_torcs_parser(sub)
     return parser

@@ -19,7 +19,23 @@ Controller = Callable[[np.ndarray, DrivingEnv], np.ndarray]
 
 @dataclass
 class DriveRecord:
-    """What happened in one drive: metrics plus the trajectory and frames if asked for."""
+    """What happened in one drive: metrics plus the trajectory and frames if asked for.
+
+    ``distance_m`` is the env's own ``dist_raced_m`` at the end of the episode: the net progress
+    of the ego car along the track centreline [m] (the change of its distance from the start
+    line summed over the steps, so driving backwards subtracts, a lap adds the track length, and
+    an offset from the centreline in a bend does not lengthen it). An env whose info has no
+    ``dist_raced_m`` gets the integral of ``speed_kmh`` / 3.6 * dt instead.
+
+    ``collisions`` is the env's ``collisions`` at the end of the episode: the number of control
+    steps (50 Hz by default) in whose physics update the ego car's rectangle overlapped another
+    car's (detected before the pair is pushed apart), as the step kernel counts them: +1 per
+    step with ``info["collision"]``. One sustained contact (pushing a car along) therefore
+    counts once per step in contact, not once. ``collision_events`` counts the contacts
+    instead: the steps in contact that follow a step without contact (the rising edges of
+    ``info["collision"]``; touching a second car while still touching the first is no new
+    event). Both are 0 on envs without opponents.
+    """
 
     track: str
     track_length_m: float
@@ -39,6 +55,9 @@ class DriveRecord:
     truncated: bool
     speed_limit_kmh: float | None
     total_reward: float
+    distance_m: float = 0.0
+    collisions: int = 0
+    collision_events: int = 0
     trajectory: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 2)))
     speeds_kmh: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
     frames: list[np.ndarray] = field(repr=False, default_factory=list)
@@ -65,6 +84,9 @@ class DriveRecord:
             "terminated": self.terminated,
             "truncated": self.truncated,
             "total_reward": round(self.total_reward, 3),
+            "distance_m": round(self.distance_m, 2),
+            "collisions": self.collisions,
+            "collision_events": self.collision_events,
         }
 
 
@@ -90,6 +112,10 @@ def drive(
     total = 0.0
     laps_seen = 0
     terminated = truncated = False
+    dt = base.world.config.dt_s
+    integrated_m = 0.0
+    events = 0
+    in_contact = False
     start = time.perf_counter()
     steps = 0
     while not (terminated or truncated):
@@ -104,6 +130,10 @@ def drive(
         lateral.append(st[car_model.ACCEL_Y])
         steers.append(steer_of(action) if steer_of else float(np.asarray(action).ravel()[0]))
         off += int(info["off_track"])
+        integrated_m += info["speed_kmh"] / 3.6 * dt
+        hit = bool(info.get("collision", False))
+        events += int(hit and not in_contact)
+        in_contact = hit
         if info["laps"] > laps_seen:
             laps_seen = info["laps"]
             lap_times.append(info["lap_time_s"])
@@ -120,7 +150,7 @@ def drive(
         lap_times_s=lap_times,
         off_track_steps=off,
         steps=steps,
-        sim_time_s=steps * base.world.config.dt_s,
+        sim_time_s=steps * dt,
         wall_time_s=wall,
         mean_speed_kmh=float(speeds_a.mean()) if steps else 0.0,
         max_speed_kmh=float(speeds_a.max()) if steps else 0.0,
@@ -132,6 +162,9 @@ def drive(
         truncated=bool(truncated),
         speed_limit_kmh=speed_limit_kmh,
         total_reward=total,
+        distance_m=float(info["dist_raced_m"]) if "dist_raced_m" in info else integrated_m,
+        collisions=int(info.get("collisions", 0)),
+        collision_events=events,
         trajectory=np.asarray(xs).reshape(-1, 2),
         speeds_kmh=speeds_a,
         frames=frames,

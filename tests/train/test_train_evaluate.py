@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import json
 
+import gymnasium as gym
+import numpy as np
 import pytest
 from train_helpers import small_run
 
 from kerb.agents.experts import PController
-from kerb.train.evaluate import METRIC_KEYS, evaluate, load_agent
+from kerb.sim.scr_fields import COL
+from kerb.train.evaluate import METRIC_KEYS, evaluate, load_agent, summarize
 from kerb.train.logger import Logger, read_metrics
 from kerb.train.loop import train
 from kerb.train.plot import plot_curves
@@ -69,6 +72,71 @@ def test_evaluate_the_expert_gives_sane_driving_metrics() -> None:
     assert 0.0 < result["mean_abs_track_pos"] < 0.5
     assert 0.0 < result["steer_jerk"] < 0.05
     assert 0.5 < result["lateral_accel_mean"] < 10.0
+    # One lap of the 2205 m oval, and no other car to touch.
+    assert 2.2 < result["distance_km"] < 2.3
+    assert result["collisions"] == 0 and result["collisions_per_km"] == 0.0
+    assert result["collision_events"] == 0 and result["collision_events_per_km"] == 0.0
+    assert "collisions_per_km" not in METRIC_KEYS  # it can be None; the loop logs floats
+
+
+class RamAgent:
+    """Straight down the start straight at 72 km/h, whatever is in the way."""
+
+    algo = "ram"
+    discrete = False
+    config = None
+
+    def __init__(self, env) -> None:
+        self.env = env
+
+    def act(self, obs, *, explore: bool):
+        err = 72.0 - self.env.unwrapped.scr_sensors()[COL["speedX"]]
+        return np.array([[0.0, np.clip(err, 0.0, 1.0), np.clip(-err, 0.0, 1.0)]], np.float32)
+
+
+class StandingCarAhead(gym.Wrapper):
+    """kerb/Traffic-v0 with opponent 1 standing 30 m ahead of the ego car on the centreline
+    after every reset, the others 1 km and more further on, none of them driving off."""
+
+    def reset(self, **kwargs):
+        self.env.reset(**kwargs)
+        task = self.env.unwrapped.task
+        w = task.world
+        n = w.num_cars
+        s = np.array([30.0] + [1000.0 + 40.0 * k for k in range(n - 2)])
+        w.place(np.arange(1, n), s, np.zeros(n - 1), np.zeros(n - 1))
+        task.opponent_target_speed[1:] = 0.0
+        return task.observe()[0], task.info(0)
+
+
+def test_collisions_per_km_is_the_collisions_over_the_distance_of_the_records() -> None:
+    base = gym.make(
+        "kerb/Traffic-v0", disable_env_checker=True, track="oval", start="start_line",
+        max_laps=1, max_steps=200, initial_speed_kmh=72.0,
+    ).unwrapped  # fmt: skip
+    env = StandingCarAhead(base)
+    agent = RamAgent(env)
+    result = evaluate(agent, "kerb/Traffic-v0", "oval", 2, max_laps=1, env=env)
+    eps = result["per_episode"]
+    assert all(r["collisions"] > r["collision_events"] >= 1 for r in eps)
+    km = sum(r["distance_m"] for r in eps) / 1000.0
+    assert result["distance_km"] == pytest.approx(km) and 0.0 < km < 0.2
+    assert result["collisions"] == sum(r["collisions"] for r in eps)
+    assert result["collisions_per_km"] == pytest.approx(result["collisions"] / km)
+    assert result["collision_events"] == sum(r["collision_events"] for r in eps)
+    assert result["collision_events_per_km"] == pytest.approx(result["collision_events"] / km)
+    json.dumps(result)
+
+
+def test_collisions_per_km_is_none_without_progress() -> None:
+    record = {
+        "return": 0.0, "laps": 0, "off_track": False, "mean_abs_track_pos": 0.0,
+        "mean_speed_kmh": 0.0, "max_speed_kmh": 0.0, "steer_jerk": 0.0,
+        "lateral_accel_mean": 0.0, "distance_m": 0.0, "collisions": 3, "collision_events": 1,
+    }  # fmt: skip
+    out = summarize([record, record])
+    assert out["distance_km"] == 0.0 and out["collisions"] == 6 and out["collision_events"] == 2
+    assert out["collisions_per_km"] is None and out["collision_events_per_km"] is None
 
 
 def test_plot_writes_a_png(run_dirs, tmp_path) -> None:

@@ -37,7 +37,9 @@ METRIC_KEYS = (
     "steer_jerk",
     "lateral_accel_mean",
 )
-"""Scalar metrics of :func:`evaluate` (logged as ``eval/<key>`` during training)."""
+"""Scalar metrics of :func:`evaluate` (logged as ``eval/<key>`` during training, through
+``float``). ``collisions_per_km`` is not one of them: it is None for an evaluation without net
+progress."""
 
 
 def _load(
@@ -86,9 +88,11 @@ def make_eval_env(
     max_laps: int,
     agent: Agent,
     render: bool = False,
+    max_steps: int | None = None,
 ) -> gym.Env:
     """A single env of ``env_id`` starting on the start line of ``track`` (tiled for a discrete
-    agent), with the training env options otherwise."""
+    agent), with the training env options otherwise; episodes end after ``max_steps`` steps
+    (default: 3 minutes of simulated time per lap, at least 15,000 steps)."""
     from kerb.envs.actions import TiledActions
 
     # Laps, not a clock, end an evaluation: allow 3 minutes of simulated time per lap.
@@ -99,7 +103,7 @@ def make_eval_env(
         "track": track,
         "start": "start_line",
         "max_laps": max_laps,
-        "max_steps": max(15000, max_laps * EVAL_STEPS_PER_LAP),
+        "max_steps": max_steps or max(15000, max_laps * EVAL_STEPS_PER_LAP),
     }
     env_spec_kwargs(env_id)
     env = gym.make(
@@ -165,13 +169,27 @@ def run_episode(
         "max_speed_kmh": rec.max_speed_kmh,
         "steer_jerk": rec.steer_jerk,
         "lateral_accel_mean": rec.lateral_accel_mean,
+        "distance_m": rec.distance_m,
+        "collisions": rec.collisions,
+        "collision_events": rec.collision_events,
     }
     return record, rec.frames
 
 
 def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
-    """The metrics of DESIGN.md over per-episode records (means over episodes)."""
+    """The metrics of DESIGN.md over per-episode records (means over episodes).
+
+    Interaction with other cars is totalled over the episodes: ``distance_km`` (the sum of the
+    episodes' ``distance_m``, net progress along the track centreline), ``collisions`` (the sum
+    of the episodes' control steps in contact with another car, see
+    :class:`kerb.drive.DriveRecord`) and ``collisions_per_km`` = collisions / distance_km, None
+    when the episodes made no net progress (distance_km <= 0); likewise ``collision_events``
+    (contacts, each counted once however many steps it lasts) and ``collision_events_per_km``.
+    """
     n = len(records)
+    distance_km = sum(r["distance_m"] for r in records) / 1000.0
+    collisions = sum(r["collisions"] for r in records)
+    events = sum(r["collision_events"] for r in records)
     return {
         "mean_return": float(np.mean([r["return"] for r in records])),
         "laps_mean": float(np.mean([r["laps"] for r in records])),
@@ -182,6 +200,11 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
         "max_speed_kmh": float(np.max([r["max_speed_kmh"] for r in records])),
         "steer_jerk": float(np.mean([r["steer_jerk"] for r in records])),
         "lateral_accel_mean": float(np.mean([r["lateral_accel_mean"] for r in records])),
+        "distance_km": float(distance_km),
+        "collisions": int(collisions),
+        "collisions_per_km": float(collisions / distance_km) if distance_km > 0 else None,
+        "collision_events": int(events),
+        "collision_events_per_km": float(events / distance_km) if distance_km > 0 else None,
     }
 
 
@@ -197,6 +220,7 @@ def evaluate(
     env_kwargs: Mapping[str, Any] | None = None,
     env: gym.Env | None = None,
     factory: AgentFactory | None = None,
+    max_steps: int | None = None,
 ) -> dict[str, Any]:
     """Evaluate a run directory's checkpoint (or an agent) over ``episodes`` deterministic
     episodes from the start line of ``track``.
@@ -205,8 +229,11 @@ def evaluate(
     ``eval_track`` and ``eval_episodes``. An agent needs ``env_id``. ``env`` reuses an env from
     :func:`make_eval_env` (then ``env_id``, ``track`` and ``max_laps`` are the caller's).
     Returns ``mean_return``, ``laps_mean``, ``laps_completed``, ``off_track_rate``,
-    ``mean_abs_track_pos``, ``mean_speed_kmh``, ``steer_jerk``, ``lateral_accel_mean`` and the
-    per-episode records under ``per_episode``.
+    ``mean_abs_track_pos``, ``mean_speed_kmh``, ``steer_jerk``, ``lateral_accel_mean``,
+    ``distance_km``, ``collisions``, ``collisions_per_km`` (None without net progress),
+    ``collision_events``, ``collision_events_per_km`` (see :func:`summarize`) and the
+    per-episode records under ``per_episode``. ``max_steps`` caps an episode's length (see
+    :func:`make_eval_env`).
     """
     info: dict[str, Any] = {}
     if isinstance(source, str | Path):
@@ -227,7 +254,12 @@ def evaluate(
     own_env = env is None
     if env is None:
         env = make_eval_env(
-            env_id, env_kwargs=env_kwargs, track=track, max_laps=max_laps, agent=agent
+            env_id,
+            env_kwargs=env_kwargs,
+            track=track,
+            max_laps=max_laps,
+            agent=agent,
+            max_steps=max_steps,
         )
     try:
         check_observations(agent, env, env_id)

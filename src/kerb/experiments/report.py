@@ -1,0 +1,320 @@
+"""The report of ``kerb reproduce paper``: every number is computed here from the units' own
+``result.json`` and ``metrics.jsonl`` files, never typed in.
+
+Per cell and metric, the score of a unit is a (seed x held-out track) matrix, aggregated as the
+interquartile mean and the mean, each with a 95% stratified-bootstrap interval
+(:mod:`kerb.experiments.stats`); the first two arms are compared head to head on per-seed means
+(bootstrap interval of the difference, Welch's t-test, probability of improvement).
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+import warnings
+from collections.abc import Mapping
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from kerb.experiments.jobs import JobSpec
+from kerb.experiments.paper_cells import SPEED_LIMIT_KMH, Cell, Metric
+from kerb.experiments.stats import aggregate, compare, probability_of_improvement
+from kerb.fileio import atomic_write_text
+
+REPORT_MD = "report.md"
+REPORT_JSON = "report.json"
+FIGURES = "figures"
+PACKAGES = ("torch", "numpy", "gymnasium", "scipy", "onnxruntime", "numba")
+
+Unit = tuple[str, int]
+
+
+def machine() -> dict[str, Any]:
+    """What ran the experiment."""
+    import os
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    versions = {"python": platform.python_version()}
+    for pkg in ("kerb", *PACKAGES):
+        try:
+            versions[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            versions[pkg] = None
+    return {
+        "platform": platform.platform(),
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "versions": versions,
+    }
+
+
+def _score(result: Mapping[str, Any], track: str, metric: Metric) -> float:
+    ev = result["eval"][track]
+    if metric.key == "over_limit":
+        return float(ev["max_speed_kmh"]) / SPEED_LIMIT_KMH
+    value = ev.get(metric.key)
+    return float("nan") if value is None else float(value)
+
+
+def score_matrix(
+    results: Mapping[Unit, Mapping[str, Any]],
+    job: str,
+    seeds: list[int],
+    tracks: tuple[str, ...],
+    metric: Metric,
+) -> np.ndarray:
+    """(finished seeds x tracks) scores of ``job`` under ``metric`` (NaN where undefined)."""
+    rows = [
+        [_score(results[(job, s)], t, metric) for t in tracks] for s in seeds if (job, s) in results
+    ]
+    return np.asarray(rows, dtype=np.float64).reshape(-1, len(tracks))
+
+
+def first_reach(run_dir: Path, key: str, target: float) -> int | None:
+    """The first logged step at which ``key`` reached ``target`` (None: never)."""
+    from kerb.train.logger import read_metrics
+
+    for row in read_metrics(run_dir):
+        value = row.get(key)
+        if value is not None and value >= target:
+            return int(row["step"])
+    return None
+
+
+def _fmt(x: float | None, digits: int = 3) -> str:
+    if x is None or not np.isfinite(x):
+        return "n/a"
+    return f"{x:.{digits}g}" if abs(x) < 1000 else f"{x:,.0f}"
+
+
+def _ci(stat: Mapping[str, Any]) -> str:
+    return f"{_fmt(stat['value'])} [{_fmt(stat['ci_low'])}, {_fmt(stat['ci_high'])}]"
+
+
+def _metric_section(
+    cell: Cell,
+    metric: Metric,
+    jobs: Mapping[str, JobSpec],
+    results: Mapping[Unit, Mapping[str, Any]],
+    seeds: list[int],
+    tracks: tuple[str, ...],
+) -> tuple[list[str], dict[str, Any]]:
+    lines = [f"**{metric.label}** ({'higher' if metric.higher_is_better else 'lower'} is better)"]
+    lines += ["", "| arm | seeds | IQM [95% CI] | mean [95% CI] | per seed (mean over tracks) |"]
+    lines += ["|---|---|---|---|---|"]
+    data: dict[str, Any] = {}
+    matrices = {}
+    for arm in cell.arms:
+        m = score_matrix(results, arm, seeds, tracks, metric)
+        finite = m[np.all(np.isfinite(m), axis=1)] if m.size else m
+        matrices[arm] = finite
+        if len(finite) >= 2:
+            agg = aggregate({arm: finite})[arm]
+            data[arm] = agg
+            per_seed = ", ".join(_fmt(v) for v in agg["per_run"])
+            lines.append(
+                f"| {jobs[arm].title} | {len(finite)} | {_ci(agg['iqm'])} | {_ci(agg['mean'])} "
+                f"| {per_seed} |"
+            )
+        else:
+            values = ", ".join(_fmt(v) for v in finite.mean(axis=1)) if len(finite) else ""
+            lines.append(f"| {jobs[arm].title} | {len(finite)} | n/a | n/a | {values} |")
+    if len(cell.arms) >= 2:
+        a, b = cell.arms[:2]
+        x, y = matrices[a], matrices[b]
+        if len(x) >= 2 and len(y) >= 2:
+            with warnings.catch_warnings():
+                # scipy warns on (nearly) identical seeds; the table shows the values anyway.
+                warnings.simplefilter("ignore", RuntimeWarning)
+                cmp = compare(x.mean(axis=1), y.mean(axis=1))
+            sign = 1.0 if metric.higher_is_better else -1.0
+            poi = probability_of_improvement(sign * x, sign * y)
+            data["comparison"] = {**cmp, "arms": [a, b], "probability_of_improvement": poi}
+            lines += [
+                "",
+                f"{jobs[a].title} - {jobs[b].title}: {_fmt(cmp['difference'])} "
+                f"[{_fmt(cmp['difference_ci_low'])}, {_fmt(cmp['difference_ci_high'])}] "
+                f"(95% bootstrap CI of the difference of seed means), Welch p = "
+                f"{_fmt(cmp['welch_p_value'], 2)}; P({jobs[a].title} better) = {_fmt(poi, 2)}.",
+            ]
+    return lines, data
+
+
+def _profile_section(
+    cell: Cell, jobs: Mapping[str, JobSpec], results: Mapping[Unit, Mapping[str, Any]]
+) -> tuple[list[str], dict[str, Any]]:
+    lines = ["**Compute per decision** (batch 1, one CPU thread; from the seed-0 unit)", ""]
+    lines += ["| arm | MACs | params | latency PyTorch [ms] | latency ONNX Runtime [ms] |"]
+    lines += ["|---|---|---|---|---|"]
+    data: dict[str, Any] = {}
+    for arm in cell.arms:
+        units = sorted(s for (j, s) in results if j == arm and "profile" in results[(j, s)])
+        if not units:
+            lines.append(f"| {jobs[arm].title} | n/a | n/a | n/a | n/a |")
+            continue
+        prof = results[(arm, units[0])]["profile"]
+        data[arm] = prof
+        lines.append(
+            f"| {jobs[arm].title} | {prof['macs_per_decision']:,} | {prof['params']:,} | "
+            f"{_fmt(prof['latency_ms_cpu'])} | {_fmt(prof.get('latency_ms_onnx'))} |"
+        )
+    first = cell.arms[0]
+    if first in data:
+        for other in cell.arms[1:]:
+            if other in data:
+                ratio = data[other]["macs_per_decision"] / data[first]["macs_per_decision"]
+                data[f"macs_{other}_over_{first}"] = ratio
+                lines.append(
+                    f"\n{jobs[first].title} needs {ratio:.2f}x fewer MACs than {jobs[other].title}."
+                )
+    return lines, data
+
+
+def _reach_section(
+    cell: Cell,
+    jobs: Mapping[str, JobSpec],
+    results: Mapping[Unit, Mapping[str, Any]],
+    out: Path,
+    target: float,
+) -> tuple[list[str], dict[str, Any]]:
+    from kerb.experiments.runner import unit_dir
+
+    lines = [f"**Convergence**: first training step whose validation evaluation reached "
+             f"{target:g} laps (`{cell.first_reach}`)", ""]  # fmt: skip
+    data: dict[str, Any] = {}
+    for arm in cell.arms:
+        steps = [
+            first_reach(unit_dir(out, j, s) / "run", cell.first_reach or "", target)
+            for (j, s) in sorted(results)
+            if j == arm
+        ]
+        data[arm] = steps
+        shown = ", ".join("never" if s is None else f"{s:,}" for s in steps)
+        lines.append(f"- {jobs[arm].title}: {shown}")
+    return lines, data
+
+
+def _curves(
+    cell: Cell, results: Mapping[Unit, Mapping[str, Any]], out: Path, figures: Path
+) -> str | None:
+    from kerb.experiments.runner import unit_dir
+    from kerb.train.plot import plot_curves
+
+    dirs = [unit_dir(out, j, s) / "run" for (j, s) in sorted(results) if j in cell.arms]
+    if not dirs:
+        return None
+    png = figures / f"{cell.key}.png"
+    try:
+        plot_curves(dirs, png, metric=cell.curve, title=f"{cell.title}: {cell.curve}")
+    except (ValueError, FileNotFoundError):
+        return None
+    return f"{FIGURES}/{png.name}"
+
+
+def _wall(results: Mapping[Unit, Mapping[str, Any]], arms: tuple[str, ...]) -> float:
+    return float(sum(r.get("unit_wall_time_s", 0.0) for (j, _), r in results.items() if j in arms))
+
+
+def write_report(
+    out: Path,
+    cells: tuple[Cell, ...],
+    jobs: Mapping[str, JobSpec],
+    results: Mapping[Unit, Mapping[str, Any]],
+    *,
+    tier: str,
+    seeds: list[int],
+    tracks: tuple[str, ...],
+    session_wall_s: float,
+    failures: Mapping[str, str],
+) -> dict[str, Any]:
+    """Write ``report.md``, ``report.json`` and the figures of ``cells`` into ``out``."""
+    figures = out / FIGURES
+    figures.mkdir(parents=True, exist_ok=True)
+    env = machine()
+    keys = ",".join(c.key for c in cells)
+    command = f"kerb reproduce paper --out {out} --seeds {len(seeds)} --cells {keys}"
+    if tier == "quick":
+        command += " --quick"
+    lines = [
+        "# kerb reproduce paper",
+        "",
+        f"El Sallab et al., *Deep Reinforcement Learning framework for Autonomous Driving*: each "
+        f"claim of its results section as a measured experiment. Budget tier **{tier}**"
+        + (" (a smoke test: its policies are not expected to drive)." if tier == "quick" else "."),
+        "",
+        f"- Written {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} by `{command}`.",
+        f"- Machine: {env['cpu']}, {env['cores']} cores, {env['platform']}.",
+        "- Versions: " + ", ".join(f"{k} {v}" for k, v in env["versions"].items() if v) + ".",
+        f"- Seeds {seeds}; held-out tracks {list(tracks)} (never trained on); every evaluation "
+        "is a separate deterministic episode from the start line.",
+        "- Aggregates: interquartile mean (IQM) and mean over (seed x track) scores, with 95% "
+        "stratified-bootstrap intervals (10,000 resamples, runs redrawn within each track).",
+        f"- Wall time of this session: {session_wall_s / 60:.1f} min. A cell's compute is the sum "
+        "of its units' wall times (units ran in parallel; DQN and DDAC serve cells 1 to 3).",
+    ]
+    if failures:
+        lines += ["", "**Failed units** (see their error.txt):", ""]
+        lines += [f"- {name}: {msg}" for name, msg in sorted(failures.items())]
+    report: dict[str, Any] = {
+        "tier": tier,
+        "seeds": seeds,
+        "tracks": list(tracks),
+        "machine": env,
+        "command": command,
+        "failures": dict(failures),
+        "cells": {},
+    }
+    for cell in cells:
+        done = {u: r for u, r in results.items() if u[0] in cell.arms}
+        expected = len(cell.arms) * len(seeds)
+        lines += ["", f"## {cell.title}", "", f"*Claim:* {cell.claim}", ""]
+        lines.append(
+            f"Units finished: {len(done)} of {expected}; compute {_wall(done, cell.arms) / 60:.1f} "
+            f"min. Rerun: `kerb reproduce paper --out DIR --cells {cell.key} --seeds {len(seeds)}"
+            + (" --quick" if tier == "quick" else "")
+            + "`."
+        )
+        cell_data: dict[str, Any] = {"finished_units": len(done), "expected_units": expected}
+        lines += ["", "Jobs (seed 0; `--seed k` for the others):", ""]
+        for arm in cell.arms:
+            lines.append(f"- {jobs[arm].title}: `{jobs[arm].command(0, 'RUN')}`")
+        for metric in cell.metrics:
+            section, data = _metric_section(cell, metric, jobs, done, seeds, tracks)
+            lines += ["", *section]
+            cell_data[metric.key] = data
+        if cell.profile:
+            section, data = _profile_section(cell, jobs, done)
+            lines += ["", *section]
+            cell_data["profile"] = data
+        if cell.first_reach:
+            laps = float(dict(jobs[cell.arms[0]].train).get("eval_max_laps", 3))
+            section, data = _reach_section(cell, jobs, done, out, laps)
+            lines += ["", *section]
+            cell_data["first_reach"] = data
+        fig = _curves(cell, done, out, figures)
+        if fig:
+            lines += ["", f"![{cell.key} learning curves]({fig})"]
+            cell_data["figure"] = fig
+        report["cells"][cell.key] = cell_data
+    atomic_write_text(out / REPORT_MD, "\n".join(lines) + "\n")
+    atomic_write_text(out / REPORT_JSON, json.dumps(report, indent=2, default=_plain))
+    return report
+
+
+def _plain(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
