@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 OUT ?= runs/demo
 
-.PHONY: demo test lint format bench clean
+.PHONY: demo test reproduce-quick lint format bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -21,6 +21,11 @@ test: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/ruff format --check src tests benchmarks
 	$(BIN)/python -m pytest -q
+
+# A smoke test of every cell of `kerb reproduce paper` at tiny budgets (CI runs it).
+reproduce-quick: $(STAMP)
+	rm -rf runs/reproduce-quick
+	$(BIN)/kerb reproduce paper --quick --out runs/reproduce-quick
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
