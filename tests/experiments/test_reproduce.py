@@ -151,3 +151,18 @@ def test_the_cli_names_bad_cells_and_too_few_seeds(
     assert "unknown cell" in capsys.readouterr().err
     assert main(["reproduce", "paper", "--out", str(tmp_path), "--seeds", "1", "--quick"]) == 2
     assert "--seeds must be >= 2" in capsys.readouterr().err
+
+
+def test_units_run_as_ray_tasks_on_a_local_cluster(tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    lines: list[str] = []
+    report = reproduce(
+        tmp_path, quick=True, cells=("apprenticeship",), seeds=2, ray_address="local",
+        log=lines.append,
+    )  # fmt: skip
+    assert report["cells"]["apprenticeship"]["finished_units"] == 4
+    for job in ("dagger", "bc"):
+        for seed in (0, 1):
+            result = json.loads((unit_dir(tmp_path, job, seed) / "result.json").read_text())
+            assert result["train"]["steps"] == 2 * 1_200
+    assert sum(line.startswith("  finished") for line in lines) == 4

@@ -206,7 +206,19 @@ def _run_ray(
         raise ExperimentError(
             "--ray needs the ray package: pip install 'kerb[ray]' (or ray) on every node"
         ) from None
-    ray.init(address=address, ignore_reinit_error=True)
+    started = not ray.is_initialized()
+    if started:
+        ray.init(address=address, log_to_driver=False)
+    try:
+        return _gather_ray(ray, jobs, pending, out, log)
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def _gather_ray(
+    ray: Any, jobs: dict[str, JobSpec], pending: list[Unit], out: Path, log: Callable
+) -> dict[str, str]:
     task = ray.remote(num_cpus=1)(_unit_task)
     refs = {task.remote(jobs[u[0]], u[1], str(unit_dir(out, *u).resolve())): u for u in pending}
     failures: dict[str, str] = {}
