@@ -32,11 +32,13 @@ TRAIN_ENV = {k: v for k, v in DEMO_ENV.items() if k != "reward_weights"}
 """The demo's env without its reward: IRL supplies the reward weights."""
 
 
+DRIVE_KEYS = ("laps", "off_track", "mean_speed_kmh", "max_speed_kmh", "mean_abs_track_pos")
+
+
 def _drive(run_dir: str, track: str) -> dict[str, Any]:
     ev = evaluate(run_dir, ENV_ID, track, episodes=1, seed=0, max_laps=3)
     rec = ev["per_episode"][0]
-    keys = ("laps", "off_track", "mean_speed_kmh", "max_speed_kmh", "mean_abs_track_pos")
-    return {k: rec[k] for k in keys}
+    return {k: rec[k] for k in DRIVE_KEYS}
 
 
 def main() -> None:
@@ -58,8 +60,7 @@ def main() -> None:
     expert = {}
     for track in tracks:
         summary, _ = expert_drive(track, 3, limit, None)
-        expert[track] = {k: summary[k] for k in ("laps", "off_track", "mean_speed_kmh",
-                                                 "max_speed_kmh", "mean_abs_track_pos")}  # fmt: skip
+        expert[track] = {k: summary[k] for k in DRIVE_KEYS}
     iterations = []
     for i, it in enumerate(log["iterations"]):
         iterations.append(
