@@ -67,6 +67,9 @@ def test_every_cell_names_jobs_with_valid_train_configs() -> None:
     assert dict(full["dqn_online"].agent_overrides)["replay"] == "false"
     assert "replay" not in dict(full["dqn"].agent_overrides)
     assert dict(full["glimpse"].agent_overrides)["net"] == "glimpse"
+    # The best validation checkpoint is judged where the job keeps one, else the last.
+    assert full["dqn"].evaluation.checkpoint == "best"
+    assert full["dagger"].evaluation.checkpoint == "latest"
     with pytest.raises(ValueError, match="tier"):
         paper_jobs("medium", TRACKS)
 

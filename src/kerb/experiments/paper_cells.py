@@ -190,14 +190,14 @@ def paper_jobs(tier: str, tracks: tuple[str, ...]) -> dict[str, JobSpec]:
         "keep_best": b.eval_every > 0,
     }
 
-    def ev(env_id: str, episodes: int = 1) -> EvalSpec:
+    def ev(env_id: str, episodes: int, keep_best: bool) -> EvalSpec:
         return EvalSpec(
             env_id=env_id,
             tracks=tracks,
             episodes=episodes,
             max_laps=b.eval_max_laps,
             max_steps=b.eval_max_steps,
-            checkpoint="best" if b.eval_every > 0 else "latest",
+            checkpoint="best" if keep_best else "latest",
         )
 
     def job(
@@ -212,6 +212,7 @@ def paper_jobs(tier: str, tracks: tuple[str, ...]) -> dict[str, JobSpec]:
         profile: bool = False,
         train_fields: dict[str, Any] | None = None,
     ) -> JobSpec:
+        fields = {**train, **(train_fields or {})}
         return JobSpec(
             name=name,
             algo=algo,
@@ -219,8 +220,8 @@ def paper_jobs(tier: str, tracks: tuple[str, ...]) -> dict[str, JobSpec]:
             steps=steps,
             env_kwargs=sorted_items(env),
             agent_overrides=tuple(sorted(agent)),
-            train=sorted_items({**train, **(train_fields or {})}),
-            evaluation=ev(env_id, episodes),
+            train=sorted_items(fields),
+            evaluation=ev(env_id, episodes, bool(fields["keep_best"])),
             profile=profile,
             label=label or name,
         )
