@@ -146,6 +146,11 @@ def test_plot_writes_a_png(run_dirs, tmp_path) -> None:
     assert out.read_bytes()[:8] == PNG
     assert sorted(g["runs"] for g in result["groups"]) == [1, 2]
     plot_curves(run_dirs, tmp_path / "returns.png")
+    names = [f"arm {i}" for i in range(len(run_dirs))]
+    named = plot_curves(run_dirs, tmp_path / "n.png", metric="charts/steps_per_s", labels=names)
+    assert {g["label"] for g in named["groups"]} <= set(names)
+    with pytest.raises(ValueError, match="labels"):
+        plot_curves(run_dirs, tmp_path / "n.png", labels=names[:1])
     plot_curves(run_dirs[:1], tmp_path / "t.png", metric="losses/td", x="wall_time_s")
     with pytest.raises(ValueError, match="no run has logged"):
         plot_curves(run_dirs, tmp_path / "x.png", metric="charts/nope")

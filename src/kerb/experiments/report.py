@@ -206,17 +206,25 @@ def _reach_section(
 
 
 def _curves(
-    cell: Cell, results: Mapping[Unit, Mapping[str, Any]], out: Path, figures: Path
+    cell: Cell,
+    jobs: Mapping[str, JobSpec],
+    results: Mapping[Unit, Mapping[str, Any]],
+    out: Path,
+    figures: Path,
 ) -> str | None:
     from kerb.experiments.runner import unit_dir
     from kerb.train.plot import plot_curves
 
-    dirs = [unit_dir(out, j, s) / "run" for (j, s) in sorted(results) if j in cell.arms]
-    if not dirs:
+    units = [(j, s) for (j, s) in sorted(results) if j in cell.arms]
+    if not units:
         return None
+    dirs = [unit_dir(out, j, s) / "run" for j, s in units]
     png = figures / f"{cell.key}.png"
     try:
-        plot_curves(dirs, png, metric=cell.curve, title=f"{cell.title}: {cell.curve}")
+        plot_curves(
+            dirs, png, metric=cell.curve, title=f"{cell.title}: {cell.curve}",
+            labels=[jobs[j].title for j, _ in units],
+        )  # fmt: skip
     except (ValueError, FileNotFoundError):
         return None
     return f"{FIGURES}/{png.name}"
@@ -302,7 +310,7 @@ def write_report(
             section, data = _reach_section(cell, jobs, done, out, laps)
             lines += ["", *section]
             cell_data["first_reach"] = data
-        fig = _curves(cell, done, out, figures)
+        fig = _curves(cell, jobs, done, out, figures)
         if fig:
             lines += ["", f"![{cell.key} learning curves]({fig})"]
             cell_data["figure"] = fig

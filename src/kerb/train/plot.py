@@ -81,21 +81,26 @@ def plot_curves(
     *,
     window: int | None = None,
     title: str | None = None,
+    labels: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """Draw ``metric`` against ``x`` (``step`` or ``wall_time_s``) for each run (grouped as in
     the module docstring) into ``out_png``, written atomically; a summary of what was drawn.
 
     ``window`` is the rolling-mean length in logged points (default: a twentieth of the run).
+    ``labels`` names each run (one per run directory) instead of its config differences.
     """
+    if labels is not None and len(labels) != len(run_dirs):
+        raise ValueError(f"labels: {len(labels)} given for {len(run_dirs)} run directories")
     if x not in ("step", "wall_time_s"):
         raise ValueError(f"x must be 'step' or 'wall_time_s', got {x!r}")
     if not run_dirs:
         raise ValueError("plot_curves needs at least one run directory")
     groups: dict[str, dict[str, Any]] = {}
     runs = []
-    for rd in map(Path, run_dirs):
+    for i, rd in enumerate(map(Path, run_dirs)):
         xs, ys = _series(rd, metric, x)
         key, label = _run_identity(rd)
+        label = labels[i] if labels is not None else label
         runs.append({"run_dir": str(rd), "label": label, "points": int(xs.size)})
         if xs.size:
             groups.setdefault(key, {"label": label, "curves": []})["curves"].append((xs, ys))
