@@ -192,6 +192,25 @@ def test_a_mixed_expert_is_matched_by_the_mixture() -> None:
     assert np.all(np.diff(res.margins) <= 1e-12)
 
 
+def test_a_solver_that_returns_no_new_behaviour_stops_the_iteration() -> None:
+    """A solver stuck on one policy (as a driving agent that learns to stand still whatever
+    the weights) leaves mu_bar, the weights and the margin unchanged: the iteration stops
+    after that policy instead of solving the same problem until max_iters."""
+    stuck = np.zeros(X.size, dtype=np.int64)
+    calls: list[np.ndarray] = []
+
+    def stuck_solver(w: np.ndarray) -> np.ndarray:
+        calls.append(w)
+        return stuck
+
+    res = ProjectionIRL(stuck_solver, evaluate, MU_E, max_iters=10, seed=0).run(stuck)
+    assert res.stalled and not res.converged
+    assert res.iterations == 1 and len(calls) == 1
+    assert res.margins[1] == pytest.approx(res.margins[0])
+    res = ProjectionIRL(solve, evaluate, MU_E, tolerance=1e-4, max_iters=3, seed=0).run()
+    assert not res.stalled
+
+
 def test_iteration_limit_and_bad_inputs() -> None:
     res = ProjectionIRL(solve, evaluate, MU_E, tolerance=1e-4, max_iters=3, seed=0).run()
     assert not res.converged and res.iterations == 3

@@ -50,3 +50,31 @@ def test_irl_runs_resumes_and_reports_weights(capsys, tmp_path) -> None:
     again = json.loads(capsys.readouterr().out)
     assert again["margins"] == log["margins"] and latest.stat().st_mtime_ns == stamp
     assert main(["eval", str(out / "iter_1"), "--track", "oval", "--max-laps", "1"]) == 0
+
+
+def test_warm_start_begins_each_problem_from_the_nearest_policy(tmp_path) -> None:
+    import torch
+
+    from kerb.train.checkpoint import load_checkpoint
+    from kerb.train.config import make_train_config
+    from kerb.train.irl_driver import IRLConfig, irl_train
+
+    cfg = make_train_config(
+        "irl", "kerb/LaneKeeping-v0",
+        {"steps": 1, "num_envs": 2, "eval_every": 0, "checkpoint_every_s": 0}, ENV,
+    )  # fmt: skip
+    # Past DDAC's 5,000 learning_starts: the first problem's networks have been updated.
+    irl = IRLConfig(iterations=1, iteration_steps=6_000, rollout_steps=100, warm_start=True)
+    log = irl_train(cfg, irl, tmp_path / "irl", progress=False)
+    first, second = log["iterations"]
+    assert first["warm_start_from"] is None
+    assert second["warm_start_from"] == first["run_dir"]
+    assert isinstance(log["stalled"], bool)
+    # The second problem's actor started from the first's: its step-0 checkpoint holds it.
+    source = load_checkpoint(first["run_dir"], "latest", with_buffer=False).agent_state
+    start = load_checkpoint(second["run_dir"], 0, with_buffer=False).agent_state
+    init = load_checkpoint(first["run_dir"], 0, with_buffer=False).agent_state
+    assert any(not torch.equal(source[k], init[k]) for k in source if k.startswith("actor."))
+    for key in (k for k in source if k.startswith("actor.")):
+        assert torch.equal(source[key], start[key]), key
+    assert any(not torch.equal(source[k], start[k]) for k in source if k.startswith("critic0."))

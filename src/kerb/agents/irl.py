@@ -123,6 +123,9 @@ def driving_features(scr_sensors: np.ndarray, speed_limit_kmh: float) -> np.ndar
 
 # --- the iteration ----------------------------------------------------------------------------
 
+STALL_RTOL = 1e-9
+"""A new policy that shrinks the margin by less than this fraction stops the iteration."""
+
 
 @dataclass
 class IRLResult:
@@ -146,6 +149,9 @@ class IRLResult:
     """RL problems solved (n - 1)."""
     distances: np.ndarray = field(default_factory=lambda: np.zeros(0))
     """``||mu_E - mu_i||`` (n,) of each single policy."""
+    stalled: bool = False
+    """True when the last policy did not reduce the margin: its weights, and so (for a
+    deterministic solver) every later RL problem, are the same, and the iteration stopped."""
 
     @property
     def best(self) -> int:
@@ -209,16 +215,21 @@ class ProjectionIRL:
         t = float(np.linalg.norm(w))
         margins = [t]
         weights: list[np.ndarray] = []
+        stalled = False
         while t >= self.tolerance and len(weights) < self.max_iters:
             unit = w / t
             policy = self.solve(unit)
             mu = self._mu(policy)
+            previous = t
             mu_bar, w, t, a = _projection(self.mu_expert, mu_bar, mu)
             mixture = np.append((1.0 - a) * mixture, a)
             policies.append(policy)
             mus.append(mu)
             weights.append(unit)
             margins.append(t)
+            if t >= previous * (1.0 - STALL_RTOL):
+                stalled = True
+                break
         mus_a = np.stack(mus)
         return IRLResult(
             policies=policies,
@@ -230,6 +241,7 @@ class ProjectionIRL:
             converged=t < self.tolerance,
             iterations=len(weights),
             distances=np.linalg.norm(mus_a - self.mu_expert, axis=1),
+            stalled=stalled,
         )
 
 

@@ -58,6 +58,10 @@ class IRLConfig:
     """Steps of each feature rollout (60 s; fewer if the car leaves the road)."""
     tracks: tuple[str, ...] = ("training",)
     """Tracks of the feature rollouts (from the start line)."""
+    warm_start: bool = False
+    """Start each RL problem's actor (and target actor) from the policy nearest the
+    demonstrator so far; the critics learn the new reward from scratch. Without it, a reward
+    whose progress weight is small can leave DDAC standing still where driving pays more."""
 
     def __post_init__(self) -> None:
         if self.expert != "pcontroller":
@@ -129,6 +133,36 @@ def _policy_act(run_dir: Path) -> Any:
     return lambda obs, _base: agent.act(obs[None], explore=False)[0]
 
 
+def _nearest_run(log: dict[str, Any]) -> Path | None:
+    """The run directory of the evaluated policy nearest the demonstrator (None before any)."""
+    done = [it for it in log["iterations"] if "distance_to_expert" in it]
+    if not done:
+        return None
+    return Path(min(done, key=lambda it: it["distance_to_expert"])["run_dir"])
+
+
+def warm_actor_factory(source: Path, seed: int) -> Any:
+    """An agent factory: the registry's DDAC (seeded with ``seed``, as without a factory) with
+    the actor and target actor of ``source``'s latest checkpoint (a resumed run then loads its
+    own checkpoint over them)."""
+    from kerb.agents.common import check_module_state
+    from kerb.train.checkpoint import load_checkpoint
+    from kerb.train.config import registry_factory
+
+    state = load_checkpoint(source, "latest", with_buffer=False).agent_state
+
+    def factory(algo: str, obs_space: Any, action_space: Any, num_envs: int,
+                overrides: dict[str, str]) -> Any:  # fmt: skip
+        opts = {"seed": str(seed), **overrides}
+        agent = registry_factory(algo, obs_space, action_space, num_envs, opts)
+        for name in ("actor", "target_actor"):
+            module = getattr(agent, name)
+            module.load_state_dict(check_module_state(module, state, name))
+        return agent
+
+    return factory
+
+
 def _finished(run_dir: Path, steps: int) -> bool:
     latest = run_dir / CHECKPOINTS_DIR / "latest"
     return latest.is_file() and latest.read_text().strip() == f"step_{steps:09d}"
@@ -155,17 +189,21 @@ def irl_train(
     def solve(w: np.ndarray) -> Path:
         i = len(log["iterations"])
         run_dir = root / f"iter_{i}"
+        source = _nearest_run(log) if irl.warm_start else None
         env_i = {**env, "reward_weights": reward_weights(w)}
         sub = dataclasses.replace(
             cfg, algo="ddac", steps=irl.iteration_steps, env_kwargs=tuple(sorted(env_i.items()))
         )
         if not _finished(run_dir, irl.iteration_steps):
             resume = (run_dir / CHECKPOINTS_DIR / "latest").is_file()
+            factory = None if source is None else warm_actor_factory(source, cfg.seed)
             summary = train(None if resume else sub, {}, run_dir, resume=resume,
-                            progress=progress)  # fmt: skip
+                            progress=progress, factory=factory)  # fmt: skip
             if summary["interrupted"]:
                 raise KeyboardInterrupt(summary["interrupted"])
-        log["iterations"].append({"weights": w.tolist(), "run_dir": str(run_dir)})
+        warm = None if source is None else str(source)
+        entry = {"weights": w.tolist(), "run_dir": str(run_dir), "warm_start_from": warm}
+        log["iterations"].append(entry)
         return run_dir
 
     def evaluate(run_dir: Path) -> np.ndarray:
@@ -184,6 +222,7 @@ def irl_train(
     log.update(
         margins=result.margins.tolist(),
         converged=bool(result.converged),
+        stalled=bool(result.stalled),
         mixture=result.mixture.tolist(),
         closest_iteration=best,
         closest_run_dir=log["iterations"][best]["run_dir"],
