@@ -47,11 +47,14 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=6)
     parser.add_argument("--iteration-steps", type=int, default=200_000)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--warm-start", action="store_true", help="IRLConfig.warm_start")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     args = parser.parse_args()
     fields = {"steps": 1, "seed": args.seed, "num_envs": 8, "eval_every": 0}
     cfg = make_train_config("irl", ENV_ID, fields, TRAIN_ENV)
-    irl = IRLConfig(iterations=args.iterations, iteration_steps=args.iteration_steps)
+    irl = IRLConfig(
+        iterations=args.iterations, iteration_steps=args.iteration_steps, warm_start=args.warm_start
+    )
     t0 = time.perf_counter()
     log = irl_train(cfg, irl, args.run, progress=False)
     wall = time.perf_counter() - t0
@@ -68,6 +71,7 @@ def main() -> None:
                 "iteration": i,
                 "weights": dict(zip(log["features"], it["weights"], strict=True)),
                 "distance_to_expert": it["distance_to_expert"],
+                "warm_start_from": it["warm_start_from"],
                 "held_out": {t: _drive(it["run_dir"], t) for t in tracks},
             }
         )
@@ -75,21 +79,25 @@ def main() -> None:
         "env_id": ENV_ID,
         "train_env": TRAIN_ENV,
         "irl": {"iterations": irl.iterations, "iteration_steps": irl.iteration_steps,
-                "tolerance": irl.tolerance, "gamma": irl.gamma, "tracks": list(irl.tracks)},
+                "tolerance": irl.tolerance, "gamma": irl.gamma, "tracks": list(irl.tracks),
+                "warm_start": irl.warm_start},
         "wall_time_s_this_session": round(wall, 1),
         "features": log["features"],
         "mu_expert": log["mu_expert"],
         "margins": log["margins"],
         "converged": log["converged"],
+        "stalled": log["stalled"],
         "mixture": log["mixture"],
         "closest_iteration": log["closest_iteration"],
         "expert_held_out": expert,
         "iterations": iterations,
     }  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)
-    name = f"irl_{args.iterations}iterations_{args.iteration_steps // 1000}ksteps.json"
+    warm = "_warm" if args.warm_start else ""
+    name = f"irl_{args.iterations}iterations_{args.iteration_steps // 1000}ksteps{warm}.json"
     atomic_write_text(args.out / name, json.dumps(result, indent=2))
-    print(json.dumps({k: result[k] for k in ("margins", "converged", "closest_iteration")}))
+    keys = ("margins", "converged", "stalled", "closest_iteration")
+    print(json.dumps({k: result[k] for k in keys}))
 
 
 if __name__ == "__main__":
