@@ -116,3 +116,18 @@ def test_bad_input_is_named() -> None:
         aggregate({})
     with pytest.raises(ValueError, match="'b'"):
         aggregate({"a": np.eye(3), "b": [1.0]})
+
+
+def test_paired_tasks_redraw_whole_runs() -> None:
+    """One policy per run scored on two tasks: duplicating a task adds no information, so the
+    paired interval is the one of the single task, while the stratified one shrinks."""
+    x = np.array([0.0, 3.0, 0.0, 3.0, 1.0])
+    one = stratified_bootstrap_ci(x[:, None], mean)
+    twice = np.stack([x, x], axis=1)
+    paired = stratified_bootstrap_ci(twice, mean, paired_tasks=True)
+    stratified = stratified_bootstrap_ci(twice, mean)
+    assert (paired["ci_low"], paired["ci_high"]) == (one["ci_low"], one["ci_high"])
+    assert stratified["ci_high"] - stratified["ci_low"] < paired["ci_high"] - paired["ci_low"]
+    assert paired["resampled"] == "runs"
+    agg = aggregate({"a": twice}, paired_tasks=True)["a"]
+    assert agg["mean"]["ci_low"] == paired["ci_low"]

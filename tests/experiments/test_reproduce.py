@@ -143,6 +143,13 @@ def test_reproduce_writes_the_report_from_the_units_and_resumes(tmp_path: Path) 
     assert "4 units (4 already finished)" in again[0]
     with pytest.raises(ExperimentError, match="tier"):
         reproduce(tmp_path, quick=False, cells=("smoothness",), seeds=2, log=again.append)
+    # A finished unit of a changed job is refused, not reported as the new job's result.
+    path = unit_dir(tmp_path, "ddac", 1) / "result.json"
+    changed = json.loads(path.read_text())
+    changed["spec"]["steps"] += 1
+    path.write_text(json.dumps(changed))
+    with pytest.raises(ExperimentError, match="holds another job"):
+        reproduce(tmp_path, quick=True, cells=("smoothness",), seeds=2, log=again.append)
     assert score_matrix(results, "dqn", [0, 1], tracks, LAPS).shape == (2, len(tracks))
 
 
@@ -169,3 +176,28 @@ def test_units_run_as_ray_tasks_on_a_local_cluster(tmp_path: Path) -> None:
             result = json.loads((unit_dir(tmp_path, job, seed) / "result.json").read_text())
             assert result["train"]["steps"] == 2 * 1_200
     assert sum(line.startswith("  finished") for line in lines) == 4
+
+
+def test_a_label_is_not_part_of_the_job() -> None:
+    import dataclasses
+
+    job = tiny_job()
+    assert dataclasses.replace(job, label="renamed").to_plain() == job.to_plain()
+
+
+def test_lower_is_better_metrics_compare_the_right_way_round() -> None:
+    from kerb.experiments.paper_cells import JERK, Cell
+    from kerb.experiments.report import _metric_section
+
+    jobs = {"a": tiny_job(), "b": tiny_job()}
+    cell = Cell("c", "c", "claim", ("a", "b"), (JERK,))
+    smooth = {("a", s): {"eval": {"test": {"steer_jerk": 0.01 + 0.001 * s}}} for s in range(5)}
+    abrupt = {("b", s): {"eval": {"test": {"steer_jerk": 0.30 + 0.01 * s}}} for s in range(5)}
+    _, data = _metric_section(cell, JERK, jobs, {**smooth, **abrupt}, list(range(5)), TRACKS)
+    cmp = data["comparison"]
+    assert cmp["difference"] < 0 and cmp["a_better_clearly"] is True
+    assert cmp["probability_of_improvement"] == 1.0
+    _, data = _metric_section(cell, JERK, jobs, {("a", s): abrupt[("b", s)] for s in range(5)}
+                              | {("b", s): smooth[("a", s)] for s in range(5)},
+                              list(range(5)), TRACKS)  # fmt: skip
+    assert data["comparison"]["a_better_clearly"] is False

@@ -150,8 +150,10 @@ class IRLResult:
     distances: np.ndarray = field(default_factory=lambda: np.zeros(0))
     """``||mu_E - mu_i||`` (n,) of each single policy."""
     stalled: bool = False
-    """True when the last policy did not reduce the margin: its weights, and so (for a
-    deterministic solver) every later RL problem, are the same, and the iteration stopped."""
+    """True when the last policy neither reduced the margin nor came nearer the expert than
+    every earlier policy: the next weights, and the policy nearest the expert (where a
+    warm-started solver begins), would be the same, so (for a deterministic solver) every
+    later RL problem would be too, and the iteration stopped."""
 
     @property
     def best(self) -> int:
@@ -214,6 +216,7 @@ class ProjectionIRL:
         w = self.mu_expert - mu_bar
         t = float(np.linalg.norm(w))
         margins = [t]
+        distances = [float(np.linalg.norm(mus[0] - self.mu_expert))]
         weights: list[np.ndarray] = []
         stalled = False
         while t >= self.tolerance and len(weights) < self.max_iters:
@@ -227,7 +230,11 @@ class ProjectionIRL:
             mus.append(mu)
             weights.append(unit)
             margins.append(t)
-            if t >= previous * (1.0 - STALL_RTOL):
+            nearest = min(distances)
+            distances.append(float(np.linalg.norm(mu - self.mu_expert)))
+            # No progress of the mixture, and no single policy nearer the expert either (a
+            # solver that starts from the nearest policy would start where it did): stop.
+            if t >= previous * (1.0 - STALL_RTOL) and distances[-1] >= nearest:
                 stalled = True
                 break
         mus_a = np.stack(mus)

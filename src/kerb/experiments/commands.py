@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from kerb.experiments.paper_cells import CELL_KEYS
@@ -21,14 +22,22 @@ def _cells(text: str) -> tuple[str, ...]:
 def cmd_reproduce(args: argparse.Namespace) -> int:
     from kerb.experiments.runner import reproduce
 
-    reproduce(
-        args.out,
-        seeds=args.seeds,
-        quick=args.quick,
-        cells=args.cells,
-        workers=args.workers,
-        ray_address=args.ray,
-    )
+    try:
+        reproduce(
+            args.out,
+            seeds=args.seeds,
+            quick=args.quick,
+            cells=args.cells,
+            workers=args.workers,
+            ray_address=args.ray,
+        )
+    except KeyboardInterrupt:
+        print(
+            f"kerb: interrupted; the finished units and the checkpoints are kept: run the same "
+            f"command again to resume {args.out}",
+            file=sys.stderr,
+        )
+        return 130
     return 0
 
 

@@ -1,8 +1,9 @@
 """One training job of an experiment, run for one seed: train (or resume), evaluate on held-out
-tracks, optionally profile, and record everything in the unit's ``result.json``.
+tracks, and record everything in the unit's ``result.json``.
 
-A unit directory holds ``run/`` (an ordinary kerb run directory) and, once the unit finished,
-``result.json`` (written atomically, last). A unit killed at any point is picked up again by
+A unit directory holds ``spec.json`` (the job it runs, written first), ``run/`` (an ordinary
+kerb run directory), ``result.json`` (written atomically, last: the unit finished) and, for a
+profiled job, ``profile.json``. A unit killed at any point is picked up again by
 :func:`run_unit`: a finished one is read back, a started one resumes from its last checkpoint.
 """
 
@@ -19,7 +20,12 @@ from typing import Any
 from kerb.fileio import atomic_write_text
 
 RESULT_FILE = "result.json"
+SPEC_FILE = "spec.json"
+PROFILE_FILE = "profile.json"
 RUN_DIR = "run"
+
+Unit = tuple[str, int]
+"""(job name, seed)."""
 
 EVAL_KEYS = (
     "laps_mean",
@@ -41,6 +47,15 @@ EVAL_KEYS = (
 
 class ExperimentError(ValueError):
     """An experiment directory that does not fit the experiment asked for, or a failed unit."""
+
+
+class UnitInterrupted(KeyboardInterrupt):
+    """A unit's training stopped on SIGINT or SIGTERM (its checkpoint is saved)."""
+
+
+def unit_dir(out: Path, job: str, seed: int) -> Path:
+    """Where the unit (``job``, ``seed``) of the experiment in ``out`` lives."""
+    return Path(out) / "units" / job / f"seed{seed}"
 
 
 @dataclass(frozen=True)
@@ -81,7 +96,7 @@ class JobSpec:
     """Other :class:`kerb.train.config.TrainConfig` fields (num_envs, eval_every, ...)."""
     evaluation: EvalSpec | None = None
     profile: bool = False
-    """Also count MACs and measure latency per decision (``kerb profile``)."""
+    """Also count MACs and measure latency per decision (``kerb profile``, after training)."""
     label: str = field(default="", compare=False)
     """A human name for tables and legends (default: ``name``)."""
 
@@ -99,8 +114,11 @@ class JobSpec:
         return " ".join(parts)
 
     def to_plain(self) -> dict[str, Any]:
-        """JSON-ready form (what ``result.json`` records and a resume compares)."""
-        return json.loads(json.dumps(asdict(self)))
+        """JSON-ready form (what ``result.json`` records and a resume compares), without the
+        display label."""
+        plain = json.loads(json.dumps(asdict(self)))
+        plain.pop("label")
+        return plain
 
 
 def _cli_value(value: Any) -> str:
@@ -115,35 +133,53 @@ def sorted_items(mapping: Mapping[str, Any]) -> tuple[tuple[str, Any], ...]:
     return tuple(sorted(mapping.items()))
 
 
-def read_result(unit_dir: Path) -> dict[str, Any] | None:
-    """The finished unit's result, or None when it has not finished."""
-    path = unit_dir / RESULT_FILE
+def read_json(path: Path) -> dict[str, Any] | None:
+    """A JSON file of an experiment directory (None when absent); ExperimentError naming it
+    when unreadable."""
     if not path.exists():
         return None
     try:
         return json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as err:
-        raise ExperimentError(
-            f"{path} is unreadable ({err}); delete it to run the unit again"
-        ) from None
+        raise ExperimentError(f"{path} is unreadable ({err}); delete it to redo it") from None
 
 
-def run_unit(spec: JobSpec, seed: int, unit_dir: str | Path) -> dict[str, Any]:
-    """Train ``spec`` for ``seed`` into ``unit_dir`` (resuming a started run), evaluate and
-    profile it; the unit's result (also written to ``unit_dir/result.json``)."""
+def read_result(unit: Path) -> dict[str, Any] | None:
+    """The finished unit's result, or None when it has not finished."""
+    return read_json(unit / RESULT_FILE)
+
+
+def check_spec(spec: JobSpec, seed: int, unit: Path) -> None:
+    """ExperimentError when ``unit`` was started or finished for another job or seed."""
+    plain = spec.to_plain()
+    for name in (RESULT_FILE, SPEC_FILE):
+        saved = read_json(unit / name)
+        if saved is None:
+            continue
+        # Labels are for display: results written with one still belong to their job.
+        old = {k: v for k, v in (saved.get("spec") or {}).items() if k != "label"}
+        if old != plain or saved.get("seed") != seed:
+            raise ExperimentError(
+                f"{unit} holds another job ({name} differs from job {spec.name!r}, seed {seed}):"
+                " use a new --out for a changed experiment"
+            )
+
+
+def run_unit(spec: JobSpec, seed: int, directory: str | Path) -> dict[str, Any]:
+    """Train ``spec`` for ``seed`` into the unit ``directory`` (resuming a started run) and
+    evaluate it; the unit's result (also written to ``directory/result.json``)."""
     from kerb.train.checkpoint import list_checkpoints
     from kerb.train.config import CONFIG_FILE, make_train_config
     from kerb.train.loop import train
 
-    unit = Path(unit_dir)
+    unit = Path(directory)
+    check_spec(spec, seed, unit)
     done = read_result(unit)
-    plain = spec.to_plain()
     if done is not None:
-        if done.get("spec") != plain or done.get("seed") != seed:
-            raise ExperimentError(
-                f"{unit} holds a result of another job; use a new --out for a changed experiment"
-            )
         return done
+    plain = spec.to_plain()
+    unit.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(unit / SPEC_FILE, json.dumps({"spec": plain, "seed": seed}, indent=2))
     run_dir = unit / RUN_DIR
     t0 = time.perf_counter()
     started = (run_dir / CONFIG_FILE).exists()
@@ -158,7 +194,7 @@ def run_unit(spec: JobSpec, seed: int, unit_dir: str | Path) -> dict[str, Any]:
         cfg = make_train_config(spec.algo, spec.env_id, fields, dict(spec.env_kwargs))
         summary = train(cfg, dict(spec.agent_overrides), run_dir, progress=False)
     if summary["interrupted"]:
-        raise ExperimentError(f"{run_dir}: training interrupted by {summary['interrupted']}")
+        raise UnitInterrupted(f"{run_dir}: training interrupted by {summary['interrupted']}")
     result: dict[str, Any] = {
         "job": spec.name,
         "seed": seed,
@@ -169,14 +205,23 @@ def run_unit(spec: JobSpec, seed: int, unit_dir: str | Path) -> dict[str, Any]:
     }
     if spec.evaluation is not None:
         result["eval"] = evaluate_unit(run_dir, spec.evaluation)
-    if spec.profile:
-        from kerb.train.profile import profile_run
-
-        prof = profile_run(run_dir)
-        result["profile"] = {k: v for k, v in prof.items() if k not in ("run_dir",)}
     result["unit_wall_time_s"] = round(time.perf_counter() - t0, 1)
     atomic_write_text(unit / RESULT_FILE, json.dumps(result, indent=2))
     return result
+
+
+def profile_unit(unit: Path) -> dict[str, Any]:
+    """MACs, parameters and latency per decision of a finished unit's policy (``kerb
+    profile``), measured once and kept in ``profile.json``. Run it while nothing else trains:
+    the latency is wall time."""
+    saved = read_json(unit / PROFILE_FILE)
+    if saved is not None:
+        return saved
+    from kerb.train.profile import profile_run
+
+    prof = {k: v for k, v in profile_run(unit / RUN_DIR).items() if k != "run_dir"}
+    atomic_write_text(unit / PROFILE_FILE, json.dumps(prof, indent=2))
+    return prof
 
 
 def evaluate_unit(run_dir: Path, ev: EvalSpec) -> dict[str, dict[str, Any]]:

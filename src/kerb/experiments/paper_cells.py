@@ -27,7 +27,8 @@ class Metric:
     """A per-(seed, track) number of a unit's evaluation."""
 
     key: str
-    """Key of a track's evaluation in ``result.json`` (or ``over_limit``: max speed / limit)."""
+    """Key of a track's evaluation in ``result.json`` (or ``over_limit``: how far the maximum
+    speed exceeds the limit, max(0, max speed / limit - 1))."""
     label: str
     higher_is_better: bool
 
@@ -56,7 +57,7 @@ SPEED = Metric("mean_speed_kmh", "mean speed [km/h]", True)
 OFF = Metric("off_track_rate", "off-track episodes", False)
 JERK = Metric("steer_jerk", "steering jerk [|d steer| per step]", False)
 LAT = Metric("lateral_accel_mean", "mean |lateral accel| [m/s^2]", False)
-OVER = Metric("over_limit", "max speed / limit", False)
+OVER = Metric("over_limit", "max speed over the limit (fraction of it)", False)
 COLL = Metric("collision_events_per_km", "collisions per km (separate contacts)", False)
 CONTACT = Metric("collisions_per_km", "steps in contact per km (50 Hz)", False)
 

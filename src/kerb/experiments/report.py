@@ -3,8 +3,10 @@
 
 Per cell and metric, the score of a unit is a (seed x held-out track) matrix, aggregated as the
 interquartile mean and the mean, each with a 95% stratified-bootstrap interval
-(:mod:`kerb.experiments.stats`); the first two arms are compared head to head on per-seed means
-(bootstrap interval of the difference, Welch's t-test, probability of improvement).
+(:mod:`kerb.experiments.stats`) that redraws whole seeds: one seed's policy drives every track,
+so its scores are not independent runs per track. The first two arms are compared head to head
+on per-seed means (bootstrap interval of the difference, Welch's t-test, probability of
+improvement).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from kerb.experiments.jobs import JobSpec
+from kerb.experiments.jobs import JobSpec, Unit, unit_dir
 from kerb.experiments.paper_cells import SPEED_LIMIT_KMH, Cell, Metric
 from kerb.experiments.stats import aggregate, compare, probability_of_improvement
 from kerb.fileio import atomic_write_text
@@ -29,8 +31,6 @@ REPORT_MD = "report.md"
 REPORT_JSON = "report.json"
 FIGURES = "figures"
 PACKAGES = ("torch", "numpy", "gymnasium", "scipy", "onnxruntime", "numba")
-
-Unit = tuple[str, int]
 
 
 def machine() -> dict[str, Any]:
@@ -62,7 +62,7 @@ def machine() -> dict[str, Any]:
 def _score(result: Mapping[str, Any], track: str, metric: Metric) -> float:
     ev = result["eval"][track]
     if metric.key == "over_limit":
-        return float(ev["max_speed_kmh"]) / SPEED_LIMIT_KMH
+        return max(0.0, float(ev["max_speed_kmh"]) / SPEED_LIMIT_KMH - 1.0)
     value = ev.get(metric.key)
     return float("nan") if value is None else float(value)
 
@@ -115,12 +115,18 @@ def _metric_section(
     lines += ["|---|---|---|---|---|"]
     data: dict[str, Any] = {}
     matrices = {}
+    dropped: list[str] = []
     for arm in cell.arms:
         m = score_matrix(results, arm, seeds, tracks, metric)
-        finite = m[np.all(np.isfinite(m), axis=1)] if m.size else m
+        keep = np.all(np.isfinite(m), axis=1) if m.size else np.zeros(0, dtype=bool)
+        finished = [s for s in seeds if (arm, s) in results]
+        if not keep.all():
+            lost = [str(s) for s, k in zip(finished, keep, strict=True) if not k]
+            dropped.append(f"{jobs[arm].title}: seed {', '.join(lost)}")
+        finite = m[keep] if m.size else m
         matrices[arm] = finite
         if len(finite) >= 2:
-            agg = aggregate({arm: finite})[arm]
+            agg = aggregate({arm: finite}, paired_tasks=True)[arm]
             data[arm] = agg
             per_seed = ", ".join(_fmt(v) for v in agg["per_run"])
             lines.append(
@@ -130,6 +136,10 @@ def _metric_section(
         else:
             values = ", ".join(_fmt(v) for v in finite.mean(axis=1)) if len(finite) else ""
             lines.append(f"| {jobs[arm].title} | {len(finite)} | n/a | n/a | {values} |")
+    if dropped:
+        data["dropped_seeds"] = dropped
+        lines += ["", "Left out where the metric is undefined (no distance driven): "
+                  + "; ".join(dropped) + "."]  # fmt: skip
     if len(cell.arms) >= 2:
         a, b = cell.arms[:2]
         x, y = matrices[a], matrices[b]
@@ -140,7 +150,15 @@ def _metric_section(
                 cmp = compare(x.mean(axis=1), y.mean(axis=1))
             sign = 1.0 if metric.higher_is_better else -1.0
             poi = probability_of_improvement(sign * x, sign * y)
-            data["comparison"] = {**cmp, "arms": [a, b], "probability_of_improvement": poi}
+            # compare() reads "better" as higher; for a lower-is-better metric a is clearly
+            # better when the whole interval of a - b is below 0.
+            clearly = (
+                cmp["a_better_clearly"]
+                if metric.higher_is_better
+                else (cmp["difference_ci_high"] < 0)
+            )
+            data["comparison"] = {**cmp, "a_better_clearly": bool(clearly), "arms": [a, b],
+                                  "probability_of_improvement": poi}  # fmt: skip
             lines += [
                 "",
                 f"{jobs[a].title} - {jobs[b].title}: {_fmt(cmp['difference'])} "
@@ -152,22 +170,22 @@ def _metric_section(
 
 
 def _profile_section(
-    cell: Cell, jobs: Mapping[str, JobSpec], results: Mapping[Unit, Mapping[str, Any]]
+    cell: Cell, jobs: Mapping[str, JobSpec], profiles: Mapping[str, tuple[int, dict[str, Any]]]
 ) -> tuple[list[str], dict[str, Any]]:
-    lines = ["**Compute per decision** (batch 1, one CPU thread; from the seed-0 unit)", ""]
-    lines += ["| arm | MACs | params | latency PyTorch [ms] | latency ONNX Runtime [ms] |"]
-    lines += ["|---|---|---|---|---|"]
+    lines = ["**Compute per decision** (batch 1, one CPU thread, measured after training)", ""]
+    lines += ["| arm | unit | MACs | params | latency PyTorch [ms] | latency ONNX Runtime [ms] |"]
+    lines += ["|---|---|---|---|---|---|"]
     data: dict[str, Any] = {}
     for arm in cell.arms:
-        units = sorted(s for (j, s) in results if j == arm and "profile" in results[(j, s)])
-        if not units:
-            lines.append(f"| {jobs[arm].title} | n/a | n/a | n/a | n/a |")
+        if arm not in profiles:
+            lines.append(f"| {jobs[arm].title} | none finished | n/a | n/a | n/a | n/a |")
             continue
-        prof = results[(arm, units[0])]["profile"]
-        data[arm] = prof
+        seed, prof = profiles[arm]
+        data[arm] = {**prof, "seed": seed}
         lines.append(
-            f"| {jobs[arm].title} | {prof['macs_per_decision']:,} | {prof['params']:,} | "
-            f"{_fmt(prof['latency_ms_cpu'])} | {_fmt(prof.get('latency_ms_onnx'))} |"
+            f"| {jobs[arm].title} | seed {seed} | {prof['macs_per_decision']:,} | "
+            f"{prof['params']:,} | {_fmt(prof['latency_ms_cpu'])} | "
+            f"{_fmt(prof.get('latency_ms_onnx'))} |"
         )
     first = cell.arms[0]
     if first in data:
@@ -175,8 +193,11 @@ def _profile_section(
             if other in data:
                 ratio = data[other]["macs_per_decision"] / data[first]["macs_per_decision"]
                 data[f"macs_{other}_over_{first}"] = ratio
+                a, b = jobs[first].title, jobs[other].title
                 lines.append(
-                    f"\n{jobs[first].title} needs {ratio:.2f}x fewer MACs than {jobs[other].title}."
+                    f"\n{a} needs {ratio:.2f}x fewer MACs than {b}."
+                    if ratio >= 1
+                    else f"\n{a} needs {1 / ratio:.2f}x more MACs than {b}."
                 )
     return lines, data
 
@@ -188,8 +209,6 @@ def _reach_section(
     out: Path,
     target: float,
 ) -> tuple[list[str], dict[str, Any]]:
-    from kerb.experiments.runner import unit_dir
-
     lines = [f"**Convergence**: first training step whose validation evaluation reached "
              f"{target:g} laps (`{cell.first_reach}`)", ""]  # fmt: skip
     data: dict[str, Any] = {}
@@ -212,7 +231,6 @@ def _curves(
     out: Path,
     figures: Path,
 ) -> str | None:
-    from kerb.experiments.runner import unit_dir
     from kerb.train.plot import plot_curves
 
     units = [(j, s) for (j, s) in sorted(results) if j in cell.arms]
@@ -245,6 +263,7 @@ def write_report(
     tracks: tuple[str, ...],
     session_wall_s: float,
     failures: Mapping[str, str],
+    profiles: Mapping[str, tuple[int, dict[str, Any]]] | None = None,
 ) -> dict[str, Any]:
     """Write ``report.md``, ``report.json`` and the figures of ``cells`` into ``out``."""
     figures = out / FIGURES
@@ -267,7 +286,9 @@ def write_report(
         f"- Seeds {seeds}; held-out tracks {list(tracks)} (never trained on); every evaluation "
         "is a separate deterministic episode from the start line.",
         "- Aggregates: interquartile mean (IQM) and mean over (seed x track) scores, with 95% "
-        "stratified-bootstrap intervals (10,000 resamples, runs redrawn within each track).",
+        "percentile-bootstrap intervals (10,000 resamples) that redraw whole seeds: one seed's "
+        "policy drives every track, so a track's score is not an independent run (rliable's "
+        "per-track stratified resampling would give too narrow intervals here).",
         f"- Wall time of this session: {session_wall_s / 60:.1f} min. A cell's compute is the sum "
         "of its units' wall times (units ran in parallel; DQN and DDAC serve cells 1 to 3).",
     ]
@@ -302,7 +323,7 @@ def write_report(
             lines += ["", *section]
             cell_data[metric.key] = data
         if cell.profile:
-            section, data = _profile_section(cell, jobs, done)
+            section, data = _profile_section(cell, jobs, profiles or {})
             lines += ["", *section]
             cell_data["profile"] = data
         if cell.first_reach:

@@ -22,23 +22,28 @@ import time
 import traceback
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any
 
-from kerb.experiments.jobs import ExperimentError, JobSpec, read_result, run_unit
+from kerb.experiments.jobs import (
+    RESULT_FILE,
+    ExperimentError,
+    JobSpec,
+    Unit,
+    check_spec,
+    profile_unit,
+    read_json,
+    read_result,
+    run_unit,
+    unit_dir,
+)
 from kerb.experiments.paper_cells import Cell, cells_named, paper_jobs
 from kerb.fileio import atomic_write_text
 
 PLAN_FILE = "plan.json"
 ERROR_FILE = "error.txt"
 DEFAULT_SEEDS = {"full": 5, "quick": 2}
-
-Unit = tuple[str, int]
-"""(job name, seed)."""
-
-
-def unit_dir(out: Path, job: str, seed: int) -> Path:
-    return out / "units" / job / f"seed{seed}"
 
 
 def plan_units(cells: tuple[Cell, ...], seeds: list[int]) -> list[Unit]:
@@ -55,11 +60,8 @@ def plan_units(cells: tuple[Cell, ...], seeds: list[int]) -> list[Unit]:
 def _check_plan(out: Path, plan: dict[str, Any]) -> None:
     """Write the plan of a new run; a resumed run must keep its tier and tracks."""
     path = out / PLAN_FILE
-    if path.exists():
-        try:
-            saved = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as err:
-            raise ExperimentError(f"{path} is unreadable ({err})") from None
+    saved = read_json(path)
+    if saved is not None:
         for key in ("tier", "tracks"):
             if saved.get(key) != plan[key]:
                 raise ExperimentError(
@@ -76,6 +78,7 @@ def _check_plan(out: Path, plan: dict[str, Any]) -> None:
 def _unit_task(spec: JobSpec, seed: int, directory: str) -> dict[str, Any]:
     """One unit in a worker process; its failure is kept next to it and re-raised."""
     path = Path(directory)
+    # One unit per process: a unit that crashes its process takes no other unit with it.
     try:
         result = run_unit(spec, seed, path)
     except BaseException:
@@ -124,6 +127,8 @@ def reproduce(
     }
     _check_plan(out, plan)
     units = plan_units(chosen, seed_list)
+    for job, seed in units:
+        check_spec(jobs[job], seed, unit_dir(out, job, seed))
     pending = [u for u in units if read_result(unit_dir(out, *u)) is None]
     log(
         f"kerb reproduce paper ({tier}): {len(chosen)} cells, {len(units)} units "
@@ -134,8 +139,9 @@ def reproduce(
     if ray_address:
         failures = _run_ray(ray_address, jobs, pending, out, log)
     else:
-        failures = _run_local(workers or os.cpu_count() or 1, jobs, pending, out, log)
+        failures = _run_local(workers or len(os.sched_getaffinity(0)), jobs, pending, out, log)
     results = {u: read_result(unit_dir(out, *u)) for u in units}
+    profiles = _profiles(chosen, seed_list, results, out, log)
     report = write_report(
         out,
         chosen,
@@ -146,6 +152,7 @@ def reproduce(
         tracks=tracks,
         session_wall_s=time.perf_counter() - t0,
         failures=failures,
+        profiles=profiles,
     )
     log(f"report: {out / 'report.md'}")
     if failures:
@@ -154,6 +161,25 @@ def reproduce(
             f"{ERROR_FILE}, fix the cause and run the same command again to resume"
         )
     return report
+
+
+def _profiles(
+    cells: tuple[Cell, ...],
+    seeds: list[int],
+    results: dict[Unit, Any],
+    out: Path,
+    log: Callable[[str], None],
+) -> dict[str, tuple[int, dict[str, Any]]]:
+    """(seed, profile) of the lowest finished seed of every arm of the profiled cells, measured
+    one at a time after training (latency is wall time: nothing else of the run is running)."""
+    profiles = {}
+    for cell in (c for c in cells if c.profile):
+        for arm in cell.arms:
+            done = [s for s in seeds if results.get((arm, s)) is not None]
+            if done and arm not in profiles:
+                log(f"  profiling {arm}/seed{done[0]} ...")
+                profiles[arm] = (done[0], profile_unit(unit_dir(out, arm, done[0])))
+    return profiles
 
 
 def _name(unit: Unit) -> str:
@@ -176,24 +202,40 @@ def _run_local(
                 log(f"  finished {_name(unit)}")
         return failures
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-        running: dict[Future, Unit] = {}
-        queue = list(pending)
-        while queue or running:
-            while queue and len(running) < workers:
-                unit = queue.pop(0)
-                log(f"  running {_name(unit)} ...")
-                fut = pool.submit(_unit_task, jobs[unit[0]], unit[1], str(unit_dir(out, *unit)))
-                running[fut] = unit
-            done, _ = wait(running, return_when=FIRST_COMPLETED)
-            for fut in done:
-                unit = running.pop(fut)
-                err = fut.exception()
-                if err is None:
-                    log(f"  finished {_name(unit)}")
-                else:
-                    failures[_name(unit)] = f"{type(err).__name__}: {err}"
-                    log(f"  FAILED {_name(unit)}: {err}")
+    queue = list(pending)
+    while queue:
+        # A worker killed from outside (out of memory) breaks the pool: its units are
+        # reported, and a new pool takes the rest of the queue.
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+            running: dict[Future, Unit] = {}
+            try:
+                while queue or running:
+                    while queue and len(running) < workers:
+                        unit = queue.pop(0)
+                        log(f"  running {_name(unit)} ...")
+                        path = str(unit_dir(out, *unit))
+                        try:
+                            fut = pool.submit(_unit_task, jobs[unit[0]], unit[1], path)
+                        except BrokenProcessPool:
+                            queue.insert(0, unit)
+                            raise
+                        running[fut] = unit
+                    done, _ = wait(running, return_when=FIRST_COMPLETED)
+                    for fut in done:
+                        unit = running[fut]
+                        err = fut.exception()
+                        if isinstance(err, BrokenProcessPool | KeyboardInterrupt):
+                            raise err
+                        running.pop(fut)
+                        if err is None:
+                            log(f"  finished {_name(unit)}")
+                        else:
+                            failures[_name(unit)] = f"{type(err).__name__}: {err}"
+                            log(f"  FAILED {_name(unit)}: {err}")
+            except BrokenProcessPool as err:
+                for unit in running.values():
+                    failures[_name(unit)] = f"its worker process died ({err})"
+                    log(f"  FAILED {_name(unit)}: its worker process died")
     return failures
 
 
@@ -236,6 +278,6 @@ def _gather_ray(
         if read_result(path) is None:
             # A node without the shared storage: keep the result the task returned.
             path.mkdir(parents=True, exist_ok=True)
-            atomic_write_text(path / "result.json", json.dumps(result, indent=2))
+            atomic_write_text(path / RESULT_FILE, json.dumps(result, indent=2))
         log(f"  finished {_name(unit)}")
     return failures

@@ -128,12 +128,18 @@ def stratified_bootstrap_ci(
     confidence: float = CONFIDENCE,
     resamples: int = RESAMPLES,
     seed: int = 0,
+    *,
+    paired_tasks: bool = False,
 ) -> dict[str, Any]:
     """``statistic`` of a (runs, tasks) score matrix and its percentile-bootstrap confidence
     interval, resampling runs with replacement independently within each task (stratified over
     tasks, as rliable's ``StratifiedBootstrap``): every resample keeps each task's column
-    drawn from that task's own runs. ``statistic`` maps a (runs, tasks) matrix to a float;
-    :func:`iqm` and :func:`mean` are vectorised, any other callable is applied per resample.
+    drawn from that task's own runs. That assumes the runs of different tasks are independent
+    (a separate training per task). With ``paired_tasks`` a run's row is one policy scored on
+    every task, so whole rows are redrawn instead: resampling the columns apart would treat
+    correlated scores as independent and give too narrow an interval. ``statistic`` maps a
+    (runs, tasks) matrix to a float; :func:`iqm` and :func:`mean` are vectorised, any other
+    callable is applied per resample.
     Where every column is constant each resample equals the original and the interval collapses
     to the value."""
     arr = _matrix(scores, "stratified_bootstrap_ci")
@@ -154,7 +160,10 @@ def stratified_bootstrap_ci(
         dist = np.empty(resamples, dtype=np.float64)
         for start in range(0, resamples, chunk):
             n = min(chunk, resamples - start)
-            batch = arr[rng.integers(0, runs, size=(n, runs, tasks)), cols]  # (n, runs, tasks)
+            if paired_tasks:
+                batch = arr[rng.integers(0, runs, size=(n, runs))]  # (n, runs, tasks)
+            else:
+                batch = arr[rng.integers(0, runs, size=(n, runs, tasks)), cols]
             if batched is not None:
                 dist[start : start + n] = batched(batch)
             else:
@@ -169,6 +178,7 @@ def stratified_bootstrap_ci(
         "n_tasks": int(tasks),
         "confidence": confidence,
         "statistic": getattr(statistic, "__name__", repr(statistic)),
+        "resampled": "runs" if paired_tasks else "runs within each task",
     }
 
 
@@ -177,19 +187,25 @@ def aggregate(
     confidence: float = CONFIDENCE,
     resamples: int = RESAMPLES,
     seed: int = 0,
+    *,
+    paired_tasks: bool = False,
 ) -> dict[str, dict[str, Any]]:
     """Per arm (method / configuration) of (runs, tasks) score matrices: the IQM and the mean,
-    each with its stratified bootstrap interval (:func:`stratified_bootstrap_ci`, same seed for
-    every arm), ``per_run`` (each run's mean over tasks) and ``scores`` (the matrix as lists)
-    — a row of a report table, raw values beside the intervals."""
+    each with its bootstrap interval (:func:`stratified_bootstrap_ci`, ``paired_tasks`` as
+    there, same seed for every arm), ``per_run`` (each run's mean over tasks) and ``scores``
+    (the matrix as lists): a row of a report table, raw values beside the intervals."""
     if not scores_by_arm:
         raise ValueError("aggregate: scores_by_arm is empty")
     out: dict[str, dict[str, Any]] = {}
     for arm, scores in scores_by_arm.items():
         arr = _matrix(scores, f"aggregate[{arm!r}]")
         out[arm] = {
-            "iqm": stratified_bootstrap_ci(arr, iqm, confidence, resamples, seed),
-            "mean": stratified_bootstrap_ci(arr, mean, confidence, resamples, seed),
+            "iqm": stratified_bootstrap_ci(
+                arr, iqm, confidence, resamples, seed, paired_tasks=paired_tasks
+            ),
+            "mean": stratified_bootstrap_ci(
+                arr, mean, confidence, resamples, seed, paired_tasks=paired_tasks
+            ),
             "per_run": arr.mean(axis=1).tolist(),
             "scores": arr.tolist(),
         }

@@ -180,14 +180,16 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
     """The metrics of DESIGN.md over per-episode records (means over episodes).
 
     Interaction with other cars is totalled over the episodes: ``distance_km`` (the sum of the
-    episodes' ``distance_m``, net progress along the track centreline), ``collisions`` (the sum
+    episodes' ``distance_m``, net progress along the track centreline, 0 for an episode that
+    ends behind its start), ``collisions`` (the sum
     of the episodes' control steps in contact with another car, see
     :class:`kerb.drive.DriveRecord`) and ``collisions_per_km`` = collisions / distance_km, None
     when the episodes made no net progress (distance_km <= 0); likewise ``collision_events``
     (contacts, each counted once however many steps it lasts) and ``collision_events_per_km``.
     """
     n = len(records)
-    distance_km = sum(r["distance_m"] for r in records) / 1000.0
+    # An episode that ends behind its start drove no distance (it must not cancel another's).
+    distance_km = sum(max(r["distance_m"], 0.0) for r in records) / 1000.0
     collisions = sum(r["collisions"] for r in records)
     events = sum(r["collision_events"] for r in records)
     return {
