@@ -141,6 +141,12 @@ def test_reproduce_writes_the_report_from_the_units_and_resumes(tmp_path: Path) 
     again: list[str] = []
     reproduce(tmp_path, quick=True, cells=("smoothness",), seeds=2, workers=1, log=again.append)
     assert "4 units (4 already finished)" in again[0]
+    only: list[str] = []
+    reproduce(tmp_path, quick=True, cells=("smoothness", "replay"), seeds=2, report_only=True,
+              log=only.append)  # fmt: skip
+    assert "6 units (4 already finished)" in only[0] and "report only" in only[0]
+    assert not unit_dir(tmp_path, "dqn_online", 0).exists()  # nothing ran
+    assert "Units finished: 2 of 4" in (tmp_path / "report.md").read_text()
     with pytest.raises(ExperimentError, match="tier"):
         reproduce(tmp_path, quick=False, cells=("smoothness",), seeds=2, log=again.append)
     # A finished unit of a changed job is refused, not reported as the new job's result.

@@ -30,6 +30,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             cells=args.cells,
             workers=args.workers,
             ray_address=args.ray,
+            report_only=args.report_only,
         )
     except KeyboardInterrupt:
         print(
@@ -56,4 +57,7 @@ def add_reproduce_parser(sub: argparse._SubParsersAction) -> None:
     paper.add_argument("--cells", type=_cells, default=None, help="comma-separated cell keys")
     paper.add_argument("--workers", type=int, default=None, help="parallel units (CPU cores)")
     paper.add_argument("--ray", default=None, metavar="ADDRESS", help="run units on a Ray cluster")
+    paper.add_argument(
+        "--report-only", action="store_true", help="run nothing: report the finished units"
+    )
     paper.set_defaults(func=cmd_reproduce)

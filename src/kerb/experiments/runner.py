@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from kerb.experiments.jobs import (
+    PROFILE_FILE,
     RESULT_FILE,
     ExperimentError,
     JobSpec,
@@ -97,12 +98,14 @@ def reproduce(
     cells: tuple[str, ...] | None = None,
     workers: int | None = None,
     ray_address: str | None = None,
+    report_only: bool = False,
     log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
     """Run (or resume) the paper's cells into ``out`` and write its report; the report's JSON.
 
     ``workers`` parallel processes (default: one per CPU core), or Ray tasks of one CPU each on
     the cluster at ``ray_address`` (``out`` must then be on storage every node sees).
+    ``report_only`` runs nothing and reports the units finished so far (a run in progress).
     """
     import kerb
     from kerb.demo import held_out_tracks
@@ -129,10 +132,12 @@ def reproduce(
     units = plan_units(chosen, seed_list)
     for job, seed in units:
         check_spec(jobs[job], seed, unit_dir(out, job, seed))
-    pending = [u for u in units if read_result(unit_dir(out, *u)) is None]
+    unfinished = [u for u in units if read_result(unit_dir(out, *u)) is None]
+    pending = [] if report_only else unfinished
     log(
         f"kerb reproduce paper ({tier}): {len(chosen)} cells, {len(units)} units "
-        f"({len(units) - len(pending)} already finished), seeds {seed_list}, tracks {list(tracks)}"
+        f"({len(units) - len(unfinished)} already finished), seeds {seed_list}, "
+        f"tracks {list(tracks)}" + (" -- report only" if report_only else "")
     )
     t0 = time.perf_counter()
     failures: dict[str, str] = {}
@@ -141,7 +146,7 @@ def reproduce(
     else:
         failures = _run_local(workers or len(os.sched_getaffinity(0)), jobs, pending, out, log)
     results = {u: read_result(unit_dir(out, *u)) for u in units}
-    profiles = _profiles(chosen, seed_list, results, out, log)
+    profiles = _profiles(chosen, seed_list, results, out, log, measure=not report_only)
     report = write_report(
         out,
         chosen,
@@ -169,16 +174,24 @@ def _profiles(
     results: dict[Unit, Any],
     out: Path,
     log: Callable[[str], None],
+    *,
+    measure: bool = True,
 ) -> dict[str, tuple[int, dict[str, Any]]]:
     """(seed, profile) of the lowest finished seed of every arm of the profiled cells, measured
-    one at a time after training (latency is wall time: nothing else of the run is running)."""
+    one at a time after training (latency is wall time: nothing else of the run is running);
+    without ``measure`` only the profiles measured before."""
     profiles = {}
     for cell in (c for c in cells if c.profile):
         for arm in cell.arms:
             done = [s for s in seeds if results.get((arm, s)) is not None]
-            if done and arm not in profiles:
+            if not done or arm in profiles:
+                continue
+            unit = unit_dir(out, arm, done[0])
+            if measure:
                 log(f"  profiling {arm}/seed{done[0]} ...")
-                profiles[arm] = (done[0], profile_unit(unit_dir(out, arm, done[0])))
+                profiles[arm] = (done[0], profile_unit(unit))
+            elif (saved := read_json(unit / PROFILE_FILE)) is not None:
+                profiles[arm] = (done[0], saved)
     return profiles
 
 
