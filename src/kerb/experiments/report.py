@@ -240,7 +240,7 @@ def _curves(
     png = figures / f"{cell.key}.png"
     try:
         plot_curves(
-            dirs, png, metric=cell.curve, title=f"{cell.title}: {cell.curve}",
+            dirs, png, metric=cell.curve, title=cell.title,
             labels=[jobs[j].title for j, _ in units],
         )  # fmt: skip
     except (ValueError, FileNotFoundError):
