@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from kerb.experiments.jobs import JobSpec, Unit, unit_dir
+from kerb.experiments.jobs import RUN_DIR, JobSpec, Unit, unit_dir
 from kerb.experiments.paper_cells import SPEED_LIMIT_KMH, Cell, Metric
 from kerb.experiments.stats import aggregate, compare, probability_of_improvement
 from kerb.fileio import atomic_write_text
@@ -214,7 +214,7 @@ def _reach_section(
     data: dict[str, Any] = {}
     for arm in cell.arms:
         steps = [
-            first_reach(unit_dir(out, j, s) / "run", cell.first_reach or "", target)
+            first_reach(unit_dir(out, j, s) / RUN_DIR, cell.first_reach or "", target)
             for (j, s) in sorted(results)
             if j == arm
         ]
@@ -236,7 +236,7 @@ def _curves(
     units = [(j, s) for (j, s) in sorted(results) if j in cell.arms]
     if not units:
         return None
-    dirs = [unit_dir(out, j, s) / "run" for j, s in units]
+    dirs = [unit_dir(out, j, s) / RUN_DIR for j, s in units]
     png = figures / f"{cell.key}.png"
     try:
         plot_curves(
