@@ -244,7 +244,7 @@ def paper_jobs(tier: str, tracks: tuple[str, ...]) -> dict[str, JobSpec]:
             tiles,
             (*quick, ("replay", "false")),
             label="DQN (tiles, no replay)",
-        ),  # fmt: skip
+        ),
         job(
             "dagger",
             "dagger",
@@ -254,7 +254,7 @@ def paper_jobs(tier: str, tracks: tuple[str, ...]) -> dict[str, JobSpec]:
             rounds,
             label="DAgger (epsilon 1 -> 0)",
             train_fields={"eval_every": 0, "keep_best": False},
-        ),  # fmt: skip
+        ),
         job(
             "bc",
             "bc",
@@ -264,7 +264,7 @@ def paper_jobs(tier: str, tracks: tuple[str, ...]) -> dict[str, JobSpec]:
             rounds,
             label="behaviour cloning",
             train_fields={"eval_every": 0, "keep_best": False},
-        ),  # fmt: skip
+        ),
         job(
             "drqn_flicker",
             "drqn",
@@ -274,7 +274,7 @@ def paper_jobs(tier: str, tracks: tuple[str, ...]) -> dict[str, JobSpec]:
             rec,
             b.flicker_episodes,
             label="DRQN (LSTM, 1 frame)",
-        ),  # fmt: skip
+        ),
         job(
             "dqn_flicker",
             "dqn",
@@ -284,7 +284,7 @@ def paper_jobs(tier: str, tracks: tuple[str, ...]) -> dict[str, JobSpec]:
             quick,
             b.flicker_episodes,
             label="DQN (1 frame)",
-        ),  # fmt: skip
+        ),
         job(
             "cnn",
             "dqn",
@@ -294,7 +294,7 @@ def paper_jobs(tier: str, tracks: tuple[str, ...]) -> dict[str, JobSpec]:
             (*quick, *pixel_agent, ("net", "cnn")),
             label="full-image CNN (DQN)",
             profile=True,
-        ),  # fmt: skip
+        ),
         job(
             "soft_attention",
             "darqn",
@@ -304,7 +304,7 @@ def paper_jobs(tier: str, tracks: tuple[str, ...]) -> dict[str, JobSpec]:
             (*rec, *pixel_agent, ("net", "soft_attention")),
             label="soft attention (DARQN)",
             profile=True,
-        ),  # fmt: skip
+        ),
         job(
             "glimpse",
             "darqn",
@@ -321,7 +321,7 @@ def paper_jobs(tier: str, tracks: tuple[str, ...]) -> dict[str, JobSpec]:
             ),
             label="glimpses (DARQN, RAM)",
             profile=True,
-        ),  # fmt: skip
+        ),
         job(
             "ddac_traffic",
             "ddac",
@@ -331,7 +331,7 @@ def paper_jobs(tier: str, tracks: tuple[str, ...]) -> dict[str, JobSpec]:
             quick,
             b.traffic_episodes,
             label="DDAC among 5 cars",
-        ),  # fmt: skip
+        ),
     ]
     return {j.name: j for j in jobs}
 
