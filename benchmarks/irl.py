@@ -25,7 +25,7 @@ from kerb.drive import expert_drive
 from kerb.fileio import atomic_write_text
 from kerb.train.config import make_train_config
 from kerb.train.evaluate import evaluate
-from kerb.train.irl_driver import IRLConfig, irl_train
+from kerb.train.irl_driver import WARM_STARTS, IRLConfig, irl_train
 
 ENV_ID = "kerb/LaneKeeping-v0"
 TRAIN_ENV = {k: v for k, v in DEMO_ENV.items() if k != "reward_weights"}
@@ -47,7 +47,9 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=6)
     parser.add_argument("--iteration-steps", type=int, default=200_000)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--warm-start", action="store_true", help="IRLConfig.warm_start")
+    parser.add_argument(
+        "--warm-start", choices=WARM_STARTS, default="none", help="IRLConfig.warm_start"
+    )
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     args = parser.parse_args()
     fields = {"steps": 1, "seed": args.seed, "num_envs": 8, "eval_every": 0}
@@ -72,6 +74,8 @@ def main() -> None:
                 "weights": dict(zip(log["features"], it["weights"], strict=True)),
                 "distance_to_expert": it["distance_to_expert"],
                 "warm_start_from": it["warm_start_from"],
+                "value": it.get("value"),
+                "expert_value": it.get("expert_value"),
                 "held_out": {t: _drive(it["run_dir"], t) for t in tracks},
             }
         )
@@ -80,7 +84,7 @@ def main() -> None:
         "train_env": TRAIN_ENV,
         "irl": {"iterations": irl.iterations, "iteration_steps": irl.iteration_steps,
                 "tolerance": irl.tolerance, "gamma": irl.gamma, "tracks": list(irl.tracks),
-                "warm_start": irl.warm_start},
+                "warm_start": irl.warm_start, "actor_warmup": irl.actor_warmup},
         "wall_time_s_this_session": round(wall, 1),
         "features": log["features"],
         "mu_expert": log["mu_expert"],
@@ -93,7 +97,7 @@ def main() -> None:
         "iterations": iterations,
     }  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)
-    warm = "_warm" if args.warm_start else ""
+    warm = {"none": "", "nearest": "_warm", "clone": "_clone"}[args.warm_start]
     name = f"irl_{args.iterations}iterations_{args.iteration_steps // 1000}ksteps{warm}.json"
     atomic_write_text(args.out / name, json.dumps(result, indent=2))
     keys = ("margins", "converged", "stalled", "closest_iteration")

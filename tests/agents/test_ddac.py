@@ -97,6 +97,26 @@ def params(agent: DDACAgent) -> list[torch.Tensor]:
     return [p.detach().clone() for m in mods for p in m.parameters()]
 
 
+def test_actor_warmup_holds_the_actor_while_the_critic_and_targets_learn() -> None:
+    agent, env = make(small_config(learning_starts=100, actor_warmup=200))
+    actor0 = [p.detach().clone() for p in agent.actor.parameters()]
+    critic0 = [p.detach().clone() for p in agent.target_critics[0].parameters()]
+    run(agent, env, 60)
+    assert 100 < agent.updates <= 200
+    for p, q in zip(agent.actor.parameters(), actor0, strict=True):
+        torch.testing.assert_close(p.detach(), q, rtol=0, atol=0)
+    moved = [
+        not torch.equal(p, q)
+        for p, q in zip(agent.target_critics[0].parameters(), critic0, strict=True)
+    ]
+    assert all(moved)
+    run(agent, env, 40)
+    assert agent.updates > 202
+    assert any(not torch.equal(p, q) for p, q in zip(agent.actor.parameters(), actor0, strict=True))
+    with pytest.raises(ValueError, match="actor_warmup"):
+        DDACConfig(actor_warmup=-1)
+
+
 @pytest.mark.parametrize("noise", ["gaussian", "ou"])
 def test_same_seed_same_actions_and_updates_other_seed_differs(noise: str) -> None:
     cfg = small_config(learning_starts=100, noise=noise)

@@ -64,7 +64,7 @@ def test_warm_start_begins_each_problem_from_the_nearest_policy(tmp_path) -> Non
         {"steps": 1, "num_envs": 2, "eval_every": 0, "checkpoint_every_s": 0}, ENV,
     )  # fmt: skip
     # Past DDAC's 5,000 learning_starts: the first problem's networks have been updated.
-    irl = IRLConfig(iterations=1, iteration_steps=6_000, rollout_steps=100, warm_start=True)
+    irl = IRLConfig(iterations=1, iteration_steps=6_000, rollout_steps=100, warm_start="nearest")
     log = irl_train(cfg, irl, tmp_path / "irl", progress=False)
     first, second = log["iterations"]
     assert first["warm_start_from"] is None
@@ -78,3 +78,42 @@ def test_warm_start_begins_each_problem_from_the_nearest_policy(tmp_path) -> Non
     for key in (k for k in source if k.startswith("actor.")):
         assert torch.equal(source[key], start[key]), key
     assert any(not torch.equal(source[k], start[k]) for k in source if k.startswith("critic0."))
+
+
+def test_clone_warm_start_begins_from_the_demonstrator_and_holds_it_in_warmup(tmp_path) -> None:
+    import torch
+
+    from kerb.train.checkpoint import load_checkpoint
+    from kerb.train.config import make_train_config
+    from kerb.train.irl_driver import CLONE_DIR, IRLConfig, irl_train
+
+    cfg = make_train_config(
+        "irl", "kerb/LaneKeeping-v0",
+        {"steps": 1, "num_envs": 2, "eval_every": 0, "checkpoint_every_s": 0}, ENV,
+    )  # fmt: skip
+    irl = IRLConfig(iterations=1, iteration_steps=6_000, rollout_steps=100, warm_start="clone",
+                    clone_rounds=2, clone_round_steps=400)  # fmt: skip
+    root = tmp_path / "irl"
+    log = irl_train(cfg, irl, root, progress=False)
+    assert log["clone_run_dir"] == str(root / CLONE_DIR)
+    clone = load_checkpoint(root / CLONE_DIR, "latest", with_buffer=False).agent_state
+    for it in log["iterations"]:
+        assert it["warm_start_from"] == str(root / CLONE_DIR)
+        assert it["value"] == pytest.approx(np.dot(it["weights"], it["mu"]))
+        assert it["expert_value"] == pytest.approx(np.dot(it["weights"], log["mu_expert"]))
+        # 250 critic steps, inside the 10,000-step actor warm-up: the actor is still the
+        # clone while the critic has learnt.
+        end = load_checkpoint(it["run_dir"], "latest", with_buffer=False).agent_state
+        start = load_checkpoint(it["run_dir"], 0, with_buffer=False).agent_state
+        for name in (k for k in end if k.startswith("actor.")):
+            assert torch.equal(end[name], clone["model." + name.removeprefix("actor.")]), name
+        assert any(not torch.equal(end[k], start[k]) for k in end if k.startswith("critic0."))
+
+
+def test_irl_config_names_bad_warm_starts_and_reads_old_booleans() -> None:
+    from kerb.train.irl_driver import IRLConfig
+
+    assert IRLConfig(warm_start=True).warm_start == "nearest"
+    assert IRLConfig(warm_start="false").warm_start == "none"
+    with pytest.raises(ValueError, match="warm_start must be one of none, nearest, clone"):
+        IRLConfig(warm_start="expert")

@@ -17,7 +17,7 @@ import contextlib
 import copy
 import math
 import os
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -57,6 +57,31 @@ def polyak_update_tensors(
 def hard_update(target: nn.Module, source: nn.Module) -> None:
     """Copy every parameter and buffer of ``source`` into ``target``."""
     target.load_state_dict(source.state_dict())
+
+
+def actor_step(
+    loss_fn: Callable[[], tuple[torch.Tensor, dict[str, torch.Tensor]]],
+    optimizer: torch.optim.Optimizer,
+    frozen: Sequence[nn.Parameter],
+    params: Sequence[nn.Parameter],
+    grad_clip: float | None,
+) -> dict[str, torch.Tensor]:
+    """One optimiser step on the actor loss ``loss_fn()`` (loss, metrics), computed through a
+    critic whose ``frozen`` parameters get no gradient (saves their backward pass); ``params``
+    are clipped to ``grad_clip`` global norm first (None: no clipping). Returns the metrics."""
+    for p in frozen:
+        p.requires_grad_(False)
+    try:
+        loss, metrics = loss_fn()
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+    finally:
+        for p in frozen:
+            p.requires_grad_(True)
+    if grad_clip is not None:
+        torch.nn.utils.clip_grad_norm_(params, grad_clip)
+    optimizer.step()
+    return metrics
 
 
 def frozen_copy(module: nn.Module) -> nn.Module:

@@ -16,6 +16,7 @@ action dimension's half-range ``(high - low) / 2``: 0.1 is 0.1 of steering and 0
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -106,6 +107,10 @@ class DDACConfig:
     """Clip of the target smoothing noise, fraction of the action half-range."""
     policy_delay: int = 2
     """Critic steps per actor and target update (1: DDPG/DDAC, 2: TD3)."""
+    actor_warmup: int = 0
+    """Critic steps before the first actor step. A pre-trained actor (a warm start) then keeps
+    its behaviour while a fresh critic learns the reward under it, instead of following the
+    gradient of an untrained critic; the targets are still updated every ``policy_delay``."""
     initial_action: tuple[float, ...] = ()
     """Action (env units) the untrained actor outputs, one value per action dimension; empty:
     the centre of the box. Lane keeping starts there at half throttle and half brake, which
@@ -131,8 +136,8 @@ class DDACConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.noise_theta < 0 or self.noise_dt <= 0:
             raise ValueError("need noise_theta >= 0 and noise_dt > 0")
-        if self.learning_starts < 0 or self.noise_decay_steps < 0:
-            raise ValueError("learning_starts and noise_decay_steps must be >= 0")
+        if self.learning_starts < 0 or self.noise_decay_steps < 0 or self.actor_warmup < 0:
+            raise ValueError("learning_starts, noise_decay_steps and actor_warmup must be >= 0")
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"unknown activation {self.activation!r}")
         for name in ("actor_hidden", "critic_hidden"):
@@ -381,19 +386,18 @@ class DDACAgent:
             self.critic_optimizer.step()
             self.updates += 1
             if self.updates % cfg.policy_delay == 0:
-                # The critic is a fixed function of the action for the actor step: no
-                # gradients for its weights (saves their backward pass).
-                for p in self._actor_critic_params:
-                    p.requires_grad_(False)
-                a_loss, a_metrics = actor_loss(self.actor, self.critics[0], batch["obs"])
-                self.actor_optimizer.zero_grad(set_to_none=True)
-                a_loss.backward()
-                for p in self._actor_critic_params:
-                    p.requires_grad_(True)
-                if cfg.grad_clip is not None:
-                    torch.nn.utils.clip_grad_norm_(actor_params, cfg.grad_clip)
-                self.actor_optimizer.step()
-                metrics.update(a_metrics)
+                if self.updates > cfg.actor_warmup:
+                    metrics.update(
+                        common.actor_step(
+                            functools.partial(
+                                actor_loss, self.actor, self.critics[0], batch["obs"]
+                            ),
+                            self.actor_optimizer,
+                            self._actor_critic_params,
+                            actor_params,
+                            cfg.grad_clip,
+                        )
+                    )
                 # Target buffers (the actor's action bounds) never change: parameters only.
                 common.polyak_update_tensors(self._target_params, self._online_params, cfg.tau)
             for k, v in metrics.items():

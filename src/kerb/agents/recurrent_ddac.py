@@ -32,6 +32,7 @@ Polyak-averaged towards its online network.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from typing import ClassVar
@@ -425,18 +426,16 @@ class RecurrentDDACAgent:
             self.critic_optimizer.step()
             self.updates += 1
             if self.updates % cfg.policy_delay == 0:
-                # The critic is a fixed function of the action for the actor step.
-                for p in self._actor_critic_params:
-                    p.requires_grad_(False)
-                a_loss, a_metrics = self.actor_loss(batch)
-                self.actor_optimizer.zero_grad(set_to_none=True)
-                a_loss.backward()
-                for p in self._actor_critic_params:
-                    p.requires_grad_(True)
-                if cfg.grad_clip is not None:
-                    torch.nn.utils.clip_grad_norm_(actor_params, cfg.grad_clip)
-                self.actor_optimizer.step()
-                metrics.update(a_metrics)
+                if self.updates > cfg.actor_warmup:
+                    metrics.update(
+                        common.actor_step(
+                            functools.partial(self.actor_loss, batch),
+                            self.actor_optimizer,
+                            self._actor_critic_params,
+                            actor_params,
+                            cfg.grad_clip,
+                        )
+                    )
                 # Target buffers (the actor's action bounds) never change: parameters only.
                 common.polyak_update_tensors(self._target_params, self._online_params, cfg.tau)
             for k, v in metrics.items():

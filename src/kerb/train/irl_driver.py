@@ -35,6 +35,9 @@ from kerb.train.config import TrainConfig, write_run_config
 IRL_FEATURES = ("speed_along", "off_centre", "lateral_speed", "speed_limit", "off_track")
 """Reward terms the learnt reward weighs (the features phi)."""
 IRL_FILE = "irl.json"
+CLONE_DIR = "clone"
+"""Run directory (under the IRL run's) of the demonstrator's clone for ``warm_start=clone``."""
+WARM_STARTS = ("none", "nearest", "clone")
 
 
 @dataclass(frozen=True)
@@ -58,10 +61,22 @@ class IRLConfig:
     """Steps of each feature rollout (60 s; fewer if the car leaves the road)."""
     tracks: tuple[str, ...] = ("training",)
     """Tracks of the feature rollouts (from the start line)."""
-    warm_start: bool = False
-    """Start each RL problem's actor (and target actor) from the policy nearest the
-    demonstrator so far; the critics learn the new reward from scratch. Without it, a reward
-    whose progress weight is small can leave DDAC standing still where driving pays more."""
+    warm_start: str = "none"
+    """Where each RL problem's actor (and target actor) starts; the critics learn the new
+    reward from scratch. ``none``: a fresh DDAC; a reward whose progress weight is small can
+    then leave it standing still where driving pays more. ``nearest``: the policy nearest the
+    demonstrator so far. ``clone``: a clone of the demonstrator (DAgger, ``clone_rounds`` x
+    ``clone_round_steps`` labels, trained once into ``DIR/clone``), so that every problem
+    starts from the demonstrator's value under its reward and can only be driven up from
+    there, as the projection method's guarantee asks of the solver."""
+    actor_warmup: int = 10_000
+    """With a warm start: DDAC critic steps before its first actor step (DDAC's
+    ``actor_warmup``), so that the actor does not follow an untrained critic away from where
+    it started."""
+    clone_rounds: int = 8
+    """DAgger rounds of the ``clone`` warm start."""
+    clone_round_steps: int = 20_000
+    """Env transitions per DAgger round of the ``clone`` warm start."""
 
     def __post_init__(self) -> None:
         if self.expert != "pcontroller":
@@ -73,6 +88,16 @@ class IRLConfig:
                              f"{self.gamma}")  # fmt: skip
         if not self.tracks:
             raise ValueError("tracks needs at least one track")
+        # Run directories written before warm_start had choices saved it as a bool.
+        legacy = {"true": "nearest", "false": "none"}.get(str(self.warm_start).lower())
+        if legacy is not None:
+            object.__setattr__(self, "warm_start", legacy)
+        if self.warm_start not in WARM_STARTS:
+            raise ValueError(
+                f"warm_start must be one of {', '.join(WARM_STARTS)}, got {self.warm_start!r}"
+            )
+        if self.actor_warmup < 0 or self.clone_rounds < 2 or self.clone_round_steps < 1:
+            raise ValueError("need actor_warmup >= 0, clone_rounds >= 2, clone_round_steps >= 1")
 
 
 def reward_weights(w: np.ndarray) -> dict[str, float]:
@@ -141,10 +166,11 @@ def _nearest_run(log: dict[str, Any]) -> Path | None:
     return Path(min(done, key=lambda it: it["distance_to_expert"])["run_dir"])
 
 
-def warm_actor_factory(source: Path, seed: int) -> Any:
+def warm_actor_factory(source: Path, seed: int, prefix: str = "actor") -> Any:
     """An agent factory: the registry's DDAC (seeded with ``seed``, as without a factory) with
-    the actor and target actor of ``source``'s latest checkpoint (a resumed run then loads its
-    own checkpoint over them)."""
+    the actor and target actor set to the network ``prefix`` of ``source``'s latest checkpoint
+    (``actor`` of a DDAC run, ``model`` of a DAgger clone of the same widths); a resumed run
+    then loads its own checkpoint over them."""
     from kerb.agents.common import check_module_state
     from kerb.train.checkpoint import load_checkpoint
     from kerb.train.config import registry_factory
@@ -157,10 +183,34 @@ def warm_actor_factory(source: Path, seed: int) -> Any:
         agent = registry_factory(algo, obs_space, action_space, num_envs, opts)
         for name in ("actor", "target_actor"):
             module = getattr(agent, name)
-            module.load_state_dict(check_module_state(module, state, name))
+            module.load_state_dict(check_module_state(module, state, prefix))
         return agent
 
     return factory
+
+
+def _train_clone(cfg: TrainConfig, irl: IRLConfig, root: Path, progress: bool) -> Path:
+    """Train (or reuse) the demonstrator's DAgger clone with DDAC's actor widths into
+    ``root/clone``; its run directory."""
+    from kerb.agents.ddac import DDACConfig
+    from kerb.train.loop import train
+
+    run_dir = root / CLONE_DIR
+    steps = irl.clone_rounds * irl.clone_round_steps
+    if not _finished(run_dir, steps):
+        resume = (run_dir / CHECKPOINTS_DIR / "latest").is_file()
+        sub = dataclasses.replace(cfg, algo="dagger", steps=steps)
+        options = {
+            "expert": irl.expert,
+            "rounds": str(irl.clone_rounds),
+            "round_steps": str(irl.clone_round_steps),
+            "hidden": ",".join(str(h) for h in DDACConfig().actor_hidden),
+        }
+        summary = train(None if resume else sub, options, run_dir, resume=resume,
+                        progress=progress)  # fmt: skip
+        if summary["interrupted"]:
+            raise KeyboardInterrupt(summary["interrupted"])
+    return run_dir
 
 
 def _finished(run_dir: Path, steps: int) -> bool:
@@ -186,18 +236,26 @@ def irl_train(
     log: dict[str, Any] = {"features": list(IRL_FEATURES), "mu_expert": mu_expert.tolist(),
                            "iterations": []}  # fmt: skip
 
+    clone = _train_clone(cfg, irl, root, progress) if irl.warm_start == "clone" else None
+    if clone is not None:
+        log["clone_run_dir"] = str(clone)
+
     def solve(w: np.ndarray) -> Path:
         i = len(log["iterations"])
         run_dir = root / f"iter_{i}"
-        source = _nearest_run(log) if irl.warm_start else None
+        source = {"nearest": _nearest_run(log), "clone": clone}.get(irl.warm_start)
         env_i = {**env, "reward_weights": reward_weights(w)}
         sub = dataclasses.replace(
             cfg, algo="ddac", steps=irl.iteration_steps, env_kwargs=tuple(sorted(env_i.items()))
         )
         if not _finished(run_dir, irl.iteration_steps):
             resume = (run_dir / CHECKPOINTS_DIR / "latest").is_file()
-            factory = None if source is None else warm_actor_factory(source, cfg.seed)
-            summary = train(None if resume else sub, {}, run_dir, resume=resume,
+            factory, overrides = None, {}
+            if source is not None:
+                prefix = "model" if source == clone else "actor"
+                factory = warm_actor_factory(source, cfg.seed, prefix)
+                overrides = {"actor_warmup": str(irl.actor_warmup)}
+            summary = train(None if resume else sub, overrides, run_dir, resume=resume,
                             progress=progress, factory=factory)  # fmt: skip
             if summary["interrupted"]:
                 raise KeyboardInterrupt(summary["interrupted"])
@@ -211,6 +269,10 @@ def irl_train(
         entry = log["iterations"][-1]
         entry["mu"] = mu.tolist()
         entry["distance_to_expert"] = float(np.linalg.norm(mu - mu_expert))
+        # The projection method's guarantee needs value >= expert_value (an optimal solver).
+        w = np.asarray(entry["weights"])
+        entry["value"] = float(w @ mu)
+        entry["expert_value"] = float(w @ mu_expert)
         atomic_write_text(root / IRL_FILE, json.dumps(log, indent=2))
         return mu
 
