@@ -19,13 +19,17 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 import kerb  # noqa: F401  (registers the env ids)
 from kerb.demo import DEMO_ENV, held_out_tracks
 from kerb.drive import expert_drive
 from kerb.fileio import atomic_write_text
+from kerb.train.checkpoint import CHECKPOINTS_DIR
 from kerb.train.config import make_train_config
 from kerb.train.evaluate import evaluate
-from kerb.train.irl_driver import WARM_STARTS, IRLConfig, irl_train
+from kerb.train.irl_driver import WARM_STARTS, IRLConfig, irl_train, reward_weights
+from kerb.train.loop import train
 
 ENV_ID = "kerb/LaneKeeping-v0"
 TRAIN_ENV = {k: v for k, v in DEMO_ENV.items() if k != "reward_weights"}
@@ -41,6 +45,25 @@ def _drive(run_dir: str, track: str) -> dict[str, Any]:
     return {k: rec[k] for k in DRIVE_KEYS}
 
 
+def _reward_check(args: argparse.Namespace, log: dict[str, Any], tracks: list[str]) -> dict:
+    """A fresh DDAC trained on the learnt weights (no warm start, so nothing of the
+    demonstrator but the reward), and how it drives the held-out tracks."""
+    w = np.asarray(log["learnt_weights"])
+    run_dir = args.run / "reward_check"
+    env = {**TRAIN_ENV, "reward_weights": reward_weights(w)}
+    latest = run_dir / CHECKPOINTS_DIR / "latest"
+    if not (latest.is_file() and latest.read_text().strip() == f"step_{args.check_steps:09d}"):
+        resume = latest.is_file()
+        fields = {"steps": args.check_steps, "seed": args.seed, "num_envs": 8, "eval_every": 0}
+        cfg = make_train_config("ddac", ENV_ID, fields, env)
+        train(None if resume else cfg, {}, run_dir, resume=resume, progress=False)
+    return {
+        "weights": dict(zip(log["features"], w.tolist(), strict=True)),
+        "steps": args.check_steps,
+        "held_out": {t: _drive(str(run_dir), t) for t in tracks},
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--run", type=Path, required=True, help="IRL run directory (continued)")
@@ -49,6 +72,13 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
         "--warm-start", choices=WARM_STARTS, default="none", help="IRLConfig.warm_start"
+    )
+    parser.add_argument(
+        "--check-steps",
+        type=int,
+        default=0,
+        help="then train a fresh DDAC (no warm start) this many steps on the learnt weights "
+        "into RUN/reward_check and drive it (0: skip)",
     )
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     args = parser.parse_args()
@@ -74,11 +104,16 @@ def main() -> None:
                 "weights": dict(zip(log["features"], it["weights"], strict=True)),
                 "distance_to_expert": it["distance_to_expert"],
                 "warm_start_from": it["warm_start_from"],
-                "value": it.get("value"),
-                "expert_value": it.get("expert_value"),
+                "value": float(np.dot(it["weights"], it["mu"])),
+                "expert_value": float(np.dot(it["weights"], log["mu_expert"])),
                 "held_out": {t: _drive(it["run_dir"], t) for t in tracks},
             }
         )
+    extra: dict[str, Any] = {}
+    if "clone_run_dir" in log:
+        extra["clone_held_out"] = {t: _drive(log["clone_run_dir"], t) for t in tracks}
+    if args.check_steps:
+        extra["reward_check"] = _reward_check(args, log, tracks)
     result = {
         "env_id": ENV_ID,
         "train_env": TRAIN_ENV,
@@ -95,6 +130,7 @@ def main() -> None:
         "closest_iteration": log["closest_iteration"],
         "expert_held_out": expert,
         "iterations": iterations,
+        **extra,
     }  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)
     warm = {"none": "", "nearest": "_warm", "clone": "_clone"}[args.warm_start]
