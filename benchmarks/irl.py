@@ -46,9 +46,11 @@ def _drive(run_dir: str, track: str) -> dict[str, Any]:
 
 
 def _reward_check(args: argparse.Namespace, log: dict[str, Any], tracks: list[str]) -> dict:
-    """A fresh DDAC trained on the learnt weights (no warm start, so nothing of the
-    demonstrator but the reward), and how it drives the held-out tracks."""
-    w = np.asarray(log["learnt_weights"])
+    """A fresh DDAC trained on the weights whose policy came nearest the demonstrator (no warm
+    start, so it learns nothing of the demonstrator but that reward), and how it drives the
+    held-out tracks."""
+    best = log["closest_iteration"]
+    w = np.asarray(log["iterations"][best]["weights"])
     run_dir = args.run / "reward_check"
     env = {**TRAIN_ENV, "reward_weights": reward_weights(w)}
     latest = run_dir / CHECKPOINTS_DIR / "latest"
@@ -58,6 +60,7 @@ def _reward_check(args: argparse.Namespace, log: dict[str, Any], tracks: list[st
         cfg = make_train_config("ddac", ENV_ID, fields, env)
         train(None if resume else cfg, {}, run_dir, resume=resume, progress=False)
     return {
+        "iteration": best,
         "weights": dict(zip(log["features"], w.tolist(), strict=True)),
         "steps": args.check_steps,
         "held_out": {t: _drive(str(run_dir), t) for t in tracks},
@@ -77,8 +80,8 @@ def main() -> None:
         "--check-steps",
         type=int,
         default=0,
-        help="then train a fresh DDAC (no warm start) this many steps on the learnt weights "
-        "into RUN/reward_check and drive it (0: skip)",
+        help="then train a fresh DDAC (no warm start) this many steps on the weights of the "
+        "policy nearest the demonstrator into RUN/reward_check and drive it (0: skip)",
     )
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     args = parser.parse_args()

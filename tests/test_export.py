@@ -164,6 +164,29 @@ def test_export_matches_pytorch_and_describes_itself(capsys, runs, tmp_path, nam
                 ort_state = got["next_state"]
 
 
+def test_int8_float_first_keeps_the_observation_layer_in_float(capsys, runs, tmp_path) -> None:
+    import onnx
+    from onnx import numpy_helper
+
+    path = tmp_path / "p.onnx"
+    code, text, err = run(capsys, "export", runs["ddac"], "--onnx", path, "--int8-float-first",
+                          "--json")  # fmt: skip
+    assert code == 0, err
+    q = json.loads(text)["int8"]
+    assert q["quantized_ops"] == ["MatMul"] and len(q["float_nodes"]) == 1
+    proto = onnx.load(q["onnx"])
+    nodes = {n.name: n for n in proto.graph.node}
+    first = nodes[q["float_nodes"][0]]
+    inits = {i.name: numpy_helper.to_array(i) for i in proto.graph.initializer}
+    # The first product still multiplies by float weights of the observation's width (29).
+    assert first.op_type == "MatMul" and inits[first.input[1]].dtype == np.float32
+    assert inits[first.input[1]].shape[0] == 29
+    # The other two (the hidden layer and the head) are quantised.
+    assert sum(n.op_type == "MatMulInteger" for n in proto.graph.node) == 2
+    assert "kept in float" in read_metadata(q["onnx"])["quantization"]
+    assert 0 <= q["mean_abs_action_diff"] <= q["max_abs_action_diff"] < 0.5
+
+
 def test_human_readable_export_reports_parity(capsys, runs, tmp_path) -> None:
     code, text, err = run(capsys, "export", runs["drqn"], "--onnx", tmp_path / "p.onnx")
     assert code == 0, err
@@ -215,7 +238,34 @@ def test_a_parity_failure_is_loud(runs, tmp_path) -> None:
     model = ExportablePolicy(policy, False, False)
     rollout = rollout_observations(model, sig, cfg.env_id, dict(cfg.env_options), steps=2)
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    with pytest.raises(ParityError, match="more than 1e-05"):
+    with pytest.raises(ParityError, match=r"more than the tolerance 1e-05 \+ 1e-06 x max"):
+        check_parity(model, session, sig, rollout)
+
+
+def test_parity_tolerance_grows_with_the_outputs_magnitude(runs, tmp_path) -> None:
+    """Q-values in the thousands differ by float32 rounding alone by more than 1e-5: the
+    tolerance is relative there, and a real difference still fails."""
+    agent, cfg = load_agent(runs["dqn"])
+    policy = agent.policy().eval()
+    last = [m for m in policy.modules() if isinstance(m, torch.nn.Linear)][-1]
+    with torch.no_grad():
+        last.weight *= 3e3
+        last.bias += 5e3
+    sig = policy_signature(policy, (29,), np.float32, discrete=True)
+    model = ExportablePolicy(policy, True, False)
+    path = tmp_path / "q.onnx"
+    export_graph(policy, path, sig, {})
+    table = agent.config.tiling.table
+    rollout = rollout_observations(
+        model, sig, cfg.env_id, dict(cfg.env_options), table=table, steps=3
+    )
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    result = check_parity(model, session, sig, rollout)
+    tol = result["tolerance_per_output"]["q_values"]
+    assert tol > 1e-5 and result["max_abs_diff"] <= tol
+    with torch.no_grad():
+        last.bias += 10 * tol
+    with pytest.raises(ParityError, match="q_values"):
         check_parity(model, session, sig, rollout)
 
 

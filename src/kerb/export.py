@@ -24,7 +24,8 @@ of ``B`` sub-environments, the recurrent state fed back step by step and zeroed 
 starts) and their outputs must agree within ``atol`` (1e-5, max abs) or :class:`ParityError`
 is raised and no file is left. ``int8=True`` also writes ``<name>.int8.onnx``: the weights of
 the matrix products quantised to int8 by ``onnxruntime.quantization.quantize_dynamic``, with
-its measured cost against the float model on the same observations.
+its measured cost against the float model on the same observations; ``int8_float_first``
+keeps the first of them (the one reading the observation) in float.
 
 The TorchScript exporter (``torch.onnx.export(..., dynamo=False)``) is tried first: it handles
 every kerb network, the glimpse retina's ``grid_sample`` included; when it is unavailable or
@@ -52,6 +53,9 @@ from kerb.fileio import atomic_path
 OPSET = 17
 """ONNX opset of the exported graphs (GridSample needs 16)."""
 PARITY_ATOL = 1e-5
+PARITY_RTOL = 1e-6
+"""Relative part of the parity tolerance: an output may differ by ``atol + rtol * max|output|``
+(float32 rounding grows with the magnitude: Q-values of a trained DQN are in the tens)."""
 """Largest accepted |onnxruntime - PyTorch| over every output of the parity check."""
 FORMAT = "kerb-policy-1"
 """``metadata_props["format"]``: the layout of inputs, outputs and metadata described above."""
@@ -390,7 +394,8 @@ def check_parity(
 ) -> dict[str, Any]:
     """Max abs difference between onnxruntime and PyTorch over every output, step and
     sub-environment of ``rollout`` (each recurrent side fed back its own ``next_state``), and
-    over batches of one; ParityError when it exceeds ``atol``."""
+    over batches of one; ParityError when an output differs by more than ``atol + rtol *``
+    its largest magnitude (:data:`PARITY_RTOL`)."""
     ref = _step_outputs(lambda x: _run_torch(policy, sig, x), sig, rollout)
     got = _step_outputs(lambda x: _run_ort(session, sig, x), sig, rollout)
     # Batches of one (the deployed case) from the first observation.
@@ -400,35 +405,44 @@ def check_parity(
     ref.append(_run_torch(policy, sig, first))
     got.append(_run_ort(session, sig, first))
     diffs = {name: 0.0 for name in sig.output_names if name != "action" or not sig.discrete}
+    scales = dict.fromkeys(diffs, 0.0)
     mismatched = untied = 0
     for r_step, g_step in zip(ref, got, strict=True):
         for name, r, g in zip(sig.output_names, r_step, g_step, strict=True):
             if r.shape != g.shape:
                 raise ParityError(f"output {name}: onnxruntime shape {g.shape}, torch {r.shape}")
             if name == "action" and sig.discrete:
-                # A different greedy tile is only a tie within atol, never a real difference.
+                # A different greedy tile is only a tie within tolerance, never a real difference.
                 rows = np.flatnonzero(r != g)
                 q = r_step[0]
+                tol = 2 * (atol + PARITY_RTOL * float(np.max(np.abs(q), initial=0.0)))
                 mismatched += rows.size
-                untied += int(np.sum(q[rows, g[rows]] < q[rows].max(axis=-1) - 2 * atol))
+                untied += int(np.sum(q[rows, g[rows]] < q[rows].max(axis=-1) - tol))
             else:
                 diffs[name] = max(diffs[name], float(np.max(np.abs(r - g), initial=0.0)))
+                scales[name] = max(scales[name], float(np.max(np.abs(r), initial=0.0)))
+    tols = {name: atol + PARITY_RTOL * scales[name] for name in diffs}
     max_diff = max(diffs.values())
     steps, batch = rollout.starts.shape
     result = {
         "max_abs_diff": max_diff,
         "max_abs_diff_per_output": diffs,
         "atol": atol,
+        "rtol": PARITY_RTOL,
+        "tolerance_per_output": tols,
         "steps": int(steps),
         "batch": int(batch),
         "episode_starts": int(rollout.starts[1:].sum()),
     }
     if sig.discrete:
         result["action_mismatches"] = mismatched
-    if not max_diff <= atol or untied:
+    over = {name: diffs[name] for name in diffs if not diffs[name] <= tols[name]}
+    if over or untied:
+        limits = {name: float(f"{tols[name]:.3g}") for name in diffs}
         raise ParityError(
             f"onnxruntime and PyTorch differ by {max_diff:.3g} (max abs; per output {diffs}; "
-            f"{untied} greedy tile(s) differ without a tie), more than {atol:g}"
+            f"{untied} greedy tile(s) differ without a tie), more than the tolerance "
+            f"{atol:g} + {PARITY_RTOL:g} x max|output| ({limits})"
         )
     return result
 
@@ -480,10 +494,14 @@ INT8_OPS = ("MatMul", "Conv")
 """Operators whose weights ``--int8`` quantises (a Gemm is rewritten as MatMul first)."""
 
 
-def quantize_int8(src: str | Path, dst: str | Path) -> list[str]:
+def quantize_int8(
+    src: str | Path, dst: str | Path, float_first: bool = False
+) -> tuple[list[str], list[str]]:
     """``quantize_dynamic`` of ``src`` into ``dst``: int8 weights, activations quantised at run
     time. A convolution onnxruntime cannot run with int8 weights (ConvInteger takes uint8) is
-    left in float. Returns the operator types quantised."""
+    left in float. ``float_first`` keeps the first matrix product or convolution (the one that
+    reads the observation, whose channels span the widest ranges) in float. Returns the
+    operator types quantised and the names of the nodes kept in float."""
     import onnx
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
@@ -493,25 +511,31 @@ def quantize_int8(src: str | Path, dst: str | Path) -> list[str]:
         prepared = Path(tmp) / "prepared.onnx"
         onnx.save(proto, str(prepared))
         for ops in (INT8_OPS, ("MatMul",)):
-            if not any(node.op_type in ops for node in proto.graph.node):
+            candidates = [node for node in proto.graph.node if node.op_type in ops]
+            kept = [candidates[0].name] if float_first and candidates else []
+            if len(candidates) <= len(kept):
                 continue
             with _quiet(), _quiet_logging():
                 quantize_dynamic(
                     str(prepared), str(dst), op_types_to_quantize=list(ops),
-                    weight_type=QuantType.QInt8,
+                    weight_type=QuantType.QInt8, nodes_to_exclude=kept,
                 )  # fmt: skip
             try:
                 ort_session(dst)
             except Exception:  # noqa: BLE001  (an operator without an int8 kernel: fewer ops)
                 continue
             quantized = onnx.load(str(dst))
-            ops = tuple(op for op in ops if any(n.op_type == op for n in proto.graph.node))
+            ops = tuple(op for op in ops if any(n.op_type == op for n in candidates[len(kept) :]))
             # quantize_dynamic keeps the metadata of its input: rewrite it from the source.
             _set_metadata(quantized, {p.key: p.value for p in proto.metadata_props})
             entry = quantized.metadata_props.add()
-            entry.key, entry.value = "quantization", f"dynamic int8 weights of {', '.join(ops)}"
+            note = f" ({', '.join(kept)} kept in float)" if kept else ""
+            entry.key, entry.value = (
+                "quantization",
+                f"dynamic int8 weights of {', '.join(ops)}{note}",
+            )
             onnx.save(quantized, str(dst))
-            return list(ops)
+            return list(ops), kept
     raise ExportError("no operator of the graph could be quantised to int8 by onnxruntime")
 
 
@@ -561,6 +585,7 @@ def export_run(
     checkpoint: str | int = "latest",
     *,
     int8: bool = False,
+    int8_float_first: bool = False,
     atol: float = PARITY_ATOL,
     seed: int = 0,
     steps: int = 12,
@@ -568,7 +593,8 @@ def export_run(
 ) -> dict[str, Any]:
     """Export the policy of a run's checkpoint to ``onnx_path`` (default ``DIR/policy.onnx``),
     check it against PyTorch on a seeded rollout of ``batch`` x ``steps`` observations and,
-    with ``int8``, write and measure the quantised model. Returns a JSON-ready report."""
+    with ``int8``, write and measure the quantised model (``int8_float_first``: its first
+    matrix product kept in float, see :func:`quantize_int8`). Returns a JSON-ready report."""
     import kerb
     from kerb.train.checkpoint import read_train_state, resolve_checkpoint
     from kerb.train.config import action_tiling, read_run_config
@@ -652,14 +678,15 @@ def export_run(
         "size_bytes": out.stat().st_size,
         "parity": parity,
     }
-    if int8:
+    if int8 or int8_float_first:
         q_out = int8_path(out)
         with atomic_path(q_out) as tmp:
-            ops = quantize_int8(out, tmp)
+            ops, kept = quantize_int8(out, tmp, float_first=int8_float_first)
             cost = int8_cost(ort_session(out), ort_session(tmp), sig, rollout, table)
         report["int8"] = {
             "onnx": str(q_out),
             "quantized_ops": ops,
+            "float_nodes": kept,
             "size_bytes": q_out.stat().st_size,
             "size_ratio": round(q_out.stat().st_size / out.stat().st_size, 4),
             **cost,

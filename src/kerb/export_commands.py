@@ -1,5 +1,5 @@
-"""``kerb export DIR --onnx policy.onnx [--checkpoint C] [--int8] [--json]`` (see
-:mod:`kerb.export`)."""
+"""``kerb export DIR --onnx policy.onnx [--checkpoint C] [--int8] [--int8-float-first]
+[--json]`` (see :mod:`kerb.export`)."""
 
 from __future__ import annotations
 
@@ -21,7 +21,12 @@ def cmd_export(args: argparse.Namespace) -> int:
     from kerb.export import export_run
 
     result: dict[str, Any] = export_run(
-        args.run_dir, args.onnx, args.checkpoint, int8=args.int8, seed=args.seed
+        args.run_dir,
+        args.onnx,
+        args.checkpoint,
+        int8=args.int8,
+        int8_float_first=args.int8_float_first,
+        seed=args.seed,
     )
     if args.json:
         _print_json(result)
@@ -49,6 +54,8 @@ def cmd_export(args: argparse.Namespace) -> int:
             f"  int8: {q['onnx']} ({_size(q['size_bytes'])}, x{q['size_ratio']:.2f}), action "
             f"difference max {q['max_abs_action_diff']:.3g} mean {q['mean_abs_action_diff']:.3g}"
         )
+        if q["float_nodes"]:
+            line += f", kept in float: {', '.join(q['float_nodes'])}"
         if "argmax_changed_share" in q:
             line += f", greedy tile changed in {q['argmax_changed_share']:.1%} of decisions"
         print(line)
@@ -69,6 +76,11 @@ def add_export_parser(sub: Any) -> None:
     )
     exp.add_argument(
         "--int8", action="store_true", help="also write NAME.int8.onnx (dynamic int8 weights)"
+    )
+    exp.add_argument(
+        "--int8-float-first",
+        action="store_true",
+        help="--int8 with the first matrix product (the one reading the observation) in float",
     )
     exp.add_argument("--seed", type=int, default=0, help="seed of the parity-check rollout")
     exp.add_argument("--json", action="store_true")
