@@ -74,7 +74,7 @@ def main() -> None:
     parser.add_argument("--iteration-steps", type=int, default=200_000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
-        "--warm-start", choices=WARM_STARTS, default="none", help="IRLConfig.warm_start"
+        "--warm-start", choices=WARM_STARTS, default="clone", help="IRLConfig.warm_start"
     )
     parser.add_argument(
         "--check-steps",

@@ -33,7 +33,7 @@ def test_expert_feature_expectations_are_discounted_progress_on_the_road() -> No
 def test_irl_runs_resumes_and_reports_weights(capsys, tmp_path) -> None:
     out = tmp_path / "irl"
     argv = ["train", "--algo", "irl", "--expert", "pcontroller", "--env", "kerb/LaneKeeping-v0",
-            "--out", str(out), "--json", "iterations=1", "iteration_steps=600",
+            "--out", str(out), "--json", "iterations=1", "iteration_steps=600", "warm_start=none",
             "rollout_steps=100", "num_envs=2", "eval_every=0", "checkpoint_every_s=0",
             "env.track=oval", "env.pedal=true", "env.speed_limit_kmh=90"]  # fmt: skip
     assert main(argv) == 0

@@ -61,14 +61,16 @@ class IRLConfig:
     """Steps of each feature rollout (60 s; fewer if the car leaves the road)."""
     tracks: tuple[str, ...] = ("training",)
     """Tracks of the feature rollouts (from the start line)."""
-    warm_start: str = "none"
+    warm_start: str = "clone"
     """Where each RL problem's actor (and target actor) starts; the critics learn the new
     reward from scratch. ``none``: a fresh DDAC; a reward whose progress weight is small can
     then leave it standing still where driving pays more. ``nearest``: the policy nearest the
     demonstrator so far. ``clone``: a clone of the demonstrator (DAgger, ``clone_rounds`` x
     ``clone_round_steps`` labels, trained once into ``DIR/clone``), so that every problem
     starts from the demonstrator's value under its reward and can only be driven up from
-    there, as the projection method's guarantee asks of the solver."""
+    there, as the projection method's guarantee asks of the solver (measured: the only
+    setting whose policies were worth more than the demonstrator under their rewards, and the
+    smallest margins; README "Apprenticeship learning and IRL")."""
     actor_warmup: int = 10_000
     """With a warm start: DDAC critic steps before its first actor step (DDAC's
     ``actor_warmup``), so that the actor does not follow an untrained critic away from where
