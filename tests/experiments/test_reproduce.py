@@ -127,6 +127,8 @@ def test_reproduce_writes_the_report_from_the_units_and_resumes(tmp_path: Path) 
     text = (tmp_path / "report.md").read_text()
     assert "3. Steering smoothness" in text and "IQM [95% CI]" in text
     assert report["cells"]["smoothness"]["finished_units"] == 4
+    assert "smoothness" not in report["cells_not_run"] and "attention" in report["cells_not_run"]
+    assert "Cells not in this run:" in text and "(`--cells attention`)" in text
     # Every number comes from the units' result.json: recompute one.
     results = {
         (j, s): json.loads((unit_dir(tmp_path, j, s) / "result.json").read_text())

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from kerb.experiments.jobs import RUN_DIR, JobSpec, Unit, unit_dir
-from kerb.experiments.paper_cells import SPEED_LIMIT_KMH, Cell, Metric
+from kerb.experiments.paper_cells import CELLS, SPEED_LIMIT_KMH, Cell, Metric
 from kerb.experiments.stats import aggregate, compare, probability_of_improvement
 from kerb.fileio import atomic_write_text
 
@@ -261,11 +261,12 @@ def write_report(
     tier: str,
     seeds: list[int],
     tracks: tuple[str, ...],
-    session_wall_s: float,
+    session_wall_s: float | None,
     failures: Mapping[str, str],
     profiles: Mapping[str, tuple[int, dict[str, Any]]] | None = None,
 ) -> dict[str, Any]:
-    """Write ``report.md``, ``report.json`` and the figures of ``cells`` into ``out``."""
+    """Write ``report.md``, ``report.json`` and the figures of ``cells`` into ``out``
+    (``session_wall_s`` None: a report of finished units only, nothing ran)."""
     figures = out / FIGURES
     figures.mkdir(parents=True, exist_ok=True)
     env = machine()
@@ -289,9 +290,21 @@ def write_report(
         "percentile-bootstrap intervals (10,000 resamples) that redraw whole seeds: one seed's "
         "policy drives every track, so a track's score is not an independent run (rliable's "
         "per-track stratified resampling would give too narrow intervals here).",
-        f"- Wall time of this session: {session_wall_s / 60:.1f} min. A cell's compute is the sum "
-        "of its units' wall times (units ran in parallel; DQN and DDAC serve cells 1 to 3).",
+        (
+            "- Regenerated from the finished units (`--report-only`): nothing ran."
+            if session_wall_s is None
+            else f"- Wall time of this session: {session_wall_s / 60:.1f} min."
+        )
+        + " A cell's compute is the sum of its units' wall times (units ran in parallel; DQN "
+        "and DDAC serve cells 1 to 3).",
     ]
+    missing = [c for c in CELLS if c.key not in {cell.key for cell in cells}]
+    if missing:
+        lines.append(
+            "- Cells not in this run: "
+            + "; ".join(f"{c.title} (`--cells {c.key}`)" for c in missing)
+            + "."
+        )
     if failures:
         lines += ["", "**Failed units** (see their error.txt):", ""]
         lines += [f"- {name}: {msg}" for name, msg in sorted(failures.items())]
@@ -302,6 +315,7 @@ def write_report(
         "machine": env,
         "command": command,
         "failures": dict(failures),
+        "cells_not_run": [c.key for c in missing],
         "cells": {},
     }
     for cell in cells:

@@ -155,7 +155,7 @@ def reproduce(
         tier=tier,
         seeds=seed_list,
         tracks=tracks,
-        session_wall_s=time.perf_counter() - t0,
+        session_wall_s=None if report_only else time.perf_counter() - t0,
         failures=failures,
         profiles=profiles,
     )
