@@ -413,7 +413,9 @@ def test_kerb_torcs_run_command(port_base: int) -> None:
                 parse(client.recv())
                 client.send(action_message(brake=1.0, gear=0))
         proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=30)
+        # HeadlessRace.stop may take 4 x stop_timeout_s (20 s) by design when TORCS is slow to
+        # die (SIGTERM, then SIGKILL), more on a loaded machine.
+        out, _ = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
