@@ -401,9 +401,12 @@ def test_kerb_torcs_run_command(port_base: int) -> None:
     cmd = [sys.executable, "-c", script, "torcs", "run", "--track", "g-track-1"]
     cmd += ["--port", str(port_base), "--idle-exit", str(IDLE_EXIT_S)]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    # Ctrl-C as in a terminal: a test run started in the background (``cmd &`` in a script)
+    # hands its children SIGINT ignored, and Python then keeps ignoring it.
     proc = subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
-    )
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )  # fmt: skip
     try:
         banner = proc.stdout.readline()
         assert f"UDP 127.0.0.1:{port_base}" in banner, banner
