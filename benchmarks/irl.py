@@ -25,11 +25,15 @@ import kerb  # noqa: F401  (registers the env ids)
 from kerb.demo import DEMO_ENV, held_out_tracks
 from kerb.drive import expert_drive
 from kerb.fileio import atomic_write_text
-from kerb.train.checkpoint import CHECKPOINTS_DIR
 from kerb.train.config import make_train_config
 from kerb.train.evaluate import evaluate
-from kerb.train.irl_driver import WARM_STARTS, IRLConfig, irl_train, reward_weights
-from kerb.train.loop import train
+from kerb.train.irl_driver import (
+    WARM_STARTS,
+    IRLConfig,
+    irl_train,
+    reward_weights,
+    train_to_end,
+)
 
 ENV_ID = "kerb/LaneKeeping-v0"
 TRAIN_ENV = {k: v for k, v in DEMO_ENV.items() if k != "reward_weights"}
@@ -53,12 +57,8 @@ def _reward_check(args: argparse.Namespace, log: dict[str, Any], tracks: list[st
     w = np.asarray(log["iterations"][best]["weights"])
     run_dir = args.run / "reward_check"
     env = {**TRAIN_ENV, "reward_weights": reward_weights(w)}
-    latest = run_dir / CHECKPOINTS_DIR / "latest"
-    if not (latest.is_file() and latest.read_text().strip() == f"step_{args.check_steps:09d}"):
-        resume = latest.is_file()
-        fields = {"steps": args.check_steps, "seed": args.seed, "num_envs": 8, "eval_every": 0}
-        cfg = make_train_config("ddac", ENV_ID, fields, env)
-        train(None if resume else cfg, {}, run_dir, resume=resume, progress=False)
+    fields = {"steps": args.check_steps, "seed": args.seed, "num_envs": 8, "eval_every": 0}
+    train_to_end(make_train_config("ddac", ENV_ID, fields, env), {}, run_dir, progress=False)
     return {
         "iteration": best,
         "weights": dict(zip(log["features"], w.tolist(), strict=True)),

@@ -177,10 +177,9 @@ def warm_actor_factory(source: Path, seed: int, prefix: str = "actor") -> Any:
     from kerb.train.checkpoint import load_checkpoint
     from kerb.train.config import registry_factory
 
-    state = load_checkpoint(source, "latest", with_buffer=False).agent_state
-
     def factory(algo: str, obs_space: Any, action_space: Any, num_envs: int,
                 overrides: dict[str, str]) -> Any:  # fmt: skip
+        state = load_checkpoint(source, "latest", with_buffer=False).agent_state
         opts = {"seed": str(seed), **overrides}
         agent = registry_factory(algo, obs_space, action_space, num_envs, opts)
         for name in ("actor", "target_actor"):
@@ -195,23 +194,16 @@ def _train_clone(cfg: TrainConfig, irl: IRLConfig, root: Path, progress: bool) -
     """Train (or reuse) the demonstrator's DAgger clone with DDAC's actor widths into
     ``root/clone``; its run directory."""
     from kerb.agents.ddac import DDACConfig
-    from kerb.train.loop import train
 
     run_dir = root / CLONE_DIR
     steps = irl.clone_rounds * irl.clone_round_steps
-    if not _finished(run_dir, steps):
-        resume = (run_dir / CHECKPOINTS_DIR / "latest").is_file()
-        sub = dataclasses.replace(cfg, algo="dagger", steps=steps)
-        options = {
-            "expert": irl.expert,
-            "rounds": str(irl.clone_rounds),
-            "round_steps": str(irl.clone_round_steps),
-            "hidden": ",".join(str(h) for h in DDACConfig().actor_hidden),
-        }
-        summary = train(None if resume else sub, options, run_dir, resume=resume,
-                        progress=progress)  # fmt: skip
-        if summary["interrupted"]:
-            raise KeyboardInterrupt(summary["interrupted"])
+    options = {
+        "expert": irl.expert,
+        "rounds": str(irl.clone_rounds),
+        "round_steps": str(irl.clone_round_steps),
+        "hidden": ",".join(str(h) for h in DDACConfig().actor_hidden),
+    }
+    train_to_end(dataclasses.replace(cfg, algo="dagger", steps=steps), options, run_dir, progress)
     return run_dir
 
 
@@ -220,11 +212,31 @@ def _finished(run_dir: Path, steps: int) -> bool:
     return latest.is_file() and latest.read_text().strip() == f"step_{steps:09d}"
 
 
+def train_to_end(
+    cfg: TrainConfig,
+    overrides: dict[str, str],
+    run_dir: Path,
+    progress: bool,
+    factory: Any = None,
+) -> None:
+    """Train ``cfg`` into ``run_dir`` unless it already holds its last checkpoint: a fresh
+    run, or the resume of a started one; KeyboardInterrupt when the training was
+    interrupted."""
+    from kerb.train.loop import train
+
+    if _finished(run_dir, cfg.steps):
+        return
+    resume = (run_dir / CHECKPOINTS_DIR / "latest").is_file()
+    summary = train(None if resume else cfg, overrides, run_dir, resume=resume,
+                    progress=progress, factory=factory)  # fmt: skip
+    if summary["interrupted"]:
+        raise KeyboardInterrupt(summary["interrupted"])
+
+
 def irl_train(
     cfg: TrainConfig, irl: IRLConfig, out: str | Path, *, progress: bool = True
 ) -> dict[str, Any]:
     """Run (or continue) IRL into ``out``; the summary also written to ``out/irl.json``."""
-    from kerb.train.loop import train
 
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
@@ -250,17 +262,12 @@ def irl_train(
         sub = dataclasses.replace(
             cfg, algo="ddac", steps=irl.iteration_steps, env_kwargs=tuple(sorted(env_i.items()))
         )
-        if not _finished(run_dir, irl.iteration_steps):
-            resume = (run_dir / CHECKPOINTS_DIR / "latest").is_file()
-            factory, overrides = None, {}
-            if source is not None:
-                prefix = "model" if source == clone else "actor"
-                factory = warm_actor_factory(source, cfg.seed, prefix)
-                overrides = {"actor_warmup": str(irl.actor_warmup)}
-            summary = train(None if resume else sub, overrides, run_dir, resume=resume,
-                            progress=progress, factory=factory)  # fmt: skip
-            if summary["interrupted"]:
-                raise KeyboardInterrupt(summary["interrupted"])
+        factory, overrides = None, {}
+        if source is not None:
+            prefix = "model" if source == clone else "actor"
+            factory = warm_actor_factory(source, cfg.seed, prefix)
+            overrides = {"actor_warmup": str(irl.actor_warmup)}
+        train_to_end(sub, overrides, run_dir, progress, factory)
         warm = None if source is None else str(source)
         entry = {"weights": w.tolist(), "run_dir": str(run_dir), "warm_start_from": warm}
         log["iterations"].append(entry)
