@@ -21,11 +21,12 @@ tile index; a fourth column is the gear), ``tile_steer`` and ``tile_pedal``.
 Every export is checked: onnxruntime and PyTorch run the same real observations (a short
 seeded rollout of the run's env driven by the policy with exploration noise, several steps
 of ``B`` sub-environments, the recurrent state fed back step by step and zeroed at episode
-starts) and their outputs must agree within ``atol`` (1e-5, max abs) or :class:`ParityError`
-is raised and no file is left. ``int8=True`` also writes ``<name>.int8.onnx``: the weights of
-the matrix products quantised to int8 by ``onnxruntime.quantization.quantize_dynamic``, with
-its measured cost against the float model on the same observations; ``int8_float_first``
-keeps the first of them (the one reading the observation) in float.
+starts) and each output must agree within ``atol + rtol * max|output|`` (1e-5 + 1e-6 x its
+largest magnitude, max abs) or :class:`ParityError` is raised and no file is left.
+``int8=True`` also writes ``<name>.int8.onnx``: the weights of the matrix products quantised
+to int8 by ``onnxruntime.quantization.quantize_dynamic``, with its measured cost against the
+float model on the same observations; ``int8_float_first`` keeps the first of them (the one
+reading the observation) in float.
 
 The TorchScript exporter (``torch.onnx.export(..., dynamo=False)``) is tried first: it handles
 every kerb network, the glimpse retina's ``grid_sample`` included; when it is unavailable or
@@ -53,10 +54,10 @@ from kerb.fileio import atomic_path
 OPSET = 17
 """ONNX opset of the exported graphs (GridSample needs 16)."""
 PARITY_ATOL = 1e-5
+"""Absolute part of the largest accepted |onnxruntime - PyTorch| of the parity check."""
 PARITY_RTOL = 1e-6
 """Relative part of the parity tolerance: an output may differ by ``atol + rtol * max|output|``
 (float32 rounding grows with the magnitude: Q-values of a trained DQN are in the tens)."""
-"""Largest accepted |onnxruntime - PyTorch| over every output of the parity check."""
 FORMAT = "kerb-policy-1"
 """``metadata_props["format"]``: the layout of inputs, outputs and metadata described above."""
 STATE_RESET = (
@@ -436,8 +437,7 @@ def check_parity(
     }
     if sig.discrete:
         result["action_mismatches"] = mismatched
-    over = {name: diffs[name] for name in diffs if not diffs[name] <= tols[name]}
-    if over or untied:
+    if any(not diffs[name] <= tols[name] for name in diffs) or untied:
         limits = {name: float(f"{tols[name]:.3g}") for name in diffs}
         raise ParityError(
             f"onnxruntime and PyTorch differ by {max_diff:.3g} (max abs; per output {diffs}; "
