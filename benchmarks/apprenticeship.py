@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 import kerb  # noqa: F401  (registers the env ids)
-from kerb.demo import held_out_tracks
+from kerb.apps.protocol import held_out_tracks
 from kerb.fileio import atomic_write_text
 from kerb.train.config import make_train_config
 from kerb.train.evaluate import evaluate

@@ -22,8 +22,7 @@ from typing import Any
 import numpy as np
 
 import kerb  # noqa: F401  (registers the env ids)
-from kerb.demo import DEMO_ENV, held_out_tracks
-from kerb.drive import expert_drive
+from kerb.apps.protocol import TRAINING_ENV, held_out_tracks
 from kerb.fileio import atomic_write_text
 from kerb.train.config import make_train_config
 from kerb.train.evaluate import evaluate
@@ -34,9 +33,10 @@ from kerb.train.irl_driver import (
     reward_weights,
     train_to_end,
 )
+from kerb.train.rollout import expert_drive
 
 ENV_ID = "kerb/LaneKeeping-v0"
-TRAIN_ENV = {k: v for k, v in DEMO_ENV.items() if k != "reward_weights"}
+TRAIN_ENV = {k: v for k, v in TRAINING_ENV.items() if k != "reward_weights"}
 """The demo's env without its reward: IRL supplies the reward weights."""
 
 

@@ -25,7 +25,7 @@ import numpy as np
 import yaml
 
 import kerb  # noqa: F401  (registers the env ids)
-from kerb.demo import DEMO_ENV, VALIDATION_TRACK, held_out_tracks
+from kerb.apps.protocol import TRAINING_ENV, VALIDATION_TRACK, held_out_tracks
 from kerb.envs.actions import ActionTiling, TiledActions
 from kerb.fileio import atomic_write_text
 from kerb.train.config import make_train_config
@@ -43,7 +43,7 @@ AGENT_OVERRIDES: dict[str, str] = {}
 
 def train_env(algo: str) -> dict[str, Any]:
     """The demo's training env; DQN's tiles already keep throttle and brake apart (no pedal)."""
-    env = dict(DEMO_ENV)
+    env = dict(TRAINING_ENV)
     if algo == "dqn":
         env.pop("pedal")
     env.update(ENV_OVERRIDES)

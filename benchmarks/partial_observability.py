@@ -7,7 +7,7 @@ demo's training env, tiled actions), keeps the checkpoint that drives best on th
 layout, and is scored on the held-out tracks (``test`` and g-track-1) over ``--episodes``
 evaluation episodes each (every episode blanks other steps): the score is the mean number of
 laps completed out of 3. Seeds are compared with bootstrap confidence intervals and Welch's
-t-test (:mod:`kerb.experiments.stats`).
+t-test (:mod:`kerb.apps.experiments.stats`).
 
 Run: ``.venv/bin/python benchmarks/partial_observability.py --seeds 5 --steps 400000``
 (about 2 x seeds x 6 minutes on 2 cores). Writes
@@ -26,8 +26,8 @@ from typing import Any
 import numpy as np
 
 import kerb  # noqa: F401  (registers the env ids)
-from kerb.demo import DEMO_ENV, VALIDATION_TRACK, held_out_tracks
-from kerb.experiments.stats import compare, mean_ci
+from kerb.apps.experiments.stats import compare, mean_ci
+from kerb.apps.protocol import TRAINING_ENV, VALIDATION_TRACK, held_out_tracks
 from kerb.fileio import atomic_write_text
 from kerb.train.config import make_train_config
 from kerb.train.evaluate import evaluate
@@ -40,7 +40,7 @@ ALGOS = ("drqn", "dqn")
 def flicker_env() -> dict[str, Any]:
     """The demo's training env without the pedal axis (tiled actions keep throttle and brake
     apart); the env id adds the blanking."""
-    return {k: v for k, v in DEMO_ENV.items() if k != "pedal"}
+    return {k: v for k, v in TRAINING_ENV.items() if k != "pedal"}
 
 
 def run(algo: str, seed: int, steps: int, episodes: int, out: Path) -> dict[str, Any]:

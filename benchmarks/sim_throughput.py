@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 import kerb  # noqa: F401  (registers the env ids)
-from kerb.bench import bench_batched, bench_single_env
+from kerb.apps.bench import bench_batched, bench_single_env
 from kerb.fileio import atomic_write_text
 from kerb.sim.layouts import DEFAULT_TRACK
 from kerb.sim.track import Track

@@ -11,7 +11,7 @@ brake while ``curLapTime`` < 0, :func:`hold_until_start`).
 1. **Sim fidelity.** kerb's P-controller expert (``PController``, 90 km/h limit, rangefinders
    at -90..90 every 10 degrees, kerb/TorcsSCR-v0's client-side rpm gearbox) drives 2 laps of
    each track in real TORCS (``kerb/TorcsSCR-v0`` on the bridge) and in kerb's simulator (the
-   set-up of ``kerb.drive.expert_drive``: from the start line, at rest; expert_drive's own
+   set-up of ``kerb.train.rollout.expert_drive``: from the start line, at rest; expert_drive's own
    summary is kept as a cross-check). Lap 1 starts differently in the two, so the comparison
    is lap 2, the flying lap: lap time, time-mean speedX, mean and max abs(trackPos), with the
    relative lap-time difference (TORCS - kerb) / TORCS. Both are cut into laps the same way,
@@ -22,7 +22,7 @@ brake while ``curLapTime`` < 0, :func:`hold_until_start`).
    expert on g-track-1 for ``--throughput-steps`` steps after 200 warm-up steps, against (a)
    kerb's own SCR server (``kerb serve`` in a subprocess, lockstep) and (b) real TORCS through
    the bridge (lockstep); for scale, the embedded ``kerb/LaneKeeping-v0`` driven the same way
-   and ``kerb.bench.bench_single_env`` (fixed random actions). "env steps/s" counts the time
+   and ``kerb.apps.bench.bench_single_env`` (fixed random actions). "env steps/s" counts the time
    inside ``env.step`` only; "loop steps/s" includes the expert's ``act``.
 3. **Transfer.** A policy trained only in kerb's simulator (``--run-dir``, checkpoint
    ``--checkpoint``) drives ``--transfer-laps`` laps of g-track-1 in real TORCS through
@@ -255,9 +255,9 @@ def _end_of(ep: dict[str, Any]) -> dict[str, Any]:
 
 
 def expert_in_kerb(track: str, laps: int) -> dict[str, Any]:
-    """The expert from the start line in kerb's simulator, as ``kerb.drive.expert_drive``
+    """The expert from the start line in kerb's simulator, as ``kerb.train.rollout.expert_drive``
     (same env, same controller), plus that function's own summary as a cross-check."""
-    from kerb.drive import expert_drive
+    from kerb.train.rollout import expert_drive
 
     summary, _ = expert_drive(track, laps, SPEED_LIMIT_KMH, None)
     env = DrivingEnv(
@@ -504,7 +504,7 @@ def _kerb_serve(track: str, port: int):  # noqa: ANN202
 
 
 def throughput(steps: int, port: int, seconds: float) -> dict[str, Any]:
-    from kerb.bench import bench_single_env
+    from kerb.apps.bench import bench_single_env
 
     track = "g-track-1"
     out: dict[str, Any] = {"track": track, "controller": "PController, 90 km/h"}
@@ -561,7 +561,7 @@ def throughput(steps: int, port: int, seconds: float) -> dict[str, Any]:
         ref = bench_single_env(seconds, track, "kerb/LaneKeeping-v0")
         out["embedded_reference_bench_single_env"] = {
             "steps_per_s": round(ref["single_env_steps_per_s"]),
-            "controller": "fixed random actions (kerb.bench.bench_single_env)",
+            "controller": "fixed random actions (kerb.apps.bench.bench_single_env)",
             "seconds": seconds,
         }
     except Exception as err:  # noqa: BLE001

@@ -3,7 +3,7 @@
 #
 #   make headers   the TORCS robot API headers into $(TORCS_INCLUDE) (get-headers.sh)
 #   make           build/kerb_scr.so
-#   make check     the codec and ray-casting unit tests (no TORCS run)
+#   make check     the codec and ray-casting unit tests (no TORCS run; needs only the headers)
 #   make install   the module and its robot definition where TORCS looks for drivers
 #   make uninstall
 
@@ -23,13 +23,16 @@ SRCS := src/kerb_scr.cpp src/scr_proto.cpp src/scr_sensors.cpp
 HDRS := src/scr_proto.h src/scr_sensors.h
 OBJS := $(SRCS:src/%.cpp=$(BUILD)/%.o)
 
-.PHONY: all headers check install uninstall clean need-headers
+.PHONY: all headers check install uninstall clean need-headers need-torcs
 
 all: $(BUILD)/$(ROBOT).so
 
 need-headers:
 	@test -f $(TORCS_INCLUDE)/robottools.h || { \
 	  echo "kerb_scr: TORCS headers not found in $(TORCS_INCLUDE): run 'make headers' (or ./get-headers.sh DIR and TORCS_INCLUDE=DIR)" >&2; exit 1; }
+
+# The module itself (not the unit tests) also needs TORCS's libraries and plib's headers.
+need-torcs: need-headers
 	@test -f $(TORCS_LIBDIR)/lib/libtgf.so || { \
 	  echo "kerb_scr: TORCS libraries not found in $(TORCS_LIBDIR)/lib: apt-get install torcs" >&2; exit 1; }
 	@test -f /usr/include/plib/sg.h || { \
@@ -42,7 +45,9 @@ $(BUILD)/%.o: src/%.cpp $(HDRS) Makefile | need-headers
 	@mkdir -p $(BUILD)
 	$(CXX) $(CXXFLAGS) -c $< -o $@
 
-$(BUILD)/$(ROBOT).so: $(OBJS)
+$(BUILD)/kerb_scr.o: | need-torcs
+
+$(BUILD)/$(ROBOT).so: $(OBJS) | need-torcs
 	$(CXX) $(LDFLAGS) -o $@ $(OBJS) $(LDLIBS)
 
 $(BUILD)/test_scr: tests/test_scr.cpp $(BUILD)/scr_proto.o $(BUILD)/scr_sensors.o

@@ -10,7 +10,7 @@ from typing import Any
 
 from kerb.envs.registration import register_envs
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 register_envs()
 

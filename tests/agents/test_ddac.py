@@ -14,6 +14,7 @@ from safetensors.torch import save as st_save
 from steer1d import Steer1D, evaluate, interrupted_run, run
 
 import kerb
+from kerb import rng as kerb_rng
 from kerb.agents import common
 from kerb.agents.base import Agent
 from kerb.agents.ddac import DDACAgent, DDACConfig
@@ -269,14 +270,14 @@ def test_ou_noise_is_correlated_and_resets_per_env() -> None:
 
 
 def test_generator_states_and_nested_state_round_trip() -> None:
-    rng, gen = common.make_generators(7)
+    rng, gen = kerb_rng.make_generators(7)
     rng.random(3)
-    saved = common.generator_state_tensor(rng)
+    saved = kerb_rng.generator_state_tensor(rng)
     expected = rng.random(5)
     other = np.random.default_rng(123)
-    common.set_generator_state_tensor(other, st_load(st_save({"r": saved}))["r"])
+    kerb_rng.set_generator_state_tensor(other, st_load(st_save({"r": saved}))["r"])
     np.testing.assert_array_equal(other.random(5), expected)
-    r2, g2 = common.make_generators(7)
+    r2, g2 = kerb_rng.make_generators(7)
     assert torch.equal(torch.randn(4, generator=gen), torch.randn(4, generator=g2))
 
     nested = {

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from kerb.agents.experts import PController, PControllerConfig
-from kerb.drive import expert_drive
 from kerb.sim import layouts, torcs_xml
 from kerb.sim.scr_fields import COL, N_SENSORS
+from kerb.train.rollout import expert_drive
 
 TRACKS = list(layouts.builtin_names())
 if torcs_xml.find_torcs_track("g-track-1") is not None:

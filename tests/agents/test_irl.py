@@ -18,7 +18,7 @@ from kerb.agents.irl import (
     projection_step,
     tabular_feature_expectations,
 )
-from kerb.agents.tabular import (
+from kerb.agents.mdp import (
     FiniteMDP,
     evaluate_policy,
     optimal_action_mask,

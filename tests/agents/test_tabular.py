@@ -7,16 +7,11 @@ import torch
 
 import kerb
 from kerb.agents.base import Agent
-from kerb.agents.tabular import (
+from kerb.agents.lane_mdp import LaneKeepingMDP, drive_policy, lane_keeping_mdp
+from kerb.agents.mdp import (
     EpsilonSchedule,
     FiniteMDP,
-    LaneKeepingMDP,
-    ObservationBins,
-    QLearningAgent,
-    QLearningConfig,
-    drive_policy,
     evaluate_policy,
-    lane_keeping_mdp,
     optimal_action_mask,
     policy_iteration,
     q_from_v,
@@ -24,6 +19,7 @@ from kerb.agents.tabular import (
     random_mdp,
     value_iteration,
 )
+from kerb.agents.tabular import ObservationBins, QLearningAgent, QLearningConfig
 from kerb.envs.actions import TiledVectorActions
 from kerb.envs.observations import ObservationSpec
 
@@ -348,7 +344,9 @@ def test_agent_improves_on_the_real_env() -> None:
     assert lengths[last].mean() > 1.5 * lengths[first].mean(), lengths
     m = out["metrics"]
     assert m["charts/epsilon"] == pytest.approx(0.05)
-    assert 0.0 < m["charts/states_visited"] <= 1.0 and m["losses/td_abs"] >= 0.0
+    # Measured: 46 of the 196 states visited (0.235; 0.18-0.25 for seeds 1-3), mean |TD error|
+    # 0.058 (0.039-0.049 for seeds 1-3).
+    assert 0.15 < m["charts/states_visited"] < 0.35 and 0.02 < m["losses/td_abs"] < 0.15
 
 
 def test_agent_is_deterministic_and_round_trips_its_state() -> None:

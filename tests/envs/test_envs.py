@@ -1,53 +1,14 @@
-"""The Gymnasium envs: API checks, seeding, errors, the vector env and tiled actions."""
+"""The Gymnasium envs: seeding, errors, the vector env and tiled actions (the API checkers and
+same-seed determinism of every id: test_check_env.py)."""
 
 import gymnasium as gym
 import numpy as np
 import pytest
-from gymnasium.utils.env_checker import check_env
 
 import kerb
 from kerb.envs.actions import ActionTiling, TiledActions, TiledVectorActions
-from kerb.envs.registration import ENV_IDS
 
 FAST = {"track": "oval"}
-
-
-@pytest.mark.parametrize("env_id", sorted(ENV_IDS))
-def test_gymnasium_check_env(env_id: str) -> None:
-    env = gym.make(env_id, **FAST)
-    check_env(env.unwrapped, skip_render_check=True)
-    env.close()
-
-
-@pytest.mark.parametrize("env_id", sorted(ENV_IDS))
-def test_sb3_check_env(env_id: str) -> None:
-    from stable_baselines3.common.env_checker import check_env as sb3_check_env
-
-    env = gym.make(env_id, **FAST)
-    sb3_check_env(env.unwrapped, warn=False)
-    env.close()
-
-
-def rollout(env: gym.Env, seed: int, steps: int = 300) -> np.ndarray:
-    obs, _ = env.reset(seed=seed)
-    env.action_space.seed(seed)
-    out = [obs]
-    for _ in range(steps):
-        obs, _, term, trunc, _ = env.step(env.action_space.sample())
-        out.append(obs)
-        if term or trunc:
-            obs, _ = env.reset()
-            out.append(obs)
-    return np.asarray(out)
-
-
-@pytest.mark.parametrize("env_id", ["kerb/LaneKeeping-v0", "kerb/Traffic-v0"])
-def test_same_seed_same_trajectory(env_id: str) -> None:
-    a = rollout(gym.make(env_id, **FAST), seed=7)
-    b = rollout(gym.make(env_id, **FAST), seed=7)
-    c = rollout(gym.make(env_id, **FAST), seed=8)
-    np.testing.assert_array_equal(a, b)
-    assert a.shape != c.shape or not np.array_equal(a, c)
 
 
 def test_random_track_is_drawn_from_the_reset_seed() -> None:

@@ -46,6 +46,21 @@ def test_format_sensors_exact_bytes() -> None:
     assert len(msg) < codec.MAX_DATAGRAM
 
 
+def test_tiny_magnitudes_and_negative_zero_are_written_as_zero() -> None:
+    """A car at rest in the simulator decays to speeds like 7.39e-176 km/h: written as 0."""
+    row = simple_row()
+    row[SLICES["speedX"]] = 7.39e-176
+    row[SLICES["speedY"]] = -2.5e-310  # a denormal
+    row[SLICES["speedZ"]] = -0.0
+    row[SLICES["angle"]] = 9.9e-13
+    row[SLICES["wheelSpinVel"]] = [1e-12, -1e-12, 1.5e-5, -3e-200]
+    msg = codec.format_sensors(row)
+    assert b"(angle 0)" in msg
+    assert b"(speedX 0)(speedY 0)(speedZ 0)" in msg
+    assert b"(wheelSpinVel 1e-12 -1e-12 1.5e-05 0)" in msg  # the limit itself is kept
+    assert b"-0)" not in msg and b"-0 " not in msg
+
+
 def test_sensor_round_trip_keeps_seven_digits() -> None:
     row = simple_row()
     parsed, report = codec.parse_sensors(codec.format_sensors(row))
@@ -109,6 +124,32 @@ def test_parse_actions_of_the_python_client() -> None:
     assert codec.parse_actions(b"(meta 1)\x00").meta == 1
     assert codec.parse_actions(b"") == codec.Actions()
     assert codec.Actions() == codec.Actions(0.0, 0.0, 1, 0.0, 0.0, 0.0, 0)
+
+
+@pytest.mark.parametrize(
+    ("text", "meta"),
+    [
+        (b"(meta 1)", 1), (b"(meta 1.000)", 1), (b"(meta 1.0000000)", 1), (b"(meta 1e0)", 1),
+        (b"(meta 0.000)", 0), (b"(meta 0.500)", 0), (b"(meta 0.700)", 0), (b"(meta 0.999)", 0),
+        (b"(meta 1.001)", 0), (b"(meta 2.000)", 0), (b"(meta -1)", 0), (b"", 0),
+    ],
+)  # fmt: skip
+def test_meta_restarts_only_when_it_equals_1(text: bytes, meta: int) -> None:
+    """TORCS's scr_server restarts the race on meta == 1 only (not on any value >= 0.5)."""
+    assert codec.parse_actions(b"(accel 0.500)" + text).meta == meta
+
+
+def test_focus_with_several_values_reads_the_first_as_torcs() -> None:
+    """snakeoil3 sends ``(focus -90 -45 0 45 90)``; TORCS's parser reads the first value."""
+    acts, report = codec.parse_actions_with_report(
+        b"(accel 0.100)(focus -90 -45 0 45 90)(meta 0.000)"
+    )
+    assert acts.focus == -90.0 and acts.accel == 0.1
+    assert report.malformed == 0 and report.groups == 3
+    acts, report = codec.parse_actions_with_report(b"(focus 30.000 x)(steer 0.5)")
+    assert acts.focus == 30.0 and report.malformed == 0
+    acts, report = codec.parse_actions_with_report(b"(focus)(focus abc 1)")
+    assert acts.focus == codec.Actions().focus and report.malformed == 2
 
 
 def test_parse_actions_clips_and_skips() -> None:
@@ -193,7 +234,9 @@ def test_sensor_rows_round_trip(row: np.ndarray) -> None:
         rtol = 5e-7
     except codec.SCRError:
         rtol = 5e-6
-    np.testing.assert_allclose(parsed, row, rtol=rtol, atol=1e-300)
+    np.testing.assert_allclose(parsed, row, rtol=rtol, atol=codec.SENSOR_ZERO_BELOW)
+    tiny = (row != 0) & (np.abs(row) < codec.SENSOR_ZERO_BELOW)
+    assert np.all(parsed[tiny] == 0.0)
 
 
 unit = st.floats(0.0, 1.0)

@@ -11,7 +11,7 @@ import threading
 
 from scr_reference_client import ReferenceClient
 
-from kerb.scr.commands import add_serve_parser
+from kerb.apps.cli.serve import add_serve_parser
 
 
 def parser() -> argparse.ArgumentParser:
@@ -49,7 +49,8 @@ def test_serve_runs_one_race_and_prints_json(capsys) -> None:  # noqa: ANN001
     thread.join(10.0)
     assert not thread.is_alive()
     assert result == [0]
-    assert res.ended_by == "shutdown" and res.steps == 30
+    # 49 countdown messages (the last reply drives step 1), then steps 1..29 of 30.
+    assert res.ended_by == "shutdown" and res.steps == 30 + 48
     out = capsys.readouterr()
     summary = json.loads(out.out)
     assert summary["total_steps"] == 30 and summary["races"] == 1
@@ -65,7 +66,7 @@ def test_serve_reports_bad_options(capsys) -> None:  # noqa: ANN001
 
 SERVE = (
     "import argparse, sys\n"
-    "from kerb.scr.commands import add_serve_parser\n"
+    "from kerb.apps.cli.serve import add_serve_parser\n"
     "p = argparse.ArgumentParser(prog='kerb')\n"
     "add_serve_parser(p.add_subparsers(dest='command', required=True))\n"
     "args = p.parse_args(sys.argv[1:])\n"
@@ -80,8 +81,8 @@ def test_serve_stops_cleanly_on_sigterm() -> None:
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
     client = ReferenceClient("127.0.0.1", port, timeout_s=20.0)
     try:
-        res = client.drive(5)
-        assert res.steps == 5
+        res = client.drive(48 + 5)  # 49 countdown replies, the last drives step 1
+        assert res.steps == 53
         s, _ = client.sensors()  # the 5th step is done
         assert s is not None and s["curLapTime"][0] == 0.1
         proc.send_signal(signal.SIGTERM)

@@ -186,14 +186,64 @@ def test_place_cars_picks_gear_for_speed() -> None:
 # --- straight line --------------------------------------------------------------------------
 
 
+def _wheel_force_minus_resistance_n(params: car.CarParams, gear: int, v: float) -> float:
+    """Drive force at the rear wheels minus drag and rolling resistance [N], in forward ``gear``
+    at full throttle, clutch locked, straight ahead at ``v`` [m/s] on tarmac, written from the
+    parameters alone (no simulator code): engine speed ``v * G * FD / R`` [rad/s] in rev/min,
+    full-load torque linearly interpolated in the table, times the rev limiter's linear fade over
+    ``limiter_band_rpm`` below the redline, through gear ratio ``G``, final drive ``FD`` and
+    driveline efficiency ``eta`` to wheel radius ``R``; resistance ``rho CdA v^2 / 2 + Crr m g``."""
+    ratio = params.gear_ratios[gear - 1] * params.final_drive
+    rpm = v * ratio / params.tyre_radius_m * 60.0 / (2.0 * math.pi)
+    torque_nm = float(np.interp(rpm, params.torque_curve_rpm, params.torque_curve_nm))
+    limiter = min(max((params.redline_rpm - rpm) / params.limiter_band_rpm, 0.0), 1.0)
+    wheel_force = params.driveline_efficiency * limiter * torque_nm * ratio / params.tyre_radius_m
+    drag = 0.5 * params.air_density_kgm3 * params.drag_area_m2 * v * v
+    rolling = params.rolling_resistance * params.mass_kg * params.gravity_mps2
+    return wheel_force - drag - rolling
+
+
+def _top_speed_in_gear_mps(params: car.CarParams, gear: int) -> float:
+    """Root of :func:`_wheel_force_minus_resistance_n` in ``gear`` between the engine's peak
+    torque and the redline, by bisection. Above the peak the drive force falls and the drag
+    rises with speed, so the root there is unique; at the redline the limiter leaves no torque."""
+    ratio = params.gear_ratios[gear - 1] * params.final_drive
+    rpm_per_mps = ratio / params.tyre_radius_m * 60.0 / (2.0 * math.pi)
+    peak_rpm = params.torque_curve_rpm[int(np.argmax(params.torque_curve_nm))]
+    lo, hi = peak_rpm / rpm_per_mps, params.redline_rpm / rpm_per_mps
+    assert _wheel_force_minus_resistance_n(params, gear, lo) > 0.0
+    assert _wheel_force_minus_resistance_n(params, gear, hi) < 0.0
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        if _wheel_force_minus_resistance_n(params, gear, mid) > 0.0:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
 def test_top_speed_through_all_gears() -> None:
-    v_top = car.closed_form_top_speed_mps(P)
-    assert 250.0 / 3.6 < v_top < 300.0 / 3.6
+    """Full throttle from rest in the automatic gearbox: the car shifts 1 -> 6 and settles at the
+    top speed where the wheel force balances drag and rolling resistance, solved here from the
+    parameters (:func:`_top_speed_in_gear_mps`; the simulator's drivetrain model includes the
+    driveline efficiency and the rev limiter's fade, and the formula has both). In 6th the
+    balance lies at 8014 rev/min, below the limiter band, so the limiter plays no part there;
+    every lower gear runs into the limiter first. The simulated speed after 120 s agrees to
+    3e-6 (283.252 km/h): the 2e-4 tolerance (0.06 km/h) breaks on a 1% change of the
+    efficiency, the drag area or the torque at 8000 rev/min (each about 0.3% of top speed)."""
+    v_gear = [_top_speed_in_gear_mps(P, g) for g in range(1, car.N_GEARS + 1)]
+    v_top = max(v_gear)
+    assert int(np.argmax(v_gear)) + 1 == car.N_GEARS
+    rpm_top = v_top * P.gear_ratios[-1] * P.final_drive / P.tyre_radius_m * 60.0 / (2 * math.pi)
+    assert rpm_top < P.redline_rpm - P.limiter_band_rpm
+    assert v_top * 3.6 == pytest.approx(283.25, abs=0.01)
+    # The library's own closed form (used by other tests) agrees with the independent one.
+    assert car.closed_form_top_speed_mps(P) == pytest.approx(v_top, rel=1e-6)
     sim = Sim(1)
     sim.actions[:, car.A_ACCEL] = 1.0
     gears = [1]
     t_100 = None
-    for k in range(3500):
+    for k in range(6000):
         sim.step()
         if sim.gear[0] != gears[-1]:
             gears.append(int(sim.gear[0]))
@@ -201,8 +251,8 @@ def test_top_speed_through_all_gears() -> None:
             t_100 = (k + 1) * DT
         assert sim.state[0, car.RPM] <= P.redline_rpm
     assert gears == [1, 2, 3, 4, 5, 6]
-    assert sim.state[0, car.VX] == pytest.approx(v_top, rel=0.02)
-    assert sim.state[0, car.VX] <= v_top * 1.001
+    assert sim.state[0, car.VX] == pytest.approx(v_top, rel=2e-4)
+    assert sim.state[0, car.RPM] == pytest.approx(rpm_top, rel=2e-4)
     assert abs(sim.state[0, car.VY]) < 1e-9 and abs(sim.state[0, car.Y]) < 1e-9
     assert 2.5 < t_100 < 5.0
     # wheel spin ~ v / R when cruising (small drive slip on the rears only)

@@ -108,3 +108,24 @@ def test_bad_segments_are_named(kwargs: dict, message: str) -> None:
 def test_empty_track_is_an_error() -> None:
     with pytest.raises(TrackError, match="no segments"):
         Track("empty", [])
+
+
+def test_track_module_imports_no_loader() -> None:
+    """kerb.sim.track is pure geometry: the loaders (layouts, torcs_xml) import it, never the
+    other way round, not even inside a function."""
+    import ast
+    from pathlib import Path
+
+    import kerb.sim.track as track_module
+
+    tree = ast.parse(Path(track_module.__file__).read_text())
+    imported = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            imported |= {alias.name for alias in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            imported.add(node.module or "")
+    assert not {m for m in imported if m.startswith("kerb")}, imported
+    # The classmethods still work: kerb.sim installed the loaders when it was imported.
+    assert Track.load("oval").name == "oval"
+    assert Track.procedural(5).segments == Track.load("random:5").segments

@@ -12,13 +12,14 @@ import math
 import numpy as np
 import pytest
 
+from kerb.sim import car
 from kerb.sim import traffic as tr
 from kerb.sim.track import Segment, Track, locate
 from kerb.sim.track import oval as make_oval
 
 DT = 0.02
 WHEELBASE = 2.6
-MAX_STEER = 0.366
+MAX_STEER = car.STEER_LOCK_RAD  # the driver's default max_steer_rad, 0.366 rad
 A_MAX = tr.TrafficConfig().full_throttle_accel  # the pedal mapping the driver assumes
 B_MAX = tr.TrafficConfig().full_brake_decel
 C_DRAG = 4e-4
@@ -472,7 +473,7 @@ def test_lane_state_persists_in_place(oval: Track) -> None:
     sim = Sim.one_group(oval, [70.0, 40.0], [0, 0], [60.0, 140.0], cfg)
     sim.step()
     assert sim.lane[2] == 0
-    assert sim.actions[2, tr.A_BRAKE] * cfg.full_brake_decel == pytest.approx(cfg.max_decel)
+    assert sim.actions[2, car.A_BRAKE] * cfg.full_brake_decel == pytest.approx(cfg.max_decel)
 
 
 def test_kernels_take_state_columns(oval: Track) -> None:

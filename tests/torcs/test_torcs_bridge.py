@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from kerb.apps.cli.torcs import add_torcs_parser
 from kerb.torcs import bridge
-from kerb.torcs.commands import add_torcs_parser
 
 
 def _parse_race(path: Path) -> ET.Element:

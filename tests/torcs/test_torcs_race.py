@@ -392,7 +392,7 @@ def test_kerb_torcs_run_command(port_base: int) -> None:
     """``kerb torcs run`` prints the port, serves a client's lap and stops on Ctrl-C."""
     script = (
         "import argparse, sys\n"
-        "from kerb.torcs.commands import add_torcs_parser\n"
+        "from kerb.apps.cli.torcs import add_torcs_parser\n"
         "p = argparse.ArgumentParser(prog='kerb')\n"
         "add_torcs_parser(p.add_subparsers(dest='command', required=True))\n"
         "a = p.parse_args(sys.argv[1:])\n"

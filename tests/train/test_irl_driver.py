@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from kerb.cli import main
+from kerb.apps.cli import main
 from kerb.envs.rewards import TERMS, V_REF_MPS
 from kerb.train.irl_driver import IRL_FEATURES, _expert_act, reward_weights, rollout_features
 

@@ -8,10 +8,11 @@ from train_helpers import small_run
 from kerb.agents.registry import make_agent
 from kerb.train.config import (
     ConfigError,
+    RunConfig,
     TrainConfig,
-    default_steps,
+    make_agent_config,
+    make_run_config,
     make_train_config,
-    parse_value,
     read_run_config,
     split_overrides,
     write_run_config,
@@ -19,30 +20,38 @@ from kerb.train.config import (
 
 
 def test_overrides_split_between_train_env_and_agent() -> None:
-    train, env, agent = split_overrides(
-        ["num_envs=4", "steps=1e5", "env.track=oval", "env.max_laps=none", "lr=3e-4",
-         "hidden=64,64", "env.obs_keys=[speedX, angle]", "checkpoint_every_s=30"]
-    )  # fmt: skip
-    assert train == {"num_envs": 4, "steps": 100_000, "checkpoint_every_s": 30.0}
-    assert env == {"track": "oval", "max_laps": None, "obs_keys": ("speedX", "angle")}
+    pairs = ["num_envs=4", "steps=1e5", "env.track=oval", "env.max_laps=none", "lr=3e-4",
+             "hidden=64,64", "env.obs_keys=[speedX, angle]", "checkpoint_every_s=30"]  # fmt: skip
+    train, env, agent = split_overrides(pairs)
+    assert train == {"num_envs": "4", "steps": "1e5", "checkpoint_every_s": "30"}
     assert agent == {"lr": "3e-4", "hidden": "64,64"}
+    run = make_run_config("dqn", "kerb/LaneKeeping-v0", pairs)
+    assert (run.train.num_envs, run.train.steps, run.train.checkpoint_every_s) == (4, 100_000, 30.0)
+    assert run.train.env_options == {"track": "oval", "max_laps": None,
+                                     "obs_keys": ("speedX", "angle")}  # fmt: skip
+    assert run.agent.lr == 3e-4 and run.agent.hidden == (64, 64)
 
 
-def test_parse_value_types() -> None:
-    assert parse_value("true", bool) is True
-    assert parse_value("1_000", int) == 1000
-    assert parse_value("null", int | None) is None
-    assert parse_value("default", str | tuple[str, ...]) == "default"
-    assert parse_value("{progress: 2}", tuple[tuple[str, float], ...]) == (("progress", 2.0),)
-    with pytest.raises(ValueError, match="integer"):
-        parse_value("2.5", int)
+def test_env_and_agent_keys_share_one_vocabulary() -> None:
+    """The same text means the same value for a loop, an env and an agent key."""
+    run = make_run_config(
+        "ddac", "kerb/LaneKeeping-v0",
+        ["env.obs_keys=[angle,trackPos]", "obs_keys=[angle,trackPos]", "env.max_laps=~",
+         "grad_clip=~", "env.track=oval"],
+    )  # fmt: skip
+    assert run.train.env_options["obs_keys"] == ("angle", "trackPos")
+    assert run.agent.obs_keys == ("angle", "trackPos")
+    assert run.train.env_options["max_laps"] is None and run.agent.grad_clip is None
+    with pytest.raises(ConfigError, match="grad_clip='': Input should be a valid number"):
+        make_agent_config("ddac", {"grad_clip": ""})
+    with pytest.raises(ConfigError, match="eval_every='': Input should be a valid integer"):
+        make_run_config("ddac", "kerb/LaneKeeping-v0", ["eval_every="])
 
 
 @pytest.mark.parametrize(
     ("pairs", "message"),
     [
         (["env.trak=oval"], "unknown env option 'trak'"),
-        (["num_envs=two"], "num_envs=two"),
         (["lr"], "not of the form key=value"),
         (["lr=1", "lr=2"], "given twice"),
         (["env_kwargs=x"], "env.KEY=VALUE"),
@@ -50,7 +59,12 @@ def test_parse_value_types() -> None:
 )
 def test_bad_overrides_are_named(pairs: list[str], message: str) -> None:
     with pytest.raises(ConfigError, match=message):
-        split_overrides(pairs)
+        make_run_config("dqn", "kerb/LaneKeeping-v0", pairs)
+
+
+def test_a_bad_loop_value_is_named() -> None:
+    with pytest.raises(ConfigError, match="num_envs='two'"):
+        make_run_config("dqn", "kerb/LaneKeeping-v0", ["num_envs=two"])
 
 
 def test_invalid_values_and_env_options_are_named() -> None:
@@ -60,9 +74,6 @@ def test_invalid_values_and_env_options_are_named() -> None:
         make_train_config("dqn", "kerb/LaneKeeping-v0", {}, {"gear": "sideways"})
     with pytest.raises(ConfigError, match="unknown env id"):
         make_train_config("dqn", "kerb/Nope-v0", {}, {})
-    with pytest.raises(ConfigError, match="pass --steps"):
-        default_steps("nope", "kerb/LaneKeeping-v0")
-    assert default_steps("dqn", "kerb/LaneKeeping-v0") > 0
 
 
 def test_unknown_agent_option_is_named_by_the_registry() -> None:
@@ -70,24 +81,77 @@ def test_unknown_agent_option_is_named_by_the_registry() -> None:
     import kerb
 
     venv = kerb.make_vec(cfg.env_id, 1)
-    with pytest.raises(ValueError, match="learning_rat"):
+    with pytest.raises(ConfigError, match="learning_rat"):
         make_agent("dqn", venv.single_observation_space, venv.single_action_space, 1,
                    {"learning_rat": "1"})  # fmt: skip
 
 
 def test_config_yaml_round_trip(tmp_path) -> None:
     cfg, overrides = small_run(extra=["env.reward_weights={speed_along: 2.0}", "env.max_laps=null"])
-    import kerb
-
-    venv = kerb.make_vec(cfg.env_id, 1, **cfg.env_options)
-    agent = make_agent("dqn", venv.single_observation_space, venv.single_action_space, 1,
-                       overrides)  # fmt: skip
-    write_run_config(tmp_path, cfg, overrides, agent.config)
+    agent, _ = make_agent_config("dqn", overrides, seed=cfg.seed)
+    write_run_config(tmp_path, RunConfig(cfg, agent))
     run = read_run_config(tmp_path)
     assert run.train == cfg
-    assert run.agent_overrides == overrides
-    assert run.agent["hidden"] == [32, 32]
+    assert run.agent == agent
+    assert run.agent.hidden == (32, 32)
     assert dict(run.train.env_kwargs)["reward_weights"] == (("speed_along", 2.0),)
+
+
+OLD_DAGGER_CONFIG = """# kerb run: kerb train --resume DIR, kerb eval DIR and kerb render DIR read this.
+kerb_version: 0.1.0
+train:
+  algo: dagger
+  env_id: kerb/LaneKeeping-v0
+  steps: 2400
+  seed: 3
+  num_envs: 2
+  env_kwargs:
+    track: oval
+    pedal: true
+agent_overrides:
+  hidden: 16,16
+  rounds: '2'
+agent:
+  seed: 3
+  expert: pcontroller
+  rounds: 2
+  round_steps: 1200
+  schedule: linear
+  decay: 0.5
+  hidden:
+  - 16
+  - 16
+  lr: 0.001
+  batch_size: 256
+  epochs: 30
+  val_fraction: 0.1
+  patience: 4
+  weight_decay: 0.0
+"""
+
+
+def test_a_config_written_by_kerb_0_1_0_loads(tmp_path) -> None:
+    (tmp_path / "config.yaml").write_text(OLD_DAGGER_CONFIG)
+    run = read_run_config(tmp_path)
+    assert run.train.seed == 3 and run.train.env_options == {"track": "oval", "pedal": True}
+    assert run.agent.rounds == 2 and run.agent.regression.hidden == (16, 16)
+    assert run.agent.regression.patience == 4
+
+
+def test_a_config_of_a_newer_format_is_refused_naming_the_version(tmp_path) -> None:
+    (tmp_path / "config.yaml").write_text(
+        "kerb_version: 9.0.0\nconfig_format: 99\ntrain:\n  algo: dqn\n"
+    )
+    with pytest.raises(ConfigError, match="written by kerb 9.0.0 .*upgrade kerb"):
+        read_run_config(tmp_path)
+
+
+def test_an_unreadable_old_config_names_the_version_that_wrote_it(tmp_path) -> None:
+    (tmp_path / "config.yaml").write_text(
+        "kerb_version: 0.1.0\ntrain:\n  algo: dqn\nagent:\n  bogus_field: 1\n"
+    )
+    with pytest.raises(ConfigError, match=r"written by kerb 0.1.0.*bogus_field"):
+        read_run_config(tmp_path)
 
 
 def test_config_yaml_errors(tmp_path) -> None:

@@ -51,8 +51,15 @@ def test_evaluate_a_run_directory(run_dirs) -> None:
         assert isinstance(result[key], float), key
     assert result["laps_completed"] == [r["laps"] for r in result["per_episode"]]
     assert len(result["per_episode"]) == 2 and result["checkpoint_step"] == 1500
-    assert 0.0 <= result["off_track_rate"] <= 1.0
-    assert result["mean_speed_kmh"] >= 0.0 and result["steer_jerk"] >= 0.0
+    per = result["per_episode"]
+    assert result["off_track_rate"] == np.mean([r["off_track"] for r in per])
+    for r in per:
+        # The mean speed agrees with the progress over the episode's time (measured here: 0.995;
+        # below 1 when the car leaves at an angle), and the greedy policy steers smoothly
+        # (measured 0.001; uniformly random steering tiles give 0.32).
+        progress_kmh = r["distance_m"] / (r["steps"] * 0.02) * 3.6
+        assert 0.9 < progress_kmh / r["mean_speed_kmh"] <= 1.01
+        assert r["steer_jerk"] < 0.05
     # Deterministic: a noiseless env from the start line gives the same episode twice.
     assert result["per_episode"][0]["return"] == result["per_episode"][1]["return"]
     json.dumps(result)

@@ -131,7 +131,7 @@ def test_refuses_a_non_empty_out_and_a_changed_resume(tmp_path) -> None:
 
 
 def _spawn_cli(out: Path, pairs: list[str]) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "kerb.cli", "train", "--algo", "dqn", "--env",
+    cmd = [sys.executable, "-m", "kerb.apps.cli", "train", "--algo", "dqn", "--env",
            "kerb/LaneKeeping-v0", "--steps", "1000000", "--out", str(out), "--no-progress",
            *pairs]  # fmt: skip
     env = {**os.environ, "PYTHONPATH": SRC}

@@ -4,13 +4,16 @@
  * Car i (robot index i, 0..9) listens on UDP HOST:PORT+i. At each race start it blocks until a
  * client identifies ("<id>(init a1 .. a19)" -> "***identified***"); then at every robot call
  * (every 0.02 s of simulated time) it sends the SCR sensors, waits for the client's actions and
- * applies them. "(meta 1)" ends the race ("***restart***", or "***shutdown***" when the race file
- * holds no further race); the end of the race for any other reason sends "***shutdown***" and
- * quits TORCS. Settings come from the environment (see torcs/README.md):
+ * applies them. "(meta 1)" (exactly 1, as TORCS's scr_server) ends the race ("***restart***", or
+ * "***shutdown***" when the race file holds no further race); the end of the race for any other
+ * reason sends "***shutdown***" and quits TORCS. As in TORCS, identification happens before the
+ * race: during it, datagrams from any address other than the car's client are dropped (they
+ * neither identify nor drive). Settings come from the environment (see torcs/README.md):
  *   KERB_SCR_HOST (127.0.0.1), KERB_SCR_PORT (3001), KERB_SCR_ID ("SCR", empty: any id),
  *   KERB_SCR_TIMEOUT_MS (-1: wait for every answer; N >= 0: reuse the last actions after N ms),
  *   KERB_SCR_RACES (races in the race file, 1), KERB_SCR_IDLE_EXIT_S (0: never; N: quit TORCS
- *   after N s without a client datagram), KERB_SCR_VERBOSE (0).
+ *   after N s without a client datagram), KERB_SCR_STALL_WARN_S (5: say on stderr, at most once
+ *   per N s, that a car has had no usable answer for N s; 0: never), KERB_SCR_VERBOSE (0).
  *
  * The module is linked with -z nodelete: TORCS unloads robot modules after every race, and
  * keeping this one resident keeps its sockets (and datagrams queued in them) across restarts.
@@ -55,6 +58,7 @@ struct Config {
     int timeout_ms;     /* < 0: wait for the answer */
     int races;          /* races in the race file */
     double idle_exit_s; /* <= 0: never */
+    double stall_warn_s; /* <= 0: never */
     int verbose;
 };
 
@@ -73,6 +77,13 @@ struct Bot {
     long steps;
     long timeouts;
     double last_rx;        /* monotonic time of the last datagram (or of the socket's opening) */
+    double last_usable;    /* monotonic time of the last used answer or identification */
+    double warned_at;      /* monotonic time of the last stall warning */
+    long rejected;         /* datagrams of the client that hold no action, this race */
+    long foreign;          /* datagrams from other addresses dropped, this race */
+    long rejected_since;   /* ... since the last used answer */
+    long foreign_since;
+    bool foreign_said;     /* the first foreign datagram of the race was reported */
 };
 
 Config g_cfg;
@@ -95,6 +106,7 @@ void load_config() {
     g_cfg.races = (v = getenv("KERB_SCR_RACES")) && *v ? atoi(v) : 1;
     if (g_cfg.races < 1) g_cfg.races = 1;
     g_cfg.idle_exit_s = (v = getenv("KERB_SCR_IDLE_EXIT_S")) && *v ? atof(v) : 0.0;
+    g_cfg.stall_warn_s = (v = getenv("KERB_SCR_STALL_WARN_S")) && *v ? atof(v) : 5.0;
     g_cfg.verbose = (v = getenv("KERB_SCR_VERBOSE")) && *v ? atoi(v) : 0;
 }
 
@@ -195,11 +207,30 @@ int receive(Bot &b, char *buf, size_t cap, int timeout_ms, sockaddr_in *sender) 
     }
 }
 
+bool same_peer(const sockaddr_in &a, const sockaddr_in &b) {
+    return a.sin_addr.s_addr == b.sin_addr.s_addr && a.sin_port == b.sin_port;
+}
+
+const char *peer_text(const sockaddr_in &a, char *buf, size_t cap) {
+    char ip[INET_ADDRSTRLEN] = "?";
+    inet_ntop(AF_INET, &a.sin_addr, ip, sizeof ip);
+    snprintf(buf, cap, "%s:%d", ip, ntohs(a.sin_port));
+    return buf;
+}
+
+/* The client answered (or identified): the stall clock starts again. */
+void usable(Bot &b) {
+    b.last_usable = now_s();
+    b.rejected_since = 0;
+    b.foreign_since = 0;
+}
+
 /* Handles an identification message: replies ***identified***. */
 bool try_identify(Bot &b, int index, const char *msg, const sockaddr_in &from) {
     if (!scr::parse_init(msg, g_cfg.id, b.angles_deg)) return false;
     b.client = from;
     b.identified = true;
+    usable(b);
     send_text(b, "***identified***");
     if (g_cfg.verbose) {
         fprintf(stderr, "kerb_scr: car %d identified a client (race %d)\n", index, g_race_no);
@@ -361,6 +392,9 @@ void rb_new_race(int index, tCarElt *car, tSituation * /*s*/) {
     b.done = false;
     b.steps = 0;
     b.timeouts = 0;
+    b.rejected = b.foreign = b.rejected_since = b.foreign_since = 0;
+    b.foreign_said = false;
+    b.warned_at = -1e30;
     scr::default_actions(&b.act);
     open_socket(index);
     wait_identified(index);
@@ -385,21 +419,64 @@ void rb_drive(int index, tCarElt *car, tSituation *s) {
             double left_ms = (deadline - now_s()) * 1000.0;
             wait_ms = left_ms > 0 ? (int)ceil(left_ms) : 0;
         }
+        double warn_at = 0.0;
+        if (g_cfg.stall_warn_s > 0) { /* wake up to say that the race waits */
+            warn_at = (b.last_usable > b.warned_at ? b.last_usable : b.warned_at) + g_cfg.stall_warn_s;
+            double to_warn_ms = (warn_at - now_s()) * 1000.0;
+            int w = to_warn_ms > 0 ? (int)ceil(to_warn_ms) : 0;
+            if (wait_ms < 0 || w < wait_ms) wait_ms = w;
+        }
         sockaddr_in from;
         int n = receive(b, in, sizeof in, wait_ms, &from);
         if (n == 0) {
-            b.timeouts++;
-            fprintf(stderr, "Timeout for client answer\n");
-            break; /* the previous actions stay in force */
+            double now = now_s();
+            if (g_cfg.stall_warn_s > 0 && now >= warn_at - 1e-3) {
+                char peer[64];
+                fprintf(stderr,
+                        "kerb_scr: car %d: no usable answer from its client %s for %.0f s (%ld datagram(s) "
+                        "without an action rejected, %ld from other addresses ignored); %s\n",
+                        index, peer_text(b.client, peer, sizeof peer), now - b.last_usable,
+                        b.rejected_since, b.foreign_since,
+                        g_cfg.timeout_ms < 0 ? "the race waits for it (KERB_SCR_TIMEOUT_MS lets it go on)"
+                                             : "its previous actions stay in force");
+                fflush(stderr);
+                b.warned_at = now;
+            }
+            if (g_cfg.timeout_ms >= 0 && now >= deadline - 0.0005) {
+                b.timeouts++;
+                fprintf(stderr, "Timeout for client answer\n");
+                break; /* the previous actions stay in force */
+            }
+            continue;
+        }
+        if (!same_peer(from, b.client)) {
+            /* As TORCS: identification is before the race; another address neither takes the
+             * car over nor drives it. */
+            b.foreign++;
+            b.foreign_since++;
+            if (!b.foreign_said) {
+                char peer[64], own[64];
+                fprintf(stderr,
+                        "kerb_scr: car %d: ignoring datagrams from %s: the car's client is %s until "
+                        "the race ends or restarts\n",
+                        index, peer_text(from, peer, sizeof peer), peer_text(b.client, own, sizeof own));
+                fflush(stderr);
+                b.foreign_said = true;
+            }
+            continue;
         }
         if (try_identify(b, index, in, from)) {
             send_text(b, out); /* a client that (re)identifies gets this step's sensors */
             continue;
         }
         scr::Actions a;
-        if (scr::parse_actions(in, &a) == 0) continue; /* not an action message */
+        if (scr::parse_actions(in, &a) == 0) { /* not an action message */
+            b.rejected++;
+            b.rejected_since++;
+            continue;
+        }
         b.act = a;
-        b.client = from;
+        usable(b);
         break;
     }
     apply_actions(b, car);
@@ -428,8 +505,10 @@ void rb_shutdown(int index) {
     }
     b.done = true;
     if (g_cfg.verbose) {
-        fprintf(stderr, "kerb_scr: car %d race %d ended after %ld steps, %ld timeouts\n", index,
-                g_race_no, b.steps, b.timeouts);
+        fprintf(stderr,
+                "kerb_scr: car %d race %d ended after %ld steps, %ld timeouts, %ld rejected and "
+                "%ld foreign datagrams\n",
+                index, g_race_no, b.steps, b.timeouts, b.rejected, b.foreign);
     }
     g_race_active = false;
 }

@@ -58,7 +58,7 @@ int parse_actions(const char *msg, Actions *a) {
         } else if (IS("focus")) {
             a->focus = (v == v) ? v : 360.0;
         } else if (IS("meta")) {
-            a->meta = (v > 0.5) ? 1 : 0;
+            a->meta = (v == 1.0) ? 1 : 0; /* TORCS restarts on meta == 1 only */
         } else {
             continue;
         }
@@ -111,7 +111,7 @@ void Writer::raw(const char *s) {
 
 void Writer::put(const char *fmt, double v) {
     char tmp[64];
-    if (!isfinite(v)) v = 0.0;
+    if (!isfinite(v) || fabs(v) < ZERO_BELOW) v = 0.0; /* also -0 */
     snprintf(tmp, sizeof tmp, fmt, v);
     raw(tmp);
 }

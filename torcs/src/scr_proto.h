@@ -15,6 +15,8 @@ const int N_TRACK = 19;      /* track rangefinders */
 const int N_FOCUS = 5;       /* focus rangefinders */
 const int N_OPPONENTS = 36;  /* 10-degree opponent sectors */
 const size_t MAX_MSG = 1000; /* one datagram, NUL included */
+/* Sensor magnitudes below this are written as 0 (and -0 as 0): float round-off, not readings. */
+const double ZERO_BELOW = 1e-12;
 
 /* The client's actions. parse_actions() resets every field to its default first. */
 struct Actions {
@@ -24,14 +26,16 @@ struct Actions {
     double steer;   /* [-1, 1], +1 full left, default 0 */
     double clutch;  /* [0, 1], default 0 */
     double focus;   /* [deg], default 0; outside [-90, 90]: no focus reading */
-    int meta;       /* 1: restart the race, default 0 */
+    int meta;       /* 1: restart the race (only for a value equal to 1, as TORCS), default 0 */
 };
 
 void default_actions(Actions *a);
 
 /* Parses "(accel a)(brake b)(gear g)(steer s)(clutch c)(focus f)(meta m)" in any order.
- * Numbers may be floats where an integer is meant ("(gear 1.000)"). Missing fields keep their
- * defaults; values are clamped to their ranges. Returns the number of known fields found. */
+ * Numbers may be floats where an integer is meant ("(gear 1.000)"). A group with several values
+ * takes the first, as TORCS's parser ("(focus -90 -45 0 45 90)": -90). meta is 1 only for a
+ * value equal to 1 ("1", "1.000"), as TORCS restarts only on meta == 1. Missing fields keep
+ * their defaults; values are clamped to their ranges. Returns the number of known fields found. */
 int parse_actions(const char *msg, Actions *a);
 
 /* True when msg is an identification "<id>(init a1 ... a19)". id may be empty (any id).
@@ -42,7 +46,8 @@ bool parse_init(const char *msg, const char *id, double angles_deg[N_TRACK]);
 /* The fallback rangefinder angles: -90 .. 90 in steps of 10 degrees. */
 void default_angles(double angles_deg[N_TRACK]);
 
-/* Appends "(name v1 v2 ...)" groups to a fixed buffer; numbers are written with %.6g. */
+/* Appends "(name v1 v2 ...)" groups to a fixed buffer; numbers are written with %.6g, magnitudes
+ * below ZERO_BELOW (and non-finite values) as 0. */
 class Writer {
 public:
     Writer(char *buf, size_t cap);

@@ -144,6 +144,36 @@ static void test_actions() {
     CHECK(scr::parse_actions("***identified***", &a) == 0);
 }
 
+/* As TORCS's scr_server: meta restarts only when it equals 1; focus reads the first value. */
+static void test_like_torcs() {
+    scr::Actions a;
+    const char *restart[] = {"(meta 1)", "(meta 1.000)", "(meta 1.0000000)", "(meta 1e0)"};
+    for (const char *m : restart) {
+        CHECK(scr::parse_actions(m, &a) == 1);
+        CHECK(a.meta == 1);
+    }
+    const char *no_restart[] = {"(meta 0.500)", "(meta 0.700)", "(meta 0.999)", "(meta 1.001)",
+                                "(meta 2.000)", "(meta -1)", "(meta 0.000)"};
+    for (const char *m : no_restart) {
+        CHECK(scr::parse_actions(m, &a) == 1);
+        CHECK(a.meta == 0);
+    }
+    CHECK(scr::parse_actions("(accel 0.5)(focus -90 -45 0 45 90)(meta 0)", &a) == 3);
+    NEAR(a.focus, -90.0, 1e-12);
+    NEAR(a.accel, 0.5, 1e-12);
+    CHECK(a.meta == 0);
+}
+
+/* A car at rest: tiny magnitudes and -0 are written as 0. */
+static void test_writer_flushes_tiny_values() {
+    char buf[256];
+    scr::Writer w(buf, sizeof buf);
+    double v[5] = {7.39e-176, -2.5e-310, -0.0, 9.9e-13, 1.5e-5};
+    w.add("speedX", v, 5);
+    CHECK(w.ok());
+    CHECK(strcmp(buf, "(speedX 0 0 0 0 1.5e-05)") == 0);
+}
+
 static void test_init() {
     double ang[scr::N_TRACK];
     CHECK(scr::parse_init(
@@ -208,6 +238,8 @@ int main() {
     test_rays();
     test_sectors();
     test_actions();
+    test_like_torcs();
+    test_writer_flushes_tiny_values();
     test_init();
     test_writer();
     printf("%d passed, %d failed\n", checks - failures, failures);

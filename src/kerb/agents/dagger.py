@@ -25,6 +25,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from kerb import rng
 from kerb.agents import common
 from kerb.agents.imitation import (
     BCConfig,
@@ -159,7 +160,7 @@ class DAggerAgent:
         self.obs_shape = tuple(obs_space.shape)
         self.low = np.asarray(action_space.low, dtype=np.float32)
         self.high = np.asarray(action_space.high, dtype=np.float32)
-        self.rng, _ = common.make_generators(cfg.seed)
+        self.rng, _ = rng.make_generators(cfg.seed)
         with common.seeded_init(cfg.seed):
             self.model = mlp_actor(self.obs_shape, self.low, self.high, cfg.hidden)
         self.labels = DAggerAggregate(self.obs_shape, int(self.low.shape[0]))
@@ -249,7 +250,7 @@ class DAggerAgent:
             [self.env_steps, self.round, self.refits, self._round_expert, self._round_steps],
             dtype=torch.int64,
         )
-        state["rng"] = common.generator_state_tensor(self.rng)
+        state["rng"] = rng.generator_state_tensor(self.rng)
         return state
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
@@ -260,7 +261,7 @@ class DAggerAgent:
         self.model.load_state_dict(weights)
         c = [int(v) for v in state["counters"]]
         self.env_steps, self.round, self.refits, self._round_expert, self._round_steps = c
-        common.set_generator_state_tensor(self.rng, state["rng"])
+        rng.set_generator_state_tensor(self.rng, state["rng"])
 
     def buffer_state(self) -> dict[str, np.ndarray]:
         """The labels collected so far (observations, expert actions, rounds)."""

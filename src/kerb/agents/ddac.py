@@ -24,6 +24,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from kerb import rng
 from kerb.agents import common
 from kerb.agents.losses import actor_loss, critic_loss
 from kerb.buffers.replay import ReplayBuffer
@@ -236,7 +237,7 @@ class DDACAgent:
         self.low, self.high = low, high
         self.half_range = (high - low) / 2.0
         self.low_t, self.high_t = torch.from_numpy(low), torch.from_numpy(high)
-        self.rng, self.torch_rng = common.make_generators(cfg.seed)
+        self.rng, self.torch_rng = rng.make_generators(cfg.seed)
         n_critics = 2 if cfg.twin_critics else 1
         if cfg.actor_spec.recurrent:
             raise ValueError(
@@ -268,7 +269,7 @@ class DDACAgent:
             obs_space.dtype,
             (a_dim,),
             np.float32,
-            seed=common.derive_seed(cfg.seed, 1),
+            seed=rng.derive_seed(cfg.seed, 1),
         )
         self.sigma_schedule = common.LinearSchedule(
             cfg.noise_sigma, cfg.noise_sigma_end, cfg.noise_decay_steps
@@ -434,7 +435,7 @@ class DDACAgent:
             [self.env_steps, self.updates, self._since_round, self._pending_rounds],
             dtype=torch.int64,
         )
-        state["rng"] = common.generator_state_tensor(self.rng)
+        state["rng"] = rng.generator_state_tensor(self.rng)
         state["torch_rng"] = self.torch_rng.get_state()
         state["noise"] = torch.from_numpy(self.noise.state())
         return state
@@ -455,7 +456,7 @@ class DDACAgent:
             module.load_state_dict(picked[name])
         c = [int(v) for v in state["counters"]]
         self.env_steps, self.updates, self._since_round, self._pending_rounds = c
-        common.set_generator_state_tensor(self.rng, state["rng"])
+        rng.set_generator_state_tensor(self.rng, state["rng"])
         self.torch_rng.set_state(state["torch_rng"].to(torch.uint8).clone())
         self.noise.load_state(state["noise"].double().numpy())
 

@@ -37,6 +37,7 @@ import gymnasium as gym
 import numpy as np
 
 from kerb.agents.experts import PController, PControllerConfig
+from kerb.errors import KerbError
 from kerb.fileio import atomic_path, atomic_write_text
 from kerb.sim.scr_fields import N_SENSORS
 
@@ -65,7 +66,7 @@ _META_KEYS = (
 )
 
 
-class DemoError(ValueError):
+class DemoError(KerbError, ValueError):
     """A demonstration directory or dataset that is missing, malformed or not the one expected."""
 
 

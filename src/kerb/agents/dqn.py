@@ -21,6 +21,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from kerb import rng
 from kerb.agents import common
 from kerb.agents.losses import dqn_loss
 from kerb.buffers.replay import ReplayBuffer
@@ -164,7 +165,7 @@ class DQNAgent:
             raise ValueError(f"DQN needs a Discrete (tiled) action space, got {action_space}")
         self.num_envs = int(num_envs)
         self.obs_shape = tuple(obs_space.shape)
-        self.rng, _ = common.make_generators(cfg.seed)
+        self.rng, _ = rng.make_generators(cfg.seed)
         with common.seeded_init(cfg.seed):
             if cfg.net == "mlp":
                 self.q_net: QNetwork = mlp_q_network(
@@ -182,7 +183,7 @@ class DQNAgent:
             obs_space.dtype,
             (),
             np.int64,
-            seed=common.derive_seed(cfg.seed, 1),
+            seed=rng.derive_seed(cfg.seed, 1),
         )
         self.epsilon_schedule = common.LinearSchedule(
             cfg.epsilon_start, cfg.epsilon_end, cfg.epsilon_decay_steps
@@ -290,7 +291,7 @@ class DQNAgent:
             [self.env_steps, self.updates, self._since_round, self._pending_rounds],
             dtype=torch.int64,
         )
-        state["rng"] = common.generator_state_tensor(self.rng)
+        state["rng"] = rng.generator_state_tensor(self.rng)
         return state
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
@@ -304,7 +305,7 @@ class DQNAgent:
         self.target_net.load_state_dict(t)
         c = [int(v) for v in state["counters"]]
         self.env_steps, self.updates, self._since_round, self._pending_rounds = c
-        common.set_generator_state_tensor(self.rng, state["rng"])
+        rng.set_generator_state_tensor(self.rng, state["rng"])
 
     def buffer_state(self) -> dict[str, np.ndarray]:
         """The replay memory (or the online window) as plain arrays."""

@@ -36,6 +36,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from kerb import rng
 from kerb.agents import common
 from kerb.agents.acting import RecurrentActing
 from kerb.agents.losses import dqn_target, masked_td_loss, reinforce_loss, window_returns
@@ -216,7 +217,7 @@ class DRQNAgent:
             )
         self.num_envs = int(num_envs)
         self.obs_shape = tuple(obs_space.shape)
-        self.rng, self.torch_rng = common.make_generators(cfg.seed)
+        self.rng, self.torch_rng = rng.make_generators(cfg.seed)
         with common.seeded_init(cfg.seed):
             encoder, core = build_recurrent(cfg.net_spec, self.obs_shape)
             head = QHead(core.out_dim, self.num_actions)
@@ -239,7 +240,7 @@ class DRQNAgent:
             seq_len=cfg.seq_len,
             burn_in=cfg.burn_in,
             mode=cfg.seq_mode,
-            seed=common.derive_seed(cfg.seed, 1),
+            seed=rng.derive_seed(cfg.seed, 1),
         )
         self.epsilon_schedule = common.LinearSchedule(
             cfg.epsilon_start, cfg.epsilon_end, cfg.epsilon_decay_steps
@@ -403,7 +404,7 @@ class DRQNAgent:
             [self.env_steps, self.updates, self._since_round, self._pending_rounds],
             dtype=torch.int64,
         )
-        state["rng"] = common.generator_state_tensor(self.rng)
+        state["rng"] = rng.generator_state_tensor(self.rng)
         state["torch_rng"] = self.torch_rng.get_state()
         state.update(self.acting.state_dict())
         return state
@@ -421,7 +422,7 @@ class DRQNAgent:
         self.target_net.load_state_dict(t)
         c = [int(v) for v in state["counters"]]
         self.env_steps, self.updates, self._since_round, self._pending_rounds = c
-        common.set_generator_state_tensor(self.rng, state["rng"])
+        rng.set_generator_state_tensor(self.rng, state["rng"])
         self.torch_rng.set_state(state["torch_rng"].clone())
         self.acting.load_state_dict(state)
 

@@ -11,10 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kerb.sim.car import STEER_LOCK_RAD
 from kerb.sim.scr_fields import COL, SLICES
-
-STEER_LOCK_RAD = 0.366
-"""TORCS's standard steering lock: steer = 1 turns the front wheels by this angle [rad]."""
 
 
 @dataclass(frozen=True)

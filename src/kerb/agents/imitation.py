@@ -24,8 +24,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from kerb.agents.common import make_generators, seeded_init
+from kerb.agents.common import seeded_init
 from kerb.nets.mlp import Actor, mlp_actor
+from kerb.rng import make_generators
 
 # --- the regression network -----------------------------------------------------------------
 

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from kerb.agents.tabular import FiniteMDP
+from kerb.agents.mdp import FiniteMDP
 from kerb.sim.scr_fields import COL, N_SENSORS
 
 DRIVING_FEATURES: tuple[str, ...] = ("off_centre", "heading_error", "over_speed", "off_track")
@@ -294,3 +294,71 @@ def linear_reward_mdp(mdp: FiniteMDP, state_features: np.ndarray, w: np.ndarray)
         )
     R = np.repeat((phi @ weights)[:, None], mdp.num_actions, axis=1)
     return FiniteMDP(mdp.P, R, mdp.gamma, terminal=mdp.terminal, initial=mdp.initial)
+
+
+# --- the IRL run's options ----------------------------------------------------------------
+
+WARM_STARTS = ("none", "nearest", "clone")
+
+
+@dataclass(frozen=True)
+class IRLConfig:
+    """Options of ``kerb train --algo irl key=value`` (the solver is DDAC with its defaults;
+    :mod:`kerb.train.irl_driver` runs it)."""
+
+    seed: int = 0
+    """Seed of the initial random weights (the DDAC runs use the run's seed)."""
+    expert: str = "pcontroller"
+    """The demonstrator whose feature expectations the learnt reward must reproduce."""
+    iterations: int = 6
+    """Most RL problems solved (after the initial one)."""
+    iteration_steps: int = 200_000
+    """DDAC training budget per RL problem [env steps]."""
+    tolerance: float = 1.0
+    """Stop when the margin ||mu_E - mu_bar|| is below this (discounted feature sums)."""
+    gamma: float = 0.999
+    """Discount of the feature expectations (per 20 ms step: a 20 s horizon; at 0.99 the
+    first 2 s after the start, where every policy looks alike, dominate them)."""
+    rollout_steps: int = 3000
+    """Steps of each feature rollout (60 s; fewer if the car leaves the road)."""
+    tracks: tuple[str, ...] = ("training",)
+    """Tracks of the feature rollouts (from the start line)."""
+    warm_start: str = "clone"
+    """Where each RL problem's actor (and target actor) starts; the critics learn the new
+    reward from scratch. ``none``: a fresh DDAC; a reward whose progress weight is small can
+    then leave it standing still where driving pays more. ``nearest``: the policy nearest the
+    demonstrator so far. ``clone``: a clone of the demonstrator (DAgger, ``clone_rounds`` x
+    ``clone_round_steps`` labels, trained once into ``DIR/clone``), so that every problem
+    starts from the demonstrator's value under its reward and can only be driven up from
+    there, as the projection method's guarantee asks of the solver (measured: the only
+    setting whose policies were worth more than the demonstrator under their rewards, and the
+    smallest margins; README "Apprenticeship learning and IRL")."""
+    actor_warmup: int = 10_000
+    """With a warm start: DDAC critic steps before its first actor step (DDAC's
+    ``actor_warmup``), so that the actor does not follow an untrained critic away from where
+    it started."""
+    clone_rounds: int = 8
+    """DAgger rounds of the ``clone`` warm start."""
+    clone_round_steps: int = 20_000
+    """Env transitions per DAgger round of the ``clone`` warm start."""
+
+    def __post_init__(self) -> None:
+        if self.expert != "pcontroller":
+            raise ValueError(f"unknown expert {self.expert!r}; choose pcontroller")
+        if self.iterations < 1 or self.iteration_steps < 1 or self.rollout_steps < 1:
+            raise ValueError("iterations, iteration_steps and rollout_steps must be >= 1")
+        if not self.tolerance > 0 or not 0.0 < self.gamma <= 1.0:
+            raise ValueError(f"need tolerance > 0 and gamma in (0, 1], got {self.tolerance}, "
+                             f"{self.gamma}")  # fmt: skip
+        if not self.tracks:
+            raise ValueError("tracks needs at least one track")
+        # Run directories written before warm_start had choices saved it as a bool.
+        legacy = {"true": "nearest", "false": "none"}.get(str(self.warm_start).lower())
+        if legacy is not None:
+            object.__setattr__(self, "warm_start", legacy)
+        if self.warm_start not in WARM_STARTS:
+            raise ValueError(
+                f"warm_start must be one of {', '.join(WARM_STARTS)}, got {self.warm_start!r}"
+            )
+        if self.actor_warmup < 0 or self.clone_rounds < 2 or self.clone_round_steps < 1:
+            raise ValueError("need actor_warmup >= 0, clone_rounds >= 2, clone_round_steps >= 1")

@@ -42,6 +42,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from kerb import rng
 from kerb.agents import common
 from kerb.agents.acting import RecurrentActing
 from kerb.agents.ddac import DDACConfig
@@ -217,7 +218,7 @@ class RecurrentDDACAgent:
         self.low, self.high = low, high
         self.half_range = (high - low) / 2.0
         self.low_t, self.high_t = torch.from_numpy(low), torch.from_numpy(high)
-        self.rng, self.torch_rng = common.make_generators(cfg.seed)
+        self.rng, self.torch_rng = rng.make_generators(cfg.seed)
         n_critics = 2 if cfg.twin_critics else 1
         with common.seeded_init(cfg.seed):
             self.actor = recurrent_actor(cfg, self.obs_shape, low, high)
@@ -249,7 +250,7 @@ class RecurrentDDACAgent:
             seq_len=cfg.seq_len,
             burn_in=cfg.burn_in,
             mode=cfg.seq_mode,
-            seed=common.derive_seed(cfg.seed, 1),
+            seed=rng.derive_seed(cfg.seed, 1),
         )
         self.sigma_schedule = common.LinearSchedule(
             cfg.noise_sigma, cfg.noise_sigma_end, cfg.noise_decay_steps
@@ -474,7 +475,7 @@ class RecurrentDDACAgent:
             [self.env_steps, self.updates, self._since_round, self._pending_rounds],
             dtype=torch.int64,
         )
-        state["rng"] = common.generator_state_tensor(self.rng)
+        state["rng"] = rng.generator_state_tensor(self.rng)
         state["torch_rng"] = self.torch_rng.get_state()
         state["noise"] = torch.from_numpy(self.noise.state())
         state.update(self.acting.state_dict())
@@ -498,7 +499,7 @@ class RecurrentDDACAgent:
             module.load_state_dict(picked[name])
         c = [int(v) for v in state["counters"]]
         self.env_steps, self.updates, self._since_round, self._pending_rounds = c
-        common.set_generator_state_tensor(self.rng, state["rng"])
+        rng.set_generator_state_tensor(self.rng, state["rng"])
         self.torch_rng.set_state(state["torch_rng"].to(torch.uint8).clone())
         self.noise.load_state(state["noise"].double().numpy())
         self.acting.load_state_dict(state)

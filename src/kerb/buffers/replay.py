@@ -15,7 +15,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import torch
 
-from kerb.agents.common import generator_state_array, set_generator_state_array
+from kerb.rng import generator_state_array, set_generator_state_array
 
 _FIELDS = ("obs", "action", "reward", "next_obs", "terminated")
 

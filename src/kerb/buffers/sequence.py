@@ -31,7 +31,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from kerb.agents.common import generator_state_array, set_generator_state_array
+from kerb.rng import generator_state_array, set_generator_state_array
 
 MODES = ("zero", "stored")
 """The ways a sampled window's recurrent state is initialised."""

@@ -78,6 +78,14 @@ class TaskConfig:
     track_angles_deg: tuple[float, ...] | None = None
     """Rangefinder angles [deg, SCR convention]; None: -90..90 every 10 degrees."""
 
+    @classmethod
+    def implied(cls, values: Mapping[str, Any]) -> dict[str, tuple[Any, str]]:
+        """Settings the others force (see :func:`kerb.typed_config.build`): a fixed track is
+        never redrawn."""
+        if values.get("track") != "random" and values.get("new_track_every"):
+            return {"new_track_every": (0, f"track={values.get('track')!r} is not redrawn")}
+        return {}
+
     def __post_init__(self) -> None:
         if self.gear not in ("auto", "manual"):
             raise ValueError(f"gear must be 'auto' or 'manual', got {self.gear!r}")

@@ -2,7 +2,7 @@
 
 ``kerb.scr.codec`` formats and parses the messages, ``kerb.scr.server.SCRServer`` serves the
 embedded simulator to SCR clients, ``kerb.scr.client.SCRClient`` talks to any SCR server (real
-TORCS included), and ``kerb.scr.commands.add_serve_parser`` adds ``kerb serve`` to the command
+TORCS included), and ``kerb.apps.cli.serve.add_serve_parser`` adds ``kerb serve`` to the command
 line.
 """
 

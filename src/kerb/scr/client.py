@@ -14,13 +14,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kerb.errors import KerbError
 from kerb.scr import codec
 from kerb.sim.scr_fields import DEFAULT_TRACK_ANGLES_DEG
 
 _RECV_BYTES = 65536
 
 
-class SCRConnectionError(ConnectionError):
+class SCRConnectionError(KerbError, ConnectionError):
     """No SCR server answered (in time) at the given host and port."""
 
 

@@ -10,10 +10,15 @@ Messages are ASCII text, one UDP datagram each, at most :data:`MAX_DATAGRAM` byt
 
 Sensor values are written with :data:`SENSOR_DIGITS` (7) significant digits (``%.7g``: the
 precision of a float32, e.g. 1 cm of ``distRaced`` at 12 km, 10 um of a 12 m rangefinder); TORCS
-itself writes 6 (C++ stream default). A row whose message would not fit in the datagram limit is
-written with fewer digits, one at a time, so :func:`format_sensors` always returns a valid
-datagram. Actions are written as the well-known Python client writes them: ``%.3f`` for every
-number, gear and meta included.
+itself writes 6 (C++ stream default). Magnitudes below :data:`SENSOR_ZERO_BELOW` are written as
+``0`` (a car at rest would otherwise report speeds like ``7.39e-176``). A row whose message would
+not fit in the datagram limit is written with fewer digits, one at a time, so
+:func:`format_sensors` always returns a valid datagram. Actions are written as the well-known
+Python client writes them: ``%.3f`` for every number, gear and meta included.
+
+Actions are read as TORCS's ``scr_server`` reads them where clients rely on it: ``(focus -90 -45
+0 45 90)`` (snakeoil3 sends five values) is focus -90, the first value; ``meta`` restarts the
+race only when it equals 1 (``1``, ``1.000``), not for any value >= 0.5.
 
 Parsers never fail on content: unknown groups and malformed groups (non-numeric or non-finite
 values, wrong value counts) are skipped and counted in a :class:`ParseReport`; missing groups
@@ -29,6 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kerb.errors import KerbError
 from kerb.sim.scr_fields import (
     DEFAULT_TRACK_ANGLES_DEG,
     FIELDS,
@@ -44,6 +50,11 @@ SENSOR_DIGITS = 7
 """Significant digits of sensor values in :func:`format_sensors` (before any shortening)."""
 ACTION_DECIMALS = 3
 """Decimals of every action value in :func:`format_actions` (the Python client's ``%.3f``)."""
+SENSOR_ZERO_BELOW = 1e-12
+"""Sensor magnitudes below this are written as 0 [the sensor's unit]: float64 round-off and the
+exponential decay of a car coming to rest (speeds like 7.39e-176 km/h), far below the resolution
+of any SCR sensor (the finest, angle [rad] and trackPos, mean something down to about 1e-7), and
+values a float32 client could not even hold (below 1.2e-38). -0 is written as 0 too."""
 DEFAULT_ID = "SCR"
 """Client id of the handshake (the server only checks this prefix)."""
 
@@ -86,7 +97,7 @@ ACTION_RANGES: dict[str, tuple[float, float]] = {
 _GROUP = re.compile(r"\(([^()]*)\)")
 
 
-class SCRError(ValueError):
+class SCRError(KerbError, ValueError):
     """A message that breaks the SCR protocol (too long for a datagram, not a message at all)."""
 
 
@@ -132,7 +143,7 @@ class Actions:
     focus: float = 0.0
     """Focus direction [deg] in [-90, 90]; any other value asks for no focus reading."""
     meta: int = 0
-    """1 asks the server to restart the race."""
+    """1 asks the server to restart the race (any other value: no restart)."""
 
 
 # --- datagram text ----------------------------------------------------------------------------
@@ -198,11 +209,13 @@ def format_sensors(row: np.ndarray | Sequence[float], digits: int | None = None)
 
     ``digits``: significant digits of every value; None writes :data:`SENSOR_DIGITS` and drops
     digits (down to 1) until the message fits; an explicit count that does not fit is an
-    SCRError. Values are printed with ``%.<digits>g``.
+    SCRError. Values are printed with ``%.<digits>g``; magnitudes below
+    :data:`SENSOR_ZERO_BELOW` (and -0) as ``0``.
     """
     values = np.asarray(row, dtype=np.float64)
     if values.shape != (N_SENSORS,):
         raise SCRError(f"an SCR sensor row has {N_SENSORS} values, got shape {values.shape}")
+    values = np.where(np.abs(values) < SENSOR_ZERO_BELOW, 0.0, values)
     items = tuple(values.tolist())
     candidates = range(SENSOR_DIGITS, 0, -1) if digits is None else (int(digits),)
     for d in candidates:
@@ -297,7 +310,8 @@ def parse_actions_with_report(
             if name not in unknown_names:
                 unknown_names.append(name)
             continue
-        nums = _numbers(tokens)
+        # TORCS reads the first value of focus: (focus -90 -45 0 45 90) is -90.
+        nums = _numbers(tokens[:1] if name == "focus" else tokens)
         if nums is None or len(nums) != 1:
             malformed += 1
             continue
@@ -316,7 +330,7 @@ def parse_actions_with_report(
         steer=values.get("steer", defaults.steer),
         clutch=values.get("clutch", defaults.clutch),
         focus=values.get("focus", defaults.focus),
-        meta=int(values["meta"] >= 0.5) if "meta" in values else defaults.meta,
+        meta=int(values["meta"] == 1.0) if "meta" in values else defaults.meta,
     )
     report = ParseReport(
         groups=len(values),
@@ -332,9 +346,10 @@ def parse_actions_with_report(
 
 def parse_actions(data: bytes | bytearray | memoryview | str) -> Actions:
     """The :class:`Actions` of a client reply. Tolerant: floats where integers are meant
-    (``(gear 2.000)``: rounded; ``(meta 0.000)``: meta is 1 for values >= 0.5), missing fields
-    take the defaults, unknown and malformed groups are skipped, values are clipped to
-    :data:`ACTION_RANGES`. SCRError only for a datagram over 1000 bytes."""
+    (``(gear 2.000)``: rounded; ``(meta 1.000)``: meta is 1 for a value equal to 1 and 0 for any
+    other, as TORCS restarts only on meta == 1), focus with several values takes the first (as
+    TORCS), missing fields take the defaults, unknown and malformed groups are skipped, values
+    are clipped to :data:`ACTION_RANGES`. SCRError only for a datagram over 1000 bytes."""
     return parse_actions_with_report(data)[0]
 
 

@@ -13,15 +13,29 @@ of simulated time, ten 0.002 s physics sub-steps). With ``timeout_ms=None`` (the
 waits for each reply as long as it takes, so a slow learner loses no step; with
 ``timeout_ms=10`` it mimics TORCS: a client that has not answered in time keeps its previous
 controls for that step and the timeout is counted (a late reply then answers the next step's
-sensors, as in TORCS). Identification always blocks, as in TORCS.
+sensors, as in TORCS). Identification always blocks, as in TORCS. A race that waits
+``stall_warn_s`` for a usable reply (a client that stopped answering, or sends only rejected
+datagrams), or for a car's client to identify, says so on stderr, at most once per
+``stall_warn_s``, and goes on waiting.
 
-A reply with ``meta 1`` gets ``***restart***``: that car's client must identify again, and its
-car starts a new episode from its grid slot (car 0: the start line, centred, at rest, which is
-the embedded envs' ``start="start_line"``). An ``SCR(init ...)`` from an identified car's client
-(a client that restarted) also starts a new episode. The race ends after ``laps`` laps of the
-leading car or ``max_steps`` steps: every client gets ``***shutdown***`` and a new race waits for
-identifications (``single_race=True``: the server stops instead). :meth:`SCRServer.stop` also
-sends ``***shutdown***``.
+A race starts as TORCS's does (measured on Debian's TORCS 1.3.7): car 0 stands on the grid
+``grid_m`` (100 m) behind the start line (``distFromStart`` = track length - 100, ``distRaced``
+0, so ``distRaced`` is 100 m at the line) and the first ``countdown_steps`` (49) sensor messages
+are the countdown: ``curLapTime`` -0.982, -0.962, ..., -0.022 s, ``gear 0``, the car held at
+rest and the replies' controls ignored; the reply to the last of them drives the first step
+(``curLapTime`` 0.02 s). As in TORCS the first lap runs from the grid: ``curLapTime`` does not
+restart at the first crossing of the line, and the first ``lastLapTime`` includes the run to it.
+``countdown_steps=0, grid_m=0`` gives the embedded envs' ``start="start_line"`` instead.
+
+A reply with ``meta 1`` (exactly 1: ``1``, ``1.000``; TORCS restarts on nothing else) gets
+``***restart***``: that car's client must identify again, and its car starts a new episode from
+its grid slot, countdown included. An ``SCR(init ...)`` from an identified car's own client (a
+client that restarted) also starts a new episode. Identification is open only before the race
+(and again after ``***restart***`` or ``***shutdown***``): datagrams from any other address
+while a car has its client, an ``SCR(init ...)`` included, are ignored and counted, never take
+the car over. The race ends after ``laps`` laps of the leading car or ``max_steps`` steps: every
+client gets ``***shutdown***`` and a new race waits for identifications (``single_race=True``:
+the server stops instead). :meth:`SCRServer.stop` also sends ``***shutdown***``.
 
 Datagrams over 1000 bytes, datagrams without any valid action group and datagrams from an
 address other than the car's identified client are dropped and counted (:attr:`stats`), never
@@ -34,8 +48,10 @@ import contextlib
 import math
 import select
 import socket
+import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -51,7 +67,17 @@ from kerb.sim.world import World, WorldConfig
 
 NO_FOCUS_DEG = 360.0
 """Focus request of a car whose client asked for none (outside [-90, 90])."""
+COUNTDOWN_STEPS = 49
+"""Sensor messages of TORCS's start countdown (Debian's TORCS 1.3.7, measured)."""
+COUNTDOWN_FIRST_S = -0.982
+"""``curLapTime`` of the first countdown message [s]; each next one is 0.02 s later."""
+GRID_M = 100.0
+"""Distance of car 0's grid slot behind the start line in TORCS [m]."""
 _RECV_BYTES = 65536
+
+
+def _stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
 
 
 @dataclass(frozen=True)
@@ -80,8 +106,18 @@ class ServerConfig:
     """Id prefix a handshake must start with."""
     single_race: bool = False
     """Stop serving when the first race ends (as ``torcs -r``) instead of starting a new one."""
+    grid_m: float = GRID_M
+    """Distance of car 0's grid slot behind the start line [m] (TORCS: 100; 0: on the line,
+    timing its first lap at once)."""
     grid_spacing_m: float = 10.0
-    """Distance between consecutive grid slots along the track [m]; car 0 is on the line."""
+    """Distance between consecutive grid slots along the track [m]; car k stands
+    ``grid_m + k * grid_spacing_m`` behind the line."""
+    countdown_steps: int = COUNTDOWN_STEPS
+    """Sensor messages of the start countdown, in which the car is held at rest in gear 0 and
+    the replies' controls are ignored (TORCS: 49, curLapTime -0.982 .. -0.022 s; 0: none)."""
+    stall_warn_s: float | None = 5.0
+    """Say on stderr when the race has waited this long [s] for a car's usable reply or for a
+    client to identify, at most once per this period (None: never)."""
     poll_s: float = 0.05
     """Longest blocking wait before the server checks whether it was stopped [s]."""
 
@@ -104,6 +140,14 @@ class ServerConfig:
             raise ValueError("client_id must be non-empty")
         if not self.grid_spacing_m > 0:
             raise ValueError(f"grid_spacing_m must be > 0, got {self.grid_spacing_m}")
+        if not (math.isfinite(self.grid_m) and self.grid_m >= 0):
+            raise ValueError(f"grid_m must be >= 0 m, got {self.grid_m}")
+        if self.countdown_steps < 0:
+            raise ValueError(f"countdown_steps must be >= 0, got {self.countdown_steps}")
+        if self.stall_warn_s is not None and not (
+            math.isfinite(self.stall_warn_s) and self.stall_warn_s > 0
+        ):
+            raise ValueError(f"stall_warn_s must be > 0 s or None, got {self.stall_warn_s}")
         if not 0 < self.poll_s <= 1.0:
             raise ValueError(f"poll_s must be in (0, 1] s, got {self.poll_s}")
 
@@ -121,6 +165,12 @@ class CarStats:
     """Action replies used for a step."""
     timeouts: int = 0
     """Steps in which the client did not answer within ``timeout_ms`` (previous controls kept)."""
+    rejected: int = 0
+    """Datagrams of the car's client without any valid action group (dropped)."""
+    ignored: int = 0
+    """Datagrams from other addresses, or from a client that is not identified (dropped)."""
+    stall_warnings: int = 0
+    """Times the server said on stderr that it waits for this car's client."""
 
 
 @dataclass
@@ -137,6 +187,18 @@ class _Car:
     pending: codec.Actions | None = None
     last: codec.Actions = field(default_factory=codec.Actions)
     replied: bool = False
+    countdown: int = 0
+    """Index of the next countdown message; ``countdown_steps``: the car races."""
+    waiting_since: float = math.inf
+    """Monotonic time [s] of the last usable reply or identification (inf: not waiting)."""
+    warned_at: float = -math.inf
+    """Monotonic time [s] of the last stall warning about this car."""
+    dropped_rejected: int = 0
+    """Rejected datagrams since the last usable reply."""
+    dropped_ignored: int = 0
+    """Ignored datagrams (other addresses) since the last usable reply."""
+    foreign_said: bool = False
+    """The first datagram from another address since the identification was reported."""
 
 
 class SCRServer:
@@ -147,12 +209,26 @@ class SCRServer:
     Keywords override fields of :class:`ServerConfig`.
     """
 
-    def __init__(self, config: ServerConfig | None = None, **overrides: Any) -> None:
+    def __init__(
+        self,
+        config: ServerConfig | None = None,
+        *,
+        log: Callable[[str], None] | None = None,
+        **overrides: Any,
+    ) -> None:
         cfg = config or ServerConfig()
         if overrides:
             cfg = ServerConfig(**{**asdict(cfg), **overrides})
         self.config = cfg
+        self.log = log or _stderr
+        """Where the stall warnings go (one line each; default: stderr)."""
         self.track = Track.load(cfg.track)
+        last_slot_m = cfg.grid_m + (cfg.cars - 1) * cfg.grid_spacing_m
+        if last_slot_m >= self.track.length:
+            raise ValueError(
+                f"the grid ({last_slot_m:g} m behind the line for {cfg.cars} car(s)) does not fit "
+                f"on track {self.track.name} ({self.track.length:.0f} m)"
+            )
         self.world = World(self.track, num_groups=1, cars_per_group=cfg.cars, config=WorldConfig())
         self.world.auto_gear[:] = 1 if cfg.auto_gear else 0
         self.world.focus_request_deg[:] = NO_FOCUS_DEG
@@ -187,8 +263,11 @@ class SCRServer:
         names = ("datagrams", "oversized", "rejected", "ignored", "unknown_groups")
         self.counters = dict.fromkeys((*names, "malformed_groups", "send_errors"), 0)
         """Datagrams received, dropped as over 1000 bytes, dropped for lacking any valid action
-        group, ignored (not an init and not from the car's identified client), and the unknown
-        and malformed groups skipped inside used replies, and failed sends."""
+        group, ignored (from an address other than the car's identified client, or not an init
+        while the car has none), and the unknown and malformed groups skipped inside used
+        replies, and failed sends."""
+        self._partial_since = math.inf
+        self._partial_warned_at = -math.inf
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
@@ -249,6 +328,7 @@ class SCRServer:
                     self._step()
                 else:
                     self._wait_and_read()
+                    self._warn_stalls(time.monotonic())
         finally:
             self._close()
             self._serving = False
@@ -268,6 +348,7 @@ class SCRServer:
             "timeout_ms": self.config.timeout_ms,
             "timeouts": sum(c.stats.timeouts for c in self._cars),
             "restarts": sum(c.stats.restarts for c in self._cars),
+            "stall_warnings": sum(c.stats.stall_warnings for c in self._cars),
             **self.counters,
             "per_car": [asdict(c.stats) for c in self._cars],
         }
@@ -275,22 +356,34 @@ class SCRServer:
     # --- the race ------------------------------------------------------------------------------
 
     def _grid_slot(self, k: int) -> tuple[float, float]:
-        """(s [m], t [m]) of grid slot k: car 0 on the line, the others behind, left/right."""
+        """(s [m], t [m]) of grid slot k: ``grid_m + k * grid_spacing_m`` behind the line, car 0
+        centred, the others alternately left and right."""
+        s = -(self.config.grid_m + k * self.config.grid_spacing_m)
         if k == 0:
-            return 0.0, 0.0
+            return s, 0.0
         width = float(self.track.width_at(np.zeros(1))[0])
         side = 1.0 if k % 2 else -1.0
-        return -k * self.config.grid_spacing_m, side * 0.25 * width
+        return s, side * 0.25 * width
+
+    def _place_car(self, car: _Car) -> None:
+        """Put the car at rest on its grid slot, with TORCS's lap count: a car behind the line
+        runs its first lap from the grid (the world's laps start at -1 and its first crossing
+        neither counts a lap nor restarts ``curLapTime``)."""
+        s, t = self._grid_slot(car.index)
+        k = car.index
+        self.world.place(np.array([k]), np.array([s]), np.array([t]), np.zeros(1), 0.0)
+        if s < 0.0:
+            self.world.laps[k] = -1
+            self.world.lap_started[k] = True
 
     def _reset_car(self, car: _Car) -> None:
-        s, t = self._grid_slot(car.index)
-        idx = np.array([car.index])
-        self.world.place(idx, np.array([s]), np.array([t]), np.zeros(1), 0.0)
+        self._place_car(car)
         self.world.focus_request_deg[car.index] = NO_FOCUS_DEG
         car.last = codec.Actions()
         car.pending = None
         car.sent = False
         car.replied = False
+        car.countdown = 0
         self._refresh_rangefinders()
 
     def _place_all(self) -> None:
@@ -316,23 +409,40 @@ class SCRServer:
             car.identified = False
             car.pending = None
             car.sent = False
+            car.waiting_since = math.inf
 
     def _step(self) -> None:
+        """Use every car's reply: a car in its countdown stays on the grid (its controls are
+        ignored; the reply to its last countdown message drives its first step); the world
+        advances when at least one car races."""
         w = self.world
+        n = self.config.countdown_steps
+        held: list[_Car] = []
         for car in self._cars:
             a = car.pending
             assert a is not None
+            car.last = a
+            car.pending = None
+            car.sent = False
             k = car.index
+            if car.countdown < n - 1:
+                car.countdown += 1
+                held.append(car)
+                w.actions[k] = 0.0
+                w.actions[k, car_model.A_BRAKE] = 1.0
+                continue
+            car.countdown = n
             w.actions[k, car_model.A_STEER] = a.steer
             w.actions[k, car_model.A_ACCEL] = a.accel
             w.actions[k, car_model.A_BRAKE] = a.brake
             w.actions[k, car_model.A_GEAR] = a.gear
             w.actions[k, car_model.A_CLUTCH] = a.clutch
             w.focus_request_deg[k] = a.focus if -90.0 <= a.focus <= 90.0 else NO_FOCUS_DEG
-            car.last = a
-            car.pending = None
-            car.sent = False
+        if len(held) == len(self._cars):
+            return  # the whole grid counts down: the world stands still
         w.step()
+        for car in held:  # cars still counting down (a restart mid-race) stay on the grid
+            self._place_car(car)
         self._refresh_rangefinders()
         self.steps += 1
         self.total_steps += 1
@@ -362,13 +472,25 @@ class SCRServer:
         except OSError:
             self.counters["send_errors"] += 1
 
+    def sensor_row(self, index: int) -> np.ndarray:
+        """The sensors car ``index``'s client gets next (79,): the world's, or during the car's
+        countdown TORCS's pre-start values (``curLapTime`` -0.982 + 0.02 k [s], gear 0)."""
+        car = self._cars[index]
+        row = self.world.sensors[index].copy()
+        if car.countdown < self.config.countdown_steps:
+            row[COL["curLapTime"]] = round(
+                COUNTDOWN_FIRST_S + car.countdown * self.world.config.dt_s, 9
+            )
+            row[COL["gear"]] = 0.0
+        return row
+
     def _send_due(self) -> None:
         """Send the current sensors to every identified client that has not had them."""
         now = time.monotonic()
         timeout = self.config.timeout_ms
         for car in self._cars:
             if car.identified and not car.sent:
-                self._send(car, codec.format_sensors(self.world.sensors[car.index]))
+                self._send(car, codec.format_sensors(self.sensor_row(car.index)))
                 car.sent = True
                 car.deadline = math.inf if timeout is None else now + timeout / 1000.0
 
@@ -406,42 +528,111 @@ class SCRServer:
                 car.pending = car.last
                 car.stats.timeouts += 1
 
+    def _ignore(self, car: _Car) -> None:
+        self.counters["ignored"] += 1
+        car.stats.ignored += 1
+        car.dropped_ignored += 1
+
     def _handle(self, car: _Car, data: bytes, addr: tuple[str, int]) -> None:
         c = self.counters
         c["datagrams"] += 1
         if len(data) > codec.MAX_DATAGRAM:
             c["oversized"] += 1
             return
+        if car.identified and addr != car.addr:
+            # As TORCS: identification happens before the race; another address can neither
+            # take the car over nor drive it.
+            self._ignore(car)
+            if not car.foreign_said:
+                car.foreign_said = True
+                assert car.addr is not None
+                self.log(
+                    f"SCR server: car {car.index} (UDP {self.config.host}:{car.stats.port}): "
+                    f"ignoring datagrams from {addr[0]}:{addr[1]}: the car's client is "
+                    f"{car.addr[0]}:{car.addr[1]} until it restarts (meta 1) or the race ends"
+                )
+            return
         if codec.is_init(data, self.config.client_id):
-            if car.identified and addr == car.addr and not car.replied:
+            if car.identified and not car.replied:
                 self._send(car, codec.IDENTIFIED + b"\x00")
                 return
             _, angles = codec.parse_init(data)
             self._identify(car, addr, angles)
             return
-        if not car.identified or addr != car.addr:
-            c["ignored"] += 1
+        if not car.identified:
+            self._ignore(car)
             return
         acts, report = codec.parse_actions_with_report(data)
         if report.groups == 0:
             c["rejected"] += 1
+            car.stats.rejected += 1
+            car.dropped_rejected += 1
             return
         c["unknown_groups"] += report.unknown
         c["malformed_groups"] += report.malformed
         car.replied = True
+        self._usable(car)
         if acts.meta == 1:
-            self._send(car, codec.RESTART + b"\x00")
+            car.stats.restarts += 1
             car.identified = False
             car.sent = False
             car.pending = None
-            car.stats.restarts += 1
+            car.waiting_since = math.inf
+            self._send(car, codec.RESTART + b"\x00")
             return
         car.pending = acts
         car.stats.replies += 1
 
+    def _usable(self, car: _Car) -> None:
+        """The car's client answered (or identified): the stall clock starts again."""
+        car.waiting_since = time.monotonic()
+        car.dropped_rejected = 0
+        car.dropped_ignored = 0
+
+    def _warn_stalls(self, now: float) -> None:
+        """Say on stderr (at most once per ``stall_warn_s``) what the race waits for."""
+        period = self.config.stall_warn_s
+        if period is None:
+            return
+        where = self.config.host
+        for car in self._cars:
+            if not (car.identified and car.sent and car.pending is None):
+                continue
+            waited = now - car.waiting_since
+            if waited < period or now - car.warned_at < period:
+                continue
+            car.warned_at = now
+            car.stats.stall_warnings += 1
+            assert car.addr is not None
+            mode = (
+                "the race waits for it (lockstep; a reply timeout, timeout_ms, lets it go on)"
+                if self.config.timeout_ms is None
+                else f"it keeps its previous controls ({car.stats.timeouts} reply timeouts)"
+            )
+            self.log(
+                f"SCR server: car {car.index} (UDP {where}:{car.stats.port}): no usable reply "
+                f"from its client {car.addr[0]}:{car.addr[1]} for {waited:.0f} s "
+                f"({car.dropped_rejected} datagram(s) without an action group rejected, "
+                f"{car.dropped_ignored} from other addresses ignored); {mode}"
+            )
+        waiting = [c for c in self._cars if not c.identified]
+        if not waiting or len(waiting) == len(self._cars):
+            self._partial_since = math.inf
+            return
+        self._partial_since = min(self._partial_since, now)
+        if now - self._partial_since >= period and now - self._partial_warned_at >= period:
+            self._partial_warned_at = now
+            ports = ", ".join(str(c.stats.port) for c in waiting)
+            self.log(
+                f"SCR server: the race waits {now - self._partial_since:.0f} s for the client(s) "
+                f"of car(s) {', '.join(str(c.index) for c in waiting)} to identify (UDP {where} "
+                f"port(s) {ports}); the identified cars stand still until then"
+            )
+
     def _identify(self, car: _Car, addr: tuple[str, int], angles: tuple[float, ...]) -> None:
         car.addr = addr
         car.identified = True
+        car.foreign_said = False
         car.angles_deg = tuple(float(a) for a in angles)
         if car.angles_deg == self._default_angles:
             car.angles_rad = None
@@ -449,6 +640,7 @@ class SCRServer:
             car.angles_rad = scr_sensors.client_angles_to_rad(car.angles_deg)
         car.stats.identifications += 1
         self._reset_car(car)
+        self._usable(car)
         self._send(car, codec.IDENTIFIED + b"\x00")
 
     def _close(self) -> None:

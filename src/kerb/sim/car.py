@@ -78,6 +78,7 @@ import numba
 import numpy as np
 
 from kerb.sim._jit import serial_and_parallel
+from kerb.sim._params import ParamLayout
 
 # --- state columns ------------------------------------------------------------------------
 X = 0
@@ -116,7 +117,7 @@ AX_LOAD = 16
 """Low-pass filtered forward acceleration used for load transfer [m/s^2]."""
 N_STATE = 17
 
-# --- action columns -----------------------------------------------------------------------
+# --- action columns (the one definition: traffic, envs and the SCR server use these) -------
 A_STEER = 0
 """Steering command in [-1, 1], +1 = full left."""
 A_ACCEL = 1
@@ -129,61 +130,15 @@ A_CLUTCH = 4
 """Clutch pedal in [0, 1], 1 = fully disengaged."""
 N_ACTION = 5
 
-# --- parameter vector layout (CarParams.to_array) ----------------------------------------
-P_MASS = 0
-P_YAW_INERTIA = 1
-P_WHEELBASE = 2
-P_CG_TO_FRONT = 3
-P_CG_HEIGHT = 4
-P_TRACK_WIDTH = 5
-P_TYRE_RADIUS = 6
-P_MU = 7
-P_B_FRONT = 8
-P_B_REAR = 9
-P_C = 10
-P_STEER_LOCK = 11
-P_BRAKE_FORCE = 12
-P_BRAKE_BIAS = 13
-P_DRAG_AREA = 14
-P_AIR_DENSITY = 15
-P_CRR = 16
-P_IDLE_RPM = 17
-P_LAUNCH_RPM = 18
-P_REDLINE_RPM = 19
-P_LIMITER_BAND = 20
-P_ENGINE_BRAKE = 21
-P_FINAL_DRIVE = 22
-P_EFFICIENCY = 23
-P_REVERSE_RATIO = 24
-P_SHIFT_TIME = 25
-P_SHIFT_HOLD = 26
-P_UPSHIFT_RPM = 27
-P_DOWNSHIFT_RPM = 28
-P_FUEL_TANK = 29
-P_FUEL_PER_KWH = 30
-P_LOW_SPEED = 31
-P_STOP_SPEED = 32
-P_LOAD_TAU = 33
-P_GRAVITY = 34
-P_TYRE_P = 35
-"""Derived rational tyre-curve coefficient p (see :func:`tyre_curve_coefficients`)."""
-P_TYRE_Q = 36
-"""Derived rational tyre-curve coefficient q."""
-P_TYRE_R = 37
-"""Derived rational tyre-curve coefficient r."""
-P_TQ_INV_STEP = 38
-"""1 / spacing [min/rev] of the torque table when its speeds are evenly spaced, else 0."""
-P_GEAR_RATIOS = 39
-"""First of 6 slots: forward gear ratios 1..6."""
+STEER_LOCK_RAD = 0.366
+"""TORCS's standard steering lock: steer = 1 turns the front wheels by this angle [rad]. The one
+definition: the default of :attr:`CarParams.steer_lock_rad` and of the scripted opponents'
+``max_steer_rad``, and the angle the P-controller scales its steering by."""
+
 N_GEARS = 6
-P_TQ_N = P_GEAR_RATIOS + N_GEARS
-"""Number of torque-curve points used."""
+"""Forward gears."""
 MAX_TORQUE_POINTS = 16
-P_TQ_RPM = P_TQ_N + 1
-"""First of MAX_TORQUE_POINTS slots: torque-curve engine speeds [rev/min]."""
-P_TQ_NM = P_TQ_RPM + MAX_TORQUE_POINTS
-"""First of MAX_TORQUE_POINTS slots: torque-curve full-load torques [N m]."""
-N_PARAMS = P_TQ_NM + MAX_TORQUE_POINTS
+"""Most (rpm, N m) points of a torque curve (the parameter vector has room for them)."""
 
 RAD_PER_S_TO_RPM = 60.0 / (2.0 * math.pi)
 
@@ -228,7 +183,7 @@ class CarParams:
     tyre_c: float = 1.45
     """Pacejka shape factor C [-] in (1, 2): peak at B tan(alpha) = tan(pi / 2C), sliding at
     sin(C pi / 2) of the peak."""
-    steer_lock_rad: float = 0.366
+    steer_lock_rad: float = STEER_LOCK_RAD
     """Front wheel angle at full steering command."""
     brake_force_max_n: float = 28000.0
     """Total brake force at the contact patches at full pedal (exceeds grip on both axles)."""
@@ -323,53 +278,86 @@ class CarParams:
         return self.wheelbase_m - self.cg_to_front_m
 
     def to_array(self) -> np.ndarray:
-        """The float64 parameter vector (N_PARAMS,) the kernels read, laid out by ``P_*``."""
-        p = np.zeros(N_PARAMS, dtype=np.float64)
-        p[P_MASS] = self.mass_kg
-        p[P_YAW_INERTIA] = self.yaw_inertia_kgm2
-        p[P_WHEELBASE] = self.wheelbase_m
-        p[P_CG_TO_FRONT] = self.cg_to_front_m
-        p[P_CG_HEIGHT] = self.cg_height_m
-        p[P_TRACK_WIDTH] = self.track_width_m
-        p[P_TYRE_RADIUS] = self.tyre_radius_m
-        p[P_MU] = self.tyre_mu
-        p[P_B_FRONT] = self.tyre_b_front
-        p[P_B_REAR] = self.tyre_b_rear
-        p[P_C] = self.tyre_c
-        p[P_STEER_LOCK] = self.steer_lock_rad
-        p[P_BRAKE_FORCE] = self.brake_force_max_n
-        p[P_BRAKE_BIAS] = self.brake_front_bias
-        p[P_DRAG_AREA] = self.drag_area_m2
-        p[P_AIR_DENSITY] = self.air_density_kgm3
-        p[P_CRR] = self.rolling_resistance
-        p[P_IDLE_RPM] = self.idle_rpm
-        p[P_LAUNCH_RPM] = self.launch_rpm
-        p[P_REDLINE_RPM] = self.redline_rpm
-        p[P_LIMITER_BAND] = self.limiter_band_rpm
-        p[P_ENGINE_BRAKE] = self.engine_brake_nm
-        p[P_FINAL_DRIVE] = self.final_drive
-        p[P_EFFICIENCY] = self.driveline_efficiency
-        p[P_REVERSE_RATIO] = self.reverse_ratio
-        p[P_SHIFT_TIME] = self.shift_time_s
-        p[P_SHIFT_HOLD] = self.shift_hold_s
-        p[P_UPSHIFT_RPM] = self.upshift_rpm
-        p[P_DOWNSHIFT_RPM] = self.downshift_rpm
-        p[P_FUEL_TANK] = self.fuel_tank_l
-        p[P_FUEL_PER_KWH] = self.fuel_l_per_kwh
-        p[P_LOW_SPEED] = self.low_speed_floor_mps
-        p[P_STOP_SPEED] = self.stop_speed_mps
-        p[P_LOAD_TAU] = self.load_transfer_tau_s
-        p[P_GRAVITY] = self.gravity_mps2
-        p[P_TYRE_P], p[P_TYRE_Q], p[P_TYRE_R] = tyre_curve_coefficients(self.tyre_c)
+        """The float64 parameter vector (N_PARAMS,) the kernels read, laid out by ``P_*``
+        (:data:`PARAMS`)."""
         steps = np.diff(np.asarray(self.torque_curve_rpm, dtype=np.float64))
-        if np.allclose(steps, steps[0], rtol=1e-12, atol=0.0):
-            p[P_TQ_INV_STEP] = 1.0 / steps[0]
-        p[P_GEAR_RATIOS : P_GEAR_RATIOS + N_GEARS] = self.gear_ratios
-        n = len(self.torque_curve_rpm)
-        p[P_TQ_N] = n
-        p[P_TQ_RPM : P_TQ_RPM + n] = self.torque_curve_rpm
-        p[P_TQ_NM : P_TQ_NM + n] = self.torque_curve_nm
-        return p
+        even = np.allclose(steps, steps[0], rtol=1e-12, atol=0.0)
+        tyre_p, tyre_q, tyre_r = tyre_curve_coefficients(self.tyre_c)
+        return PARAMS.pack(
+            self,
+            tyre_p=tyre_p,
+            tyre_q=tyre_q,
+            tyre_r=tyre_r,
+            tq_inv_step=1.0 / steps[0] if even else 0.0,
+            tq_n=len(self.torque_curve_rpm),
+        )
+
+
+# --- parameter vector layout (CarParams.to_array) ----------------------------------------
+PARAMS = ParamLayout(
+    CarParams,
+    blocks={
+        "gear_ratios": N_GEARS,
+        "torque_curve_rpm": MAX_TORQUE_POINTS,
+        "torque_curve_nm": MAX_TORQUE_POINTS,
+    },
+    derived=("tyre_p", "tyre_q", "tyre_r", "tq_inv_step", "tq_n"),
+)
+"""Columns of the parameter vector: every field of :class:`CarParams` in field order (the gear
+ratios and the torque curve in blocks of N_GEARS and MAX_TORQUE_POINTS), then the derived
+values. The kernels read the columns by the names below."""
+P_MASS = PARAMS["mass_kg"]
+P_YAW_INERTIA = PARAMS["yaw_inertia_kgm2"]
+P_WHEELBASE = PARAMS["wheelbase_m"]
+P_CG_TO_FRONT = PARAMS["cg_to_front_m"]
+P_CG_HEIGHT = PARAMS["cg_height_m"]
+P_TRACK_WIDTH = PARAMS["track_width_m"]
+P_TYRE_RADIUS = PARAMS["tyre_radius_m"]
+P_MU = PARAMS["tyre_mu"]
+P_B_FRONT = PARAMS["tyre_b_front"]
+P_B_REAR = PARAMS["tyre_b_rear"]
+P_C = PARAMS["tyre_c"]
+P_STEER_LOCK = PARAMS["steer_lock_rad"]
+P_BRAKE_FORCE = PARAMS["brake_force_max_n"]
+P_BRAKE_BIAS = PARAMS["brake_front_bias"]
+P_DRAG_AREA = PARAMS["drag_area_m2"]
+P_AIR_DENSITY = PARAMS["air_density_kgm3"]
+P_CRR = PARAMS["rolling_resistance"]
+P_IDLE_RPM = PARAMS["idle_rpm"]
+P_LAUNCH_RPM = PARAMS["launch_rpm"]
+P_REDLINE_RPM = PARAMS["redline_rpm"]
+P_LIMITER_BAND = PARAMS["limiter_band_rpm"]
+P_ENGINE_BRAKE = PARAMS["engine_brake_nm"]
+P_FINAL_DRIVE = PARAMS["final_drive"]
+P_EFFICIENCY = PARAMS["driveline_efficiency"]
+P_REVERSE_RATIO = PARAMS["reverse_ratio"]
+P_SHIFT_TIME = PARAMS["shift_time_s"]
+P_SHIFT_HOLD = PARAMS["shift_hold_s"]
+P_UPSHIFT_RPM = PARAMS["upshift_rpm"]
+P_DOWNSHIFT_RPM = PARAMS["downshift_rpm"]
+P_FUEL_TANK = PARAMS["fuel_tank_l"]
+P_FUEL_PER_KWH = PARAMS["fuel_l_per_kwh"]
+P_LOW_SPEED = PARAMS["low_speed_floor_mps"]
+P_STOP_SPEED = PARAMS["stop_speed_mps"]
+P_LOAD_TAU = PARAMS["load_transfer_tau_s"]
+P_GRAVITY = PARAMS["gravity_mps2"]
+P_GEAR_RATIOS = PARAMS["gear_ratios"]
+"""First of N_GEARS columns: forward gear ratios 1..6."""
+P_TQ_RPM = PARAMS["torque_curve_rpm"]
+"""First of MAX_TORQUE_POINTS columns: torque-curve engine speeds [rev/min]."""
+P_TQ_NM = PARAMS["torque_curve_nm"]
+"""First of MAX_TORQUE_POINTS columns: torque-curve full-load torques [N m]."""
+P_TYRE_P = PARAMS["tyre_p"]
+"""Derived rational tyre-curve coefficient p (see :func:`tyre_curve_coefficients`)."""
+P_TYRE_Q = PARAMS["tyre_q"]
+"""Derived rational tyre-curve coefficient q."""
+P_TYRE_R = PARAMS["tyre_r"]
+"""Derived rational tyre-curve coefficient r."""
+P_TQ_INV_STEP = PARAMS["tq_inv_step"]
+"""1 / spacing [min/rev] of the torque table when its speeds are evenly spaced, else 0."""
+P_TQ_N = PARAMS["tq_n"]
+"""Number of torque-curve points used."""
+N_PARAMS = PARAMS.size
 
 
 # --- scalar kernels -----------------------------------------------------------------------

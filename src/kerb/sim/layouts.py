@@ -11,6 +11,11 @@ closure, total turn, curvature radius and self-intersection.
 
 :func:`resolve_track` turns a user's track spec (a built-in name, ``"random"``, an installed
 TORCS track name, or a path to a TORCS XML file) into a :class:`Track`.
+
+This is a loader module: it imports :mod:`kerb.sim.track` (pure geometry) and
+:mod:`kerb.sim.torcs_xml`, and neither imports it. :func:`procedural_track` and
+:func:`resolve_track` are the implementations of ``Track.procedural`` and ``Track.load``
+(installed by :mod:`kerb.sim`).
 """
 
 from __future__ import annotations

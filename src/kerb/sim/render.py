@@ -37,6 +37,7 @@ from numba import njit, prange
 
 from kerb.fileio import atomic_path
 from kerb.sim._jit import serial_and_parallel
+from kerb.sim._params import ParamLayout
 from kerb.sim.track import CURV, CX, CY, H0, LEN, S0, WIDTH, X0, Y0, Track
 
 # --- colours (uint8 RGB) ---------------------------------------------------------------------
@@ -67,19 +68,46 @@ NOSE_SHADE = 0.55
 
 # --- view parameters: float64 vector, the numba-side form of a view ------------------------
 
-_V_H = 0  # height [px]
-_V_W = 1  # width [px]
-_V_AHEAD = 2  # metres shown ahead of the origin
-_V_BEHIND = 3  # metres shown behind the origin
-_V_SIDE = 4  # metres shown each side of the origin
-_V_KERB = 5  # kerb band width inside each road edge [m]
-_V_STRIPE = 6  # kerb stripe length along s [m]
-_V_CENTRE = 7  # 1.0: draw the dashed centre line
-_V_DASH = 8  # centre-line dash length (and gap) along s [m]
-_V_MARK_HW = 9  # centre-line half width [m]
-_V_START = 10  # 1.0: draw the start line
-_V_START_LEN = 11  # start-line length along s [m]
-_N_V = 12
+
+@dataclass(frozen=True)
+class _ViewVector:
+    """What the kernels read of a view (packed by :data:`_VIEW` into a float64 vector)."""
+
+    height_px: int
+    width_px: int
+    ahead_m: float
+    """Metres shown ahead of the origin."""
+    behind_m: float
+    """Metres shown behind the origin."""
+    side_m: float
+    """Metres shown each side of the origin."""
+    kerb_m: float
+    """Kerb band width inside each road edge [m]."""
+    stripe_m: float
+    """Kerb stripe length along s [m]."""
+    centre_line: bool
+    """Draw the dashed centre line (1.0)."""
+    dash_m: float
+    """Centre-line dash length (and gap) along s [m]."""
+    start_line: bool
+    """Draw the start line (1.0)."""
+
+
+_VIEW = ParamLayout(_ViewVector, derived=("mark_hw", "start_len"))
+"""Columns of a view vector: the fields of :class:`_ViewVector`, then the centre-line half
+width [m] and the start-line length along s [m], both derived from the pixel size."""
+_V_H = _VIEW["height_px"]
+_V_W = _VIEW["width_px"]
+_V_AHEAD = _VIEW["ahead_m"]
+_V_BEHIND = _VIEW["behind_m"]
+_V_SIDE = _VIEW["side_m"]
+_V_KERB = _VIEW["kerb_m"]
+_V_STRIPE = _VIEW["stripe_m"]
+_V_CENTRE = _VIEW["centre_line"]
+_V_DASH = _VIEW["dash_m"]
+_V_START = _VIEW["start_line"]
+_V_MARK_HW = _VIEW["mark_hw"]
+_V_START_LEN = _VIEW["start_len"]
 
 
 def _view_params(
@@ -96,15 +124,16 @@ def _view_params(
 ) -> np.ndarray:
     m_row = (ahead_m + behind_m) / height_px
     m_col = 2.0 * side_m / width_px
-    p = np.zeros(_N_V, dtype=np.float64)
-    p[_V_H], p[_V_W] = height_px, width_px
-    p[_V_AHEAD], p[_V_BEHIND], p[_V_SIDE] = ahead_m, behind_m, side_m
-    p[_V_KERB], p[_V_STRIPE] = kerb_m, stripe_m
-    p[_V_CENTRE], p[_V_DASH] = float(centre_line), dash_m
-    # One pixel wide across a road that runs up the image; at least 0.2 m wide when zoomed in.
-    p[_V_MARK_HW] = max(0.1, 0.5 * m_col)
-    p[_V_START] = float(start_line)
-    p[_V_START_LEN] = max(2.0, 2.0 * max(m_row, m_col))
+    view = _ViewVector(
+        height_px, width_px, ahead_m, behind_m, side_m, kerb_m, stripe_m, centre_line, dash_m,
+        start_line,
+    )  # fmt: skip
+    p = _VIEW.pack(
+        view,
+        # One pixel wide across a road that runs up the image; at least 0.2 m wide zoomed in.
+        mark_hw=max(0.1, 0.5 * m_col),
+        start_len=max(2.0, 2.0 * max(m_row, m_col)),
+    )
     p.setflags(write=False)
     return p
 

@@ -53,6 +53,12 @@ TORCS_DATA_ENV = "KERB_TORCS_DATA"
 standard install locations. Each holds ``tracks/<category>/<name>/<name>.xml`` (or is itself the
 ``tracks`` directory)."""
 
+TORCS_ROOT_ENV = "KERB_TORCS_ROOT"
+"""Environment variable: a directory that stands for ``/`` wherever kerb looks for an installed
+TORCS (these data directories, and :mod:`kerb.torcs.bridge`'s launcher, libraries and headers):
+``KERB_TORCS_ROOT=$(mktemp -d)`` makes an installed TORCS invisible. Explicit locations
+(``KERB_TORCS_DATA``, ...) still apply."""
+
 STANDARD_DATA_DIRS: tuple[str, ...] = (
     "/usr/share/games/torcs",
     "/usr/local/share/games/torcs",
@@ -413,9 +419,12 @@ def _tracks_root(data_dir: Path) -> Path:
 
 def torcs_data_dirs() -> list[Path]:
     """Existing TORCS data directories: those in ``$KERB_TORCS_DATA`` when it is set (and then
-    only those), else the standard install locations (:data:`STANDARD_DATA_DIRS`)."""
+    only those), else the standard install locations (:data:`STANDARD_DATA_DIRS`), under
+    ``$KERB_TORCS_ROOT`` when that is set."""
     env = os.environ.get(TORCS_DATA_ENV)
-    candidates = [p for p in env.split(os.pathsep) if p] if env else list(STANDARD_DATA_DIRS)
+    root = os.environ.get(TORCS_ROOT_ENV)
+    standard = [os.path.join(root, d.lstrip("/")) if root else d for d in STANDARD_DATA_DIRS]
+    candidates = [p for p in env.split(os.pathsep) if p] if env else standard
     out: list[Path] = []
     for c in candidates:
         p = Path(c).expanduser()

@@ -6,16 +6,27 @@ Laying it out produces :attr:`Track.table`, one row per *piece* (a straight, or 
 curvature; a spiral becomes several constant-radius pieces with the same total length), which the
 numba kernels of the simulator read. Coordinates along the track are ``s`` (metres along the
 centreline from the start line) and ``t`` (metres to the left of the centreline).
+
+This module is pure data and geometry: it reads no file and knows no named layout. The loaders
+live beside it and import it, never the other way round: :mod:`kerb.sim.torcs_xml` (TORCS track
+XML), :mod:`kerb.sim.layouts` (the built-in layouts, the procedural generator and
+:func:`~kerb.sim.layouts.resolve_track`, which resolves a name or a path). The classmethods
+:meth:`Track.from_torcs_xml`, :meth:`Track.procedural` and :meth:`Track.load` are one-line
+delegations to those functions, which :mod:`kerb.sim` installs here (:func:`install_loaders`)
+when the package is imported.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from numba import njit
+
+from kerb.errors import KerbError
 
 # Columns of Track.table (float64, one row per piece).
 S0 = 0  # centreline distance from the start line at the piece's start [m]
@@ -34,7 +45,7 @@ SPIRAL_STEP_RAD = math.radians(5.0)
 """A spiral (radius != end radius) is cut into constant-radius pieces of at most this arc."""
 
 
-class TrackError(ValueError):
+class TrackError(KerbError, ValueError):
     """A track cannot be built or read; the message names the problem."""
 
 
@@ -327,25 +338,25 @@ class Track:
 
     @classmethod
     def from_torcs_xml(cls, path: str | Path) -> Track:
-        """Read a TORCS track XML file (e.g. ``.../tracks/road/g-track-1/g-track-1.xml``)."""
-        from kerb.sim.torcs_xml import read_torcs_track
+        """Read a TORCS track XML file (e.g. ``.../tracks/road/g-track-1/g-track-1.xml``).
 
-        return read_torcs_track(path)
+        Delegates to :func:`kerb.sim.torcs_xml.read_torcs_track`."""
+        return _installed_loaders().from_torcs_xml(path)
 
     @classmethod
     def procedural(cls, seed: int, **kwargs: float) -> Track:
-        """A closed, non-self-intersecting circuit drawn from ``seed``."""
-        from kerb.sim.layouts import procedural_track
+        """A closed, non-self-intersecting circuit drawn from ``seed``.
 
-        return procedural_track(seed, **kwargs)
+        Delegates to :func:`kerb.sim.layouts.procedural_track` (``kwargs`` are its options)."""
+        return _installed_loaders().procedural(seed, **kwargs)
 
     @classmethod
     def load(cls, spec: str | Path, seed: int | None = None) -> Track:
         """A built-in layout name, ``"random"`` (procedural from ``seed``), a TORCS track name
-        found in an installed torcs-data, or a path to a TORCS track XML file."""
-        from kerb.sim.layouts import resolve_track
+        found in an installed torcs-data, or a path to a TORCS track XML file.
 
-        return resolve_track(spec, seed=seed)
+        Delegates to :func:`kerb.sim.layouts.resolve_track` (cached: treat it as read-only)."""
+        return _installed_loaders().load(spec, seed)
 
     # --- queries (vectorised over numpy arrays) -----------------------------------------
 
@@ -422,3 +433,37 @@ class Track:
         lo = pts.min(axis=0) - margin
         hi = pts.max(axis=0) + margin
         return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+
+
+# --- loaders (implemented by the modules that import this one) -----------------------------
+
+
+@dataclass(frozen=True)
+class TrackLoaders:
+    """The functions behind :class:`Track`'s loading classmethods."""
+
+    from_torcs_xml: Callable[[str | Path], Track]
+    """Reads a TORCS track XML file: :func:`kerb.sim.torcs_xml.read_torcs_track`."""
+    procedural: Callable[..., Track]
+    """Draws a circuit from a seed: :func:`kerb.sim.layouts.procedural_track`."""
+    load: Callable[[str | Path, int | None], Track]
+    """Resolves a track spec: :func:`kerb.sim.layouts.resolve_track`."""
+
+
+_loaders: TrackLoaders | None = None
+
+
+def install_loaders(loaders: TrackLoaders) -> None:
+    """Make ``loaders`` the implementation of :meth:`Track.from_torcs_xml`,
+    :meth:`Track.procedural` and :meth:`Track.load` (:mod:`kerb.sim` does it on import)."""
+    global _loaders
+    _loaders = loaders
+
+
+def _installed_loaders() -> TrackLoaders:
+    if _loaders is None:
+        raise RuntimeError(
+            "no track loaders installed: import the kerb.sim package (its __init__ installs "
+            "kerb.sim.layouts and kerb.sim.torcs_xml)"
+        )
+    return _loaders

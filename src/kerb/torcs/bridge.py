@@ -7,7 +7,10 @@ real TORCS. TORCS runs headless with ``torcs -r RACE.xml`` (command-line mode: n
 OpenGL, no keystrokes) and simulates as fast as the client answers.
 
 * :func:`find_torcs` locates the installation (launcher, libraries, data) or raises
-  :class:`TorcsError` with what to install.
+  :class:`TorcsError` with what to install. ``KERB_TORCS_ROOT=DIR`` makes every search (these
+  and the robot API and plib headers) look only under DIR as if it were ``/``: an empty DIR
+  hides an installed TORCS (``.ci/run`` runs the TORCS tests once more so, to check that they
+  skip).
 * :func:`install_bridge` fetches the robot API headers if needed (``torcs/get-headers.sh``),
   builds the module with ``make`` and installs it where TORCS looks for drivers.
 * :func:`write_race_xml` writes a race file from ``torcs/race.xml.in``.
@@ -30,6 +33,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 
+from kerb.errors import KerbError
+from kerb.sim.torcs_xml import TORCS_ROOT_ENV
+
 MODULE = "kerb_scr"
 """The robot module's name: ``drivers/kerb_scr/kerb_scr.so``."""
 DEFAULT_PORT = 3001
@@ -43,11 +49,14 @@ DEFAULT_RACES = 1000
 _LAUNCHERS = ("/usr/games/torcs", "/usr/local/games/torcs", "/usr/bin/torcs")
 _LIB_DIRS = ("/usr/lib/x86_64-linux-gnu/torcs", "/usr/lib/torcs", "/usr/local/lib/torcs")
 _DATA_DIRS = ("/usr/share/games/torcs", "/usr/local/share/games/torcs", "/usr/share/torcs")
+_SYSTEM_INCLUDE = "/usr/local/include/torcs"
+"""Where the robot API headers go as root (shared by every checkout of the machine)."""
+_PLIB_HEADER = "/usr/include/plib/sg.h"
 _READY_LINE = "listening on UDP"
 """What the bridge prints once a car's socket is bound (its client's init then queues there)."""
 
 
-class TorcsError(RuntimeError):
+class TorcsError(KerbError, RuntimeError):
     """TORCS, the robot API headers or the bridge are missing, or TORCS did not start."""
 
 
@@ -86,19 +95,37 @@ class TorcsInstall:
         return out
 
 
+def torcs_root() -> Path | None:
+    """``$KERB_TORCS_ROOT``: the directory every TORCS search treats as ``/`` (None: unset)."""
+    root = os.environ.get(TORCS_ROOT_ENV)
+    return Path(root) if root else None
+
+
+def rooted(path: str) -> str:
+    """A standard location, under ``$KERB_TORCS_ROOT`` when that is set."""
+    root = torcs_root()
+    return str(root / path.lstrip("/")) if root is not None else path
+
+
 def find_torcs() -> TorcsInstall:
     """The installed TORCS (``KERB_TORCS_LAUNCHER``, ``KERB_TORCS_LIBDIR``, ``KERB_TORCS_DATADIR``
-    override the search); raises :class:`TorcsError` naming what is missing."""
+    override the search; ``KERB_TORCS_ROOT`` moves the standard locations under it and skips
+    ``$PATH``); raises :class:`TorcsError` naming what is missing."""
+    on_path = shutil.which("torcs") if torcs_root() is None else None
     launcher = _first(
-        [os.environ.get("KERB_TORCS_LAUNCHER"), shutil.which("torcs"), *_LAUNCHERS],
+        [os.environ.get("KERB_TORCS_LAUNCHER"), on_path, *map(rooted, _LAUNCHERS)],
         lambda p: p.is_file() and os.access(p, os.X_OK),
     )
     lib_dir = _first(
-        [os.environ.get("KERB_TORCS_LIBDIR"), *_LIB_DIRS, *_globbed("/usr/lib/*/torcs")],
+        [
+            os.environ.get("KERB_TORCS_LIBDIR"),
+            *map(rooted, _LIB_DIRS),
+            *_globbed(rooted("/usr/lib/*/torcs")),
+        ],
         lambda p: (p / "torcs-bin").is_file(),
     )
     data_dir = _first(
-        [os.environ.get("KERB_TORCS_DATADIR"), *_DATA_DIRS],
+        [os.environ.get("KERB_TORCS_DATADIR"), *map(rooted, _DATA_DIRS)],
         lambda p: (p / "tracks").is_dir() and (p / "cars").is_dir(),
     )
     missing = [
@@ -111,8 +138,10 @@ def find_torcs() -> TorcsInstall:
         if found is None
     ]
     if missing:
+        root = torcs_root()
+        where = f" under {TORCS_ROOT_ENV}={root}" if root is not None else ""
         raise TorcsError(
-            f"TORCS is not installed (not found: {', '.join(missing)}): "
+            f"TORCS is not installed (not found{where}: {', '.join(missing)}): "
             "apt-get install torcs (Debian's torcs 1.3.7 and torcs-data)"
         )
     assert launcher and lib_dir and data_dir
@@ -127,6 +156,7 @@ def _first(candidates: Sequence[str | None], ok) -> Path | None:  # noqa: ANN001
 
 
 def _globbed(pattern: str) -> list[str]:
+    """Absolute paths matching an absolute glob pattern, sorted."""
     return sorted(str(p) for p in Path("/").glob(pattern.lstrip("/")))
 
 
@@ -146,13 +176,19 @@ def source_dir() -> Path:
 
 def default_include_dir(src: Path) -> Path:
     """Where the robot API headers go: ``TORCS_INCLUDE``, else /usr/local/include/torcs as root
-    (shared by every checkout of the machine), else ``torcs/build/include``."""
+    (shared by every checkout of the machine) or under ``KERB_TORCS_ROOT`` when that is set,
+    else ``torcs/build/include``."""
     env = os.environ.get("TORCS_INCLUDE")
     if env:
         return Path(env)
-    if os.geteuid() == 0:
-        return Path("/usr/local/include/torcs")
+    if os.geteuid() == 0 or torcs_root() is not None:
+        return Path(rooted(_SYSTEM_INCLUDE))
     return src / "build" / "include"
+
+
+def plib_present() -> bool:
+    """True when plib's ``sg.h`` (which TORCS's ``car.h`` includes) is installed."""
+    return Path(rooted(_PLIB_HEADER)).is_file()
 
 
 def headers_present(include_dir: Path) -> bool:
@@ -209,7 +245,7 @@ def install_bridge(
     for tool in ("make", "g++"):
         if shutil.which(tool) is None:
             raise TorcsError(f"{tool} not found: apt-get install build-essential")
-    if not Path("/usr/include/plib/sg.h").is_file():
+    if not plib_present():
         raise TorcsError(
             "the plib headers (car.h needs <plib/sg.h>) are missing: apt-get install libplib-dev"
         )
@@ -339,8 +375,23 @@ class HeadlessRace:
         env: Mapping[str, str] | None = None,
         verbose: bool = False,
     ) -> None:
+        # Argument errors first, before anything looks for TORCS (start() does that).
         if not 1 <= port <= 65535 - MAX_CARS:
             raise ValueError(f"port must be in 1..{65535 - MAX_CARS}, got {port}")
+        if laps < 1:
+            raise ValueError(f"laps must be >= 1, got {laps}")
+        if not 1 <= cars <= MAX_CARS:
+            raise ValueError(f"cars must be in 1..{MAX_CARS}, got {cars}")
+        if races < 1:
+            raise ValueError(f"races (restarts + 1) must be >= 1, got {races}")
+        if timeout_ms is not None and timeout_ms < 0:
+            raise ValueError(
+                f"timeout_ms must be >= 0 or None (wait for every answer), got {timeout_ms}"
+            )
+        if not idle_exit_s >= 0:
+            raise ValueError(f"idle_exit_s must be >= 0 s (0: never), got {idle_exit_s}")
+        if not track or any(c in track for c in '<>&"/'):
+            raise ValueError(f"bad track name {track!r}")
         self.track = track
         self.laps = laps
         self.port = port

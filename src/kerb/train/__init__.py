@@ -1,6 +1,6 @@
 """Training: the loop, its config, logging, checkpoints, evaluation and learning curves.
 
-``train(cfg, agent_overrides, out_dir)`` fills a run directory::
+``train(cfg, agent, out_dir)`` fills a run directory::
 
     config.yaml                train config + agent config (read back by resume, eval, render)
     metrics.jsonl              one JSON object per logged step (charts/, losses/, eval/ keys)
@@ -19,7 +19,7 @@ _LAZY = {
     "split_overrides": "kerb.train.config",
     "make_train_config": "kerb.train.config",
     "read_run_config": "kerb.train.config",
-    "default_steps": "kerb.train.config",
+    "make_run_config": "kerb.train.config",
     "train": "kerb.train.loop",
     "evaluate": "kerb.train.evaluate",
     "load_agent": "kerb.train.evaluate",

@@ -33,10 +33,13 @@ import numpy as np
 import torch
 
 from kerb.agents.base import Agent
+from kerb.errors import KerbError
 from kerb.fileio import atomic_write_text
 
 CHECKPOINTS_DIR = "checkpoints"
 LATEST_FILE = "latest"
+AUTO_NAME = "auto"
+"""The checkpoint a run is judged by: ``best`` where it kept one, else ``latest``."""
 BEST_NAME = "best"
 """Pointer file naming the checkpoint of the best evaluation so far (no replay memory)."""
 BEST_PREFIX = "best-"
@@ -49,7 +52,7 @@ _NAME = re.compile(r"^step_(\d{9,})$")
 _TMP_PREFIX = ".tmp-"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(KerbError, ValueError):
     """A checkpoint that is missing, corrupt, truncated or does not fit the run."""
 
 
@@ -355,9 +358,12 @@ def _read_latest_name(root: Path) -> str | None:
 
 
 def resolve_checkpoint(run_dir: str | Path, checkpoint: str | int = "latest") -> Path:
-    """The directory of ``checkpoint``: ``"latest"``, a step number, a ``step_...`` name or a
-    path; CheckpointError naming what is missing."""
+    """The directory of ``checkpoint``: ``"latest"``, ``"best"``, ``"auto"`` (the best when the
+    run kept one, as its validation picked it, else the latest), a step number, a ``step_...``
+    name or a path; CheckpointError naming what is missing."""
     root = checkpoints_dir(run_dir)
+    if checkpoint == AUTO_NAME:
+        checkpoint = BEST_NAME if _read_pointer(root, BEST_NAME) is not None else "latest"
     if checkpoint == BEST_NAME:
         name = _read_pointer(root, BEST_NAME)
         if name is None:

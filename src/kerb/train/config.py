@@ -1,77 +1,62 @@
-"""Run configuration: :class:`TrainConfig`, ``key=value`` overrides, ``config.yaml`` and the agent
-it describes.
+"""Run configuration: :class:`TrainConfig` (the loop), the env's keywords and the agent's
+config, from ``key=value`` overrides, and ``config.yaml``.
 
-Overrides on the command line are split three ways: ``env.KEY=VALUE`` goes to the environment
-(:class:`kerb.envs.core.TaskConfig` keywords), a key naming a :class:`TrainConfig` field goes to
-the loop, and everything else is handed, still as strings, to the agent registry.
+Every value goes through the one parser of :mod:`kerb.typed_config`. Overrides are split
+three ways: ``env.KEY=VALUE`` goes to the environment (:class:`kerb.envs.core.TaskConfig`
+fields), a key naming a :class:`TrainConfig` field to the loop, and every other key to the
+agent's config class, which ``--algo`` fixes. ``config.yaml`` holds all three as typed plain
+data and reads back to equal configs.
 """
 
 from __future__ import annotations
 
 import math
-import types
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, fields, is_dataclass, replace
-from enum import Enum
-from functools import cache
+import sys
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
-from typing import Any, Union, get_args, get_origin, get_type_hints
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import yaml
 
 from kerb.agents.base import Agent
+from kerb.errors import ConfigError, RunDirError
 from kerb.fileio import atomic_write_text
 from kerb.sim.layouts import HELD_OUT_TRACK
+from kerb.typed_config import (
+    build,
+    field_types,
+    split_pairs,
+    to_plain,
+    typed_overrides,
+    validate,
+)
+
+__all__ = [
+    "CONFIG_FILE",
+    "ConfigError",
+    "RunConfig",
+    "TrainConfig",
+    "action_tiling",
+    "build_agent",
+    "make_agent_config",
+    "make_run_config",
+    "make_train_config",
+    "read_run_config",
+    "seed_everything",
+    "split_overrides",
+    "to_plain",
+    "with_steps",
+    "write_run_config",
+]
 
 CONFIG_FILE = "config.yaml"
 ENV_PREFIX = "env."
-
-DEFAULT_STEPS: dict[str, dict[str, int]] = {
-    "dqn": {
-        "kerb/LaneKeeping-v0": 780_000,
-        "kerb/LaneKeepingPixels-v0": 500_000,
-        "kerb/Traffic-v0": 500_000,
-        "kerb/LaneKeepingFlicker-v0": 500_000,
-    },
-    "drqn": {
-        "kerb/LaneKeeping-v0": 400_000,
-        "kerb/LaneKeepingPixels-v0": 400_000,
-        "kerb/Traffic-v0": 400_000,
-        "kerb/LaneKeepingFlicker-v0": 400_000,
-    },
-    "darqn": {
-        "kerb/LaneKeeping-v0": 400_000,
-        "kerb/LaneKeepingPixels-v0": 400_000,
-        "kerb/Traffic-v0": 400_000,
-        "kerb/LaneKeepingFlicker-v0": 400_000,
-    },
-    "dagger": {
-        "kerb/LaneKeeping-v0": 160_000,
-        "kerb/LaneKeepingPixels-v0": 160_000,
-        "kerb/Traffic-v0": 160_000,
-        "kerb/LaneKeepingFlicker-v0": 160_000,
-    },
-    "bc": {
-        "kerb/LaneKeeping-v0": 160_000,
-        "kerb/LaneKeepingPixels-v0": 160_000,
-        "kerb/Traffic-v0": 160_000,
-        "kerb/LaneKeepingFlicker-v0": 160_000,
-    },
-    "ddac": {
-        "kerb/LaneKeeping-v0": 450_000,
-        "kerb/LaneKeepingPixels-v0": 400_000,
-        "kerb/Traffic-v0": 400_000,
-        "kerb/LaneKeepingFlicker-v0": 400_000,
-    },
-}
-"""Default training budget [env steps] of ``kerb train`` without ``--steps``, per algorithm and
-env id: for lane keeping the budgets of the measured benchmarks (README, "Learning to drive")."""
-
-
-class ConfigError(ValueError):
-    """A malformed override, an unknown key or an unreadable ``config.yaml``."""
+CONFIG_FORMAT = 2
+"""Layout of ``config.yaml``: 2 holds the agent's whole typed config (``agent``); files
+without ``config_format`` (kerb 0.1.0) held its overrides as strings beside it."""
 
 
 @dataclass(frozen=True)
@@ -143,149 +128,8 @@ class TrainConfig:
         return dict(self.env_kwargs)
 
 
-TRAIN_KEYS = frozenset(f.name for f in fields(TrainConfig)) - {"env_kwargs"}
+TRAIN_KEYS = frozenset(f.name for f in fields(TrainConfig)) - {"env_kwargs", "algo", "env_id"}
 """Override keys that go to :class:`TrainConfig`."""
-
-
-# --- values -------------------------------------------------------------------------------
-
-
-@cache
-def _hints(cls: type) -> dict[str, Any]:
-    return get_type_hints(cls)
-
-
-def _is_union(hint: Any) -> bool:
-    return get_origin(hint) in (Union, types.UnionType)
-
-
-_TRUE = {"true", "yes", "on", "1"}
-_FALSE = {"false", "no", "off", "0"}
-_NONE = {"none", "null", "~"}
-
-
-def parse_value(text: str, hint: Any) -> Any:
-    """``text`` from a ``key=value`` override as a value of type ``hint`` (ValueError if not)."""
-    if _is_union(hint):
-        args = get_args(hint)
-        if type(None) in args and text.strip().lower() in _NONE:
-            return None
-        errors = []
-        for arg in sorted((a for a in args if a is not type(None)), key=lambda a: a is str):
-            try:
-                return parse_value(text, arg)
-            except ValueError as err:
-                errors.append(str(err))
-        raise ValueError("; ".join(errors))
-    if hint is bool:
-        low = text.strip().lower()
-        if low in _TRUE:
-            return True
-        if low in _FALSE:
-            return False
-        raise ValueError(f"expected true or false, got {text!r}")
-    if hint is int:
-        try:
-            return int(text.replace("_", ""))
-        except ValueError:
-            as_float = float(text)
-            if as_float.is_integer():
-                return int(as_float)
-            raise ValueError(f"expected an integer, got {text!r}") from None
-    if hint is float:
-        try:
-            return float(text)
-        except ValueError:
-            raise ValueError(f"expected a number, got {text!r}") from None
-    if hint is str:
-        return text
-    try:
-        loaded = yaml.safe_load(text)
-    except yaml.YAMLError as err:
-        raise ValueError(f"cannot read {text!r} as YAML: {err}") from None
-    return coerce(loaded, hint)
-
-
-def coerce(obj: Any, hint: Any) -> Any:
-    """A YAML-loaded ``obj`` checked against and converted to type ``hint`` (lists become
-    tuples, a mapping becomes (key, value) pairs where pairs are expected)."""
-    if hint is Any:
-        return _freeze(obj)
-    if _is_union(hint):
-        args = get_args(hint)
-        if obj is None and type(None) in args:
-            return None
-        errors = []
-        for arg in (a for a in args if a is not type(None)):
-            try:
-                return coerce(obj, arg)
-            except ValueError as err:
-                errors.append(str(err))
-        raise ValueError("; ".join(errors))
-    origin = get_origin(hint)
-    if origin in (tuple, list, Sequence):
-        args = get_args(hint)
-        if isinstance(obj, Mapping):
-            obj = list(obj.items())
-        if isinstance(obj, str) or not isinstance(obj, Sequence):
-            raise ValueError(f"expected a list, got {obj!r}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            items = tuple(coerce(x, args[0]) for x in obj)
-        elif args:
-            if len(args) != len(obj):
-                raise ValueError(f"expected {len(args)} items, got {obj!r}")
-            items = tuple(coerce(x, a) for x, a in zip(obj, args, strict=True))
-        else:
-            items = tuple(_freeze(x) for x in obj)
-        return items if origin is not list else list(items)
-    if hint is bool:
-        if isinstance(obj, bool):
-            return obj
-        raise ValueError(f"expected true or false, got {obj!r}")
-    if hint is int:
-        if isinstance(obj, int) and not isinstance(obj, bool):
-            return obj
-        if isinstance(obj, float) and obj.is_integer():
-            return int(obj)
-        raise ValueError(f"expected an integer, got {obj!r}")
-    if hint is float:
-        if isinstance(obj, int | float) and not isinstance(obj, bool):
-            return float(obj)
-        raise ValueError(f"expected a number, got {obj!r}")
-    if hint is str:
-        if isinstance(obj, str):
-            return obj
-        if isinstance(obj, int | float) and not isinstance(obj, bool):
-            return str(obj)
-        raise ValueError(f"expected a string, got {obj!r}")
-    return _freeze(obj)
-
-
-def _freeze(obj: Any) -> Any:
-    if isinstance(obj, list | tuple):
-        return tuple(_freeze(x) for x in obj)
-    if isinstance(obj, Mapping):
-        return tuple((str(k), _freeze(v)) for k, v in obj.items())
-    return obj
-
-
-def to_plain(obj: Any) -> Any:
-    """``obj`` (dataclasses, tuples, enums, paths, numpy scalars) as plain YAML/JSON data."""
-    if is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: to_plain(getattr(obj, f.name)) for f in fields(obj)}
-    if isinstance(obj, Mapping):
-        return {str(k): to_plain(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [to_plain(x) for x in obj]
-    if isinstance(obj, Enum):
-        return to_plain(obj.value)
-    if isinstance(obj, Path):
-        return str(obj)
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if obj is None or isinstance(obj, bool | int | float | str):
-        return obj
-    raise ConfigError(f"cannot write {type(obj).__name__} value {obj!r} to {CONFIG_FILE}")
 
 
 # --- environment keywords -----------------------------------------------------------------
@@ -297,188 +141,109 @@ def _task_config_cls() -> type:
     return TaskConfig
 
 
-def env_spec_kwargs(env_id: str) -> dict[str, Any]:
-    """The keywords a registered kerb env id fixes (e.g. ``pixels=True``)."""
+def kerb_env_ids() -> list[str]:
+    """The registered kerb env ids."""
     import kerb  # noqa: F401  (registers the ids)
 
-    try:
-        spec = gym.spec(env_id)
-    except gym.error.Error as err:
-        kerb_ids = sorted(i for i in gym.registry if i.startswith("kerb/"))
-        raise ConfigError(f"unknown env id {env_id!r}; kerb ids: {', '.join(kerb_ids)}") from err
-    if not spec.id.startswith("kerb/"):
-        raise ConfigError(f"kerb trains on kerb envs only, got {env_id!r}")
-    return dict(spec.kwargs)
+    return sorted(i for i in gym.registry if i.startswith("kerb/"))
 
 
-def check_env_kwargs(env_id: str, env_kwargs: Mapping[str, Any]) -> None:
-    """Raise ConfigError naming unknown or malformed env keywords of ``env_id`` (a one-env
-    vector env is built to check them all, the track included)."""
+def env_spec_kwargs(env_id: str) -> dict[str, Any]:
+    """The keywords a registered kerb env id fixes (e.g. ``pixels=True``); ConfigError naming
+    the registered ids for an unknown one."""
+    ids = kerb_env_ids()
+    if env_id not in ids:
+        raise ConfigError(f"unknown env id {env_id!r}; the kerb env ids: {', '.join(ids)}")
+    return dict(gym.spec(env_id).kwargs)
+
+
+def typed_env_kwargs(
+    env_id: str, env: Mapping[str, Any], base: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
+    """``env.KEY`` values (texts or values) over ``base`` values, typed as the env's fields
+    and checked together with the keywords ``env_id`` fixes; a setting they force
+    (:meth:`kerb.envs.core.TaskConfig.implied`) is applied unless ``env`` sets it. A one-env
+    vector env is built to check the track too."""
     import kerb
     from kerb.sim.track import TrackError
 
-    merged = {**env_spec_kwargs(env_id), **env_kwargs}
+    cls = _task_config_cls()
+    spec = env_spec_kwargs(env_id)
+    texts = {k: v for k, v in env.items() if isinstance(v, str)}
+    values = {k: v for k, v in env.items() if not isinstance(v, str)}
+    base_texts = {k: v for k, v in (base or {}).items() if isinstance(v, str)}
+    base_values = {k: v for k, v in (base or {}).items() if not isinstance(v, str)}
+    user = {**to_plain(values), **typed_overrides(cls, texts, "env")}
+    given = {**to_plain(base_values), **typed_overrides(cls, base_texts, "env"), **user}
+    where = f"env ({env_id})"
+    forced = cls.implied({**to_plain(cls()), **to_plain(spec), **given})
+    for key, (value, reason) in forced.items():
+        if key in user and to_plain(user[key]) != to_plain(value):
+            raise ConfigError(f"{where}: {key}={user[key]!r} contradicts {reason}")
+        if key not in user:
+            print(f"kerb: {key}={value!r}: {reason}", file=sys.stderr)
+        given[key] = value
+    task = validate(cls, {**to_plain(spec), **to_plain(given)}, where)
+    typed = {k: getattr(task, k) for k in given}
     try:
-        _task_config_cls().from_kwargs(**merged)
-        kerb.make_vec(env_id, 1, **env_kwargs).close()
+        kerb.make_vec(env_id, 1, **typed).close()
     except (TypeError, ValueError, TrackError) as err:
         raise ConfigError(f"env options of {env_id}: {err}") from None
-
-
-def parse_env_value(key: str, text: str) -> Any:
-    """The value of an ``env.KEY=VALUE`` override, typed by the env option ``key``."""
-    cls = _task_config_cls()
-    hints = _hints(cls)
-    if key not in hints:
-        raise ConfigError(
-            f"unknown env option {key!r} (in env.{key}=...); "
-            f"env options: {', '.join(sorted(hints))}"
-        )
-    try:
-        return parse_value(text, hints[key])
-    except ValueError as err:
-        raise ConfigError(f"env.{key}={text}: {err}") from None
+    return typed
 
 
 # --- overrides ----------------------------------------------------------------------------
 
 
 def split_overrides(
-    pairs: Sequence[str],
-) -> tuple[dict[str, Any], dict[str, Any], dict[str, str]]:
-    """Split ``key=value`` strings into (train fields, env keywords, agent overrides).
-
-    Train fields and env keywords come back typed; agent overrides stay strings for the agent
-    registry to parse. A key given twice, a missing ``=`` or an unknown env option is an error.
-    """
-    train: dict[str, Any] = {}
-    env: dict[str, Any] = {}
+    pairs: Sequence[str] | Mapping[str, str],
+) -> tuple[dict[str, str], dict[str, str], dict[str, str]]:
+    """Split ``key=value`` strings into (train, env, agent) texts, each still a string for
+    the typing step that knows its class. A key given twice or a missing ``=`` is an error."""
+    texts = dict(pairs) if isinstance(pairs, Mapping) else split_pairs(pairs)
+    train: dict[str, str] = {}
+    env: dict[str, str] = {}
     agent: dict[str, str] = {}
-    seen: set[str] = set()
-    hints = _hints(TrainConfig)
-    for pair in pairs:
-        key, sep, text = pair.partition("=")
-        key = key.strip()
-        if not sep or not key:
-            raise ConfigError(f"override {pair!r} is not of the form key=value")
-        if key in seen:
-            raise ConfigError(f"override key {key!r} is given twice")
-        seen.add(key)
+    for key, text in texts.items():
         if key.startswith(ENV_PREFIX):
-            name = key[len(ENV_PREFIX) :]
-            env[name] = parse_env_value(name, text)
-        elif key == "env_kwargs":
-            raise ConfigError("set env options one by one with env.KEY=VALUE, not env_kwargs=")
+            env[key[len(ENV_PREFIX) :]] = text
+        elif key in ("env_kwargs", "env_id", "algo"):
+            hint = {"env_kwargs": "env.KEY=VALUE", "env_id": "--env", "algo": "--algo"}[key]
+            raise ConfigError(f"set {key} with {hint}, not {key}=")
         elif key in TRAIN_KEYS:
-            try:
-                train[key] = parse_value(text, hints[key])
-            except ValueError as err:
-                raise ConfigError(f"{key}={text}: {err}") from None
+            train[key] = text
         else:
             agent[key] = text
     return train, env, agent
 
 
 def make_train_config(
-    algo: str, env_id: str, train: Mapping[str, Any], env: Mapping[str, Any]
+    algo: str,
+    env_id: str,
+    train: Mapping[str, Any],
+    env: Mapping[str, Any],
+    env_base: Mapping[str, Any] | None = None,
 ) -> TrainConfig:
-    """A checked :class:`TrainConfig` from typed train fields and env keywords."""
-    check_env_kwargs(env_id, env)
-    fields_ = {"algo": algo, "env_id": env_id, **train}
-    fields_["env_kwargs"] = tuple(sorted(env.items()))
-    try:
-        return TrainConfig(**fields_)
-    except TypeError as err:
-        raise ConfigError(str(err)) from None
-
-
-def default_steps(algo: str, env_id: str) -> int:
-    """The default budget of ``algo`` on ``env_id`` (``DEFAULT_STEPS``), or ConfigError."""
-    table = DEFAULT_STEPS.get(algo, {})
-    if env_id not in table:
-        raise ConfigError(f"no default step budget for --algo {algo} on {env_id}; pass --steps N")
-    return table[env_id]
-
-
-# --- config.yaml --------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class RunConfig:
-    """What ``config.yaml`` holds."""
-
-    train: TrainConfig
-    """The loop's config."""
-    agent_overrides: dict[str, str]
-    """The agent overrides as given (the registry rebuilds the agent config from them)."""
-    agent: dict[str, Any]
-    """The agent config the overrides gave, as plain data (for reading and for checks)."""
-
-
-def write_run_config(
-    run_dir: str | Path,
-    cfg: TrainConfig,
-    agent_overrides: Mapping[str, str],
-    agent_config: Any,
-) -> Path:
-    """Write ``config.yaml`` (train config + agent config as plain YAML) atomically."""
-    import kerb
-
-    train = to_plain(cfg)
-    train["env_kwargs"] = {k: to_plain(v) for k, v in cfg.env_kwargs}
-    doc = {
-        "kerb_version": kerb.__version__,
-        "train": train,
-        "agent_overrides": dict(agent_overrides),
-        "agent": to_plain(agent_config) if agent_config is not None else {},
-    }
-    text = "# kerb run: kerb train --resume DIR, kerb eval DIR and kerb render DIR read this.\n"
-    text += yaml.safe_dump(doc, sort_keys=False, default_flow_style=False)
-    return atomic_write_text(Path(run_dir) / CONFIG_FILE, text)
-
-
-def read_run_config(run_dir: str | Path) -> RunConfig:
-    """Read ``config.yaml`` of a run directory (FileNotFoundError / ConfigError if unusable)."""
-    path = Path(run_dir) / CONFIG_FILE
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} does not exist: {run_dir} is not a kerb run directory")
-    try:
-        doc = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as err:
-        raise ConfigError(f"{path} is not valid YAML: {err}") from None
-    if not isinstance(doc, dict) or not isinstance(doc.get("train"), dict):
-        raise ConfigError(f"{path} has no 'train' section")
-    raw = dict(doc["train"])
-    hints = _hints(TrainConfig)
-    names = {f.name for f in fields(TrainConfig)}
-    unknown = sorted(set(raw) - names)
+    """A checked :class:`TrainConfig` from train fields and env keywords (over ``env_base``
+    ones, see :func:`typed_env_kwargs`), each given as text (``"8"``) or as a value (``8``)."""
+    env_kwargs = typed_env_kwargs(env_id, env, env_base)
+    texts = {k: v for k, v in train.items() if isinstance(v, str)}
+    values = {k: v for k, v in train.items() if not isinstance(v, str)}
+    unknown = sorted(set(train) - TRAIN_KEYS)
     if unknown:
-        raise ConfigError(f"{path}: unknown train key(s) {', '.join(unknown)}")
-    env_raw = raw.pop("env_kwargs", None) or {}
-    if not isinstance(env_raw, dict):
-        raise ConfigError(f"{path}: train.env_kwargs must be a mapping, got {env_raw!r}")
-    typed: dict[str, Any] = {}
-    try:
-        for key, value in raw.items():
-            typed[key] = coerce(value, hints[key])
-        env_hints = _hints(_task_config_cls())
-        env = {
-            k: coerce(v, env_hints[k]) if k in env_hints else _freeze(v) for k, v in env_raw.items()
-        }
-    except ValueError as err:
-        raise ConfigError(f"{path}: {err}") from None
-    if "algo" not in typed:
-        raise ConfigError(f"{path}: train.algo is missing")
-    try:
-        cfg = make_train_config(typed.pop("algo"), typed.pop("env_id", "kerb/LaneKeeping-v0"),
-                                typed, env)  # fmt: skip
-    except ConfigError as err:
-        raise ConfigError(f"{path}: {err}") from None
-    overrides = doc.get("agent_overrides") or {}
-    agent = doc.get("agent") or {}
-    if not isinstance(overrides, dict) or not isinstance(agent, dict):
-        raise ConfigError(f"{path}: agent_overrides and agent must be mappings")
-    return RunConfig(cfg, {str(k): str(v) for k, v in overrides.items()}, agent)
+        raise ConfigError(
+            f"unknown train option(s) {', '.join(unknown)}; "
+            f"options: {', '.join(sorted(TRAIN_KEYS))}"
+        )
+    plain = {**to_plain(values), **typed_overrides(TrainConfig, texts, "train")}
+    plain.update(
+        algo=algo,
+        env_id=env_id,
+        env_kwargs=[[k, to_plain(v)] for k, v in sorted(env_kwargs.items())],
+    )
+    cfg = validate(TrainConfig, plain, "train")
+    # The env values keep the types the env's fields gave them (tuples, not lists).
+    return replace(cfg, env_kwargs=tuple(sorted(env_kwargs.items())))
 
 
 def with_steps(cfg: TrainConfig, steps: int) -> TrainConfig:
@@ -488,22 +253,163 @@ def with_steps(cfg: TrainConfig, steps: int) -> TrainConfig:
 
 # --- agents -------------------------------------------------------------------------------
 
-AgentFactory = Callable[[str, gym.Space, gym.Space, int, dict[str, str]], Agent]
-"""Builds an agent: (algo, single obs space, single action space, num_envs, overrides) -> agent.
-The default is :func:`kerb.agents.registry.make_agent`."""
+
+def agent_config_class(algo: str) -> type:
+    """The config class of ``algo`` (ConfigError naming the known algorithms)."""
+    from kerb.agents.registry import ALGOS
+
+    if algo not in ALGOS:
+        raise ConfigError(f"unknown algorithm {algo!r}; choose one of {', '.join(sorted(ALGOS))}")
+    return ALGOS[algo][0]
 
 
-def registry_factory(
+def make_agent_config(
     algo: str,
-    obs_space: gym.Space,
-    action_space: gym.Space,
-    num_envs: int,
-    overrides: dict[str, str],
-) -> Agent:
-    """:func:`kerb.agents.registry.make_agent` (imported on first use)."""
-    from kerb.agents.registry import make_agent
+    overrides: Mapping[str, Any] | None = None,
+    *,
+    base: Mapping[str, Any] | None = None,
+    seed: int | None = None,
+) -> tuple[Any, list[str]]:
+    """The agent config of ``algo``: its defaults, then ``base`` (plain values, e.g. a tuned
+    default), then ``overrides`` (texts or values, dotted keys for nested configs); a config
+    with a ``seed`` field takes ``seed`` unless one is given. Returns (config, notes on the
+    settings other ones forced)."""
+    cls = agent_config_class(algo)
+    texts = {k: v for k, v in (overrides or {}).items() if isinstance(v, str)}
+    values = to_plain({k: v for k, v in (overrides or {}).items() if not isinstance(v, str)})
+    merged_base = {**(base or {}), **values}
+    if (
+        seed is not None
+        and "seed" in field_types(cls)
+        and "seed" not in texts
+        and "seed" not in values
+    ):
+        merged_base["seed"] = seed
+    return build(cls, texts, base=merged_base, where=algo)
 
-    return make_agent(algo, obs_space, action_space, num_envs, overrides)
+
+@dataclass(frozen=True)
+class RunConfig:
+    """What a run is: the loop's config and the agent's (``config.yaml`` holds both)."""
+
+    train: TrainConfig
+    """The loop's config."""
+    agent: Any
+    """The agent's frozen config (its class is the registry's for ``train.algo``)."""
+    notes: tuple[str, ...] = ()
+    """Settings forced by others when the run was configured (also logged)."""
+
+
+def make_run_config(
+    algo: str,
+    env_id: str,
+    overrides: Sequence[str] | Mapping[str, str] = (),
+    *,
+    base: Mapping[str, Any] | None = None,
+) -> RunConfig:
+    """A run from ``key=value`` overrides on top of ``base``: a plain mapping with optional
+    ``train``, ``env`` and ``agent`` sections (a tuned default). Train and env keys merge key
+    by key; agent keys go through :func:`make_agent_config`."""
+    base = dict(base or {})
+    unknown = sorted(set(base) - {"train", "env", "agent", "steps"})
+    if unknown:
+        raise ConfigError(f"unknown section(s) {', '.join(unknown)} in a run's base config")
+    train_t, env_t, agent_t = split_overrides(overrides)
+    train = {**dict(base.get("train") or {}), **train_t}
+    if "steps" in base and "steps" not in train:
+        train["steps"] = base["steps"]
+    cfg = make_train_config(algo, env_id, train, env_t, env_base=base.get("env"))
+    agent_base = dict(base.get("agent") or {})
+    if "obs_keys" in field_types(agent_config_class(algo)) and "obs_keys" not in agent_base:
+        agent_base["obs_keys"] = to_plain(env_obs_keys(cfg))
+    agent, notes = make_agent_config(algo, agent_t, base=agent_base, seed=cfg.seed)
+    return RunConfig(cfg, agent, tuple(notes))
+
+
+def env_obs_keys(cfg: TrainConfig) -> str | tuple[str, ...]:
+    """The observation layout of the run's env (its ``obs_keys``: a preset name or sensor
+    names), which the agent's networks read instead of guessing it from the vector's length."""
+    values = to_plain({**env_spec_kwargs(cfg.env_id), **cfg.env_options})
+    task = validate(_task_config_cls(), values, f"env ({cfg.env_id})")
+    return task.obs_keys
+
+
+# --- config.yaml --------------------------------------------------------------------------
+
+
+def write_run_config(run_dir: str | Path, run: RunConfig) -> Path:
+    """Write ``config.yaml`` (the train config and the agent's as typed plain YAML)
+    atomically."""
+    import kerb
+
+    train = to_plain(run.train)
+    train["env_kwargs"] = {k: to_plain(v) for k, v in run.train.env_kwargs}
+    doc = {
+        "kerb_version": kerb.__version__,
+        "config_format": CONFIG_FORMAT,
+        "train": train,
+        "agent": to_plain(run.agent) if run.agent is not None else {},
+    }
+    if run.notes:
+        doc["forced"] = list(run.notes)
+    text = "# kerb run: kerb train --resume DIR, kerb eval DIR and kerb render DIR read this.\n"
+    text += yaml.safe_dump(doc, sort_keys=False, default_flow_style=False)
+    return atomic_write_text(Path(run_dir) / CONFIG_FILE, text)
+
+
+def _migrate_agent(algo: str, agent: dict[str, Any], version: str) -> dict[str, Any]:
+    """The agent section of a ``config.yaml`` written by an earlier kerb, in today's layout:
+    DAgger and BC kept their regression network's fields flat (now ``regression``), IRL once
+    saved ``warm_start`` as a boolean."""
+    from kerb.agents.registry import migrate_agent_config
+
+    return migrate_agent_config(algo, agent, version)
+
+
+def read_run_config(run_dir: str | Path) -> RunConfig:
+    """Read ``config.yaml`` of a run directory (FileNotFoundError / ConfigError if unusable:
+    the message names the file, and the kerb version that wrote it when that version's
+    layout cannot be read)."""
+    path = Path(run_dir) / CONFIG_FILE
+    if not path.is_file():
+        raise RunDirError(f"{path} does not exist: {run_dir} is not a kerb run directory")
+    try:
+        doc = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{path} is not valid YAML: {err}") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("train"), dict):
+        raise ConfigError(f"{path} has no 'train' section")
+    version = str(doc.get("kerb_version", "unknown"))
+    layout = doc.get("config_format", 1)
+    if not isinstance(layout, int) or layout > CONFIG_FORMAT:
+        raise ConfigError(
+            f"{path} was written by kerb {version} (config format {layout}); this kerb reads "
+            f"formats up to {CONFIG_FORMAT}: upgrade kerb to use this run"
+        )
+    raw = dict(doc["train"])
+    env_raw = raw.pop("env_kwargs", None) or {}
+    if not isinstance(env_raw, dict):
+        raise ConfigError(f"{path}: train.env_kwargs must be a mapping, got {env_raw!r}")
+    if "algo" not in raw:
+        raise ConfigError(f"{path}: train.algo is missing")
+    algo = str(raw.pop("algo"))
+    env_id = str(raw.pop("env_id", "kerb/LaneKeeping-v0"))
+    agent_raw = doc.get("agent") or {}
+    if not isinstance(agent_raw, dict):
+        raise ConfigError(f"{path}: agent must be a mapping")
+    try:
+        cfg = make_train_config(algo, env_id, raw, env_raw)
+        if layout < CONFIG_FORMAT:
+            agent_raw = _migrate_agent(algo, dict(agent_raw), version)
+        agent = validate(agent_config_class(algo), agent_raw, algo)
+    except ConfigError as err:
+        written = f" (written by kerb {version})" if layout < CONFIG_FORMAT else ""
+        raise ConfigError(f"{path}{written}: {err}") from None
+    notes = tuple(str(n) for n in doc.get("forced") or ())
+    return RunConfig(cfg, agent, notes)
+
+
+# --- agents -------------------------------------------------------------------------------
 
 
 def seed_everything(seed: int) -> None:
@@ -517,30 +423,16 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def _registry_seed_field(algo: str) -> bool:
+def build_agent(cfg: TrainConfig, agent_config: Any, obs_space: gym.Space,
+                action_space: gym.Space, num_envs: int) -> Agent:  # fmt: skip
+    """The agent of a run: the global generators are seeded from ``cfg.seed`` first."""
     from kerb.agents.registry import ALGOS
 
-    entry = ALGOS.get(algo)
-    return entry is not None and "seed" in {f.name for f in fields(entry[0])}
-
-
-def build_agent(
-    cfg: TrainConfig,
-    overrides: Mapping[str, str],
-    obs_space: gym.Space,
-    action_space: gym.Space,
-    num_envs: int,
-    factory: AgentFactory | None = None,
-) -> Agent:
-    """The agent a run describes. The global generators are seeded from ``cfg.seed`` first, and
-    a registry agent whose config has a ``seed`` field gets ``cfg.seed`` unless overridden."""
-    opts = dict(overrides)
     seed_everything(cfg.seed)
-    if factory is None and "seed" not in opts and _registry_seed_field(cfg.algo):
-        opts["seed"] = str(cfg.seed)
-    agent = (factory or registry_factory)(cfg.algo, obs_space, action_space, num_envs, opts)
+    _, factory = ALGOS[cfg.algo]
+    agent = factory(obs_space, action_space, agent_config, num_envs)
     if not isinstance(agent, Agent):
-        raise ConfigError(f"{cfg.algo!r} built a {type(agent).__name__}, not a kerb Agent")
+        raise TypeError(f"{cfg.algo!r} built a {type(agent).__name__}, not a kerb Agent")
     return agent
 
 
@@ -551,29 +443,3 @@ def action_tiling(agent: Agent) -> Any:
 
     tiling = getattr(agent.config, "tiling", None)
     return tiling if tiling is not None else ActionTiling()
-
-
-def saved_agent_overrides(run: RunConfig) -> dict[str, Any]:
-    """Overrides that rebuild a saved run's agent config as it was: every field saved in
-    ``config.yaml`` (so a later change of kerb's defaults leaves the run's agent unchanged);
-    the run's own overrides when it saved no agent config."""
-    return dict(run.agent) if run.agent else dict(run.agent_overrides)
-
-
-def check_agent_config(run: RunConfig, agent: Agent, path: str | Path) -> None:
-    """ConfigError when the agent the overrides build now differs from the one saved. A field
-    the saved config lacks (added to kerb after the run was written) must hold its default."""
-    if not run.agent:
-        return
-    now = to_plain(agent.config) if agent.config is not None else {}
-    defaults = to_plain(type(agent.config)()) if agent.config is not None else {}
-    diffs = [
-        f"{k}: saved {run.agent.get(k, '(absent)')!r}, now {now.get(k)!r}"
-        for k in sorted(set(now) | set(run.agent))
-        if run.agent.get(k, defaults.get(k)) != now.get(k)
-    ]
-    if diffs:
-        raise ConfigError(
-            f"{Path(path) / CONFIG_FILE}: the agent config rebuilt from agent_overrides differs "
-            f"from the saved one ({'; '.join(diffs)})"
-        )

@@ -2,7 +2,7 @@
 
 Each episode is one single env (not a vector env) reset with ``seed + i``, driven with
 ``agent.act(obs, explore=False)`` until it ends (off the road, no progress, ``max_laps`` laps or
-the env's step limit). The metrics are those of DESIGN.md's ``kerb eval``.
+the env's step limit). The metrics are those of ``kerb eval`` (docs/design.md).
 """
 
 from __future__ import annotations
@@ -15,17 +15,15 @@ import gymnasium as gym
 import numpy as np
 
 from kerb.agents.base import Agent
+from kerb.errors import ConfigError
 from kerb.sim.layouts import HELD_OUT_TRACK
 from kerb.train.checkpoint import load_checkpoint, restore_agent
 from kerb.train.config import (
-    AgentFactory,
     TrainConfig,
     action_tiling,
     build_agent,
-    check_agent_config,
     env_spec_kwargs,
     read_run_config,
-    saved_agent_overrides,
 )
 
 METRIC_KEYS = (
@@ -42,9 +40,7 @@ METRIC_KEYS = (
 progress."""
 
 
-def _load(
-    run_dir: str | Path, checkpoint: str | int, factory: AgentFactory | None
-) -> tuple[Agent, TrainConfig, int]:
+def _load(run_dir: str | Path, checkpoint: str | int) -> tuple[Agent, TrainConfig, int]:
     import kerb
 
     run = read_run_config(run_dir)
@@ -54,10 +50,7 @@ def _load(
         obs_space, action_space = probe.single_observation_space, probe.single_action_space
     finally:
         probe.close()
-    agent = build_agent(
-        cfg, saved_agent_overrides(run), obs_space, action_space, cfg.num_envs, factory
-    )
-    check_agent_config(run, agent, run_dir)
+    agent = build_agent(cfg, run.agent, obs_space, action_space, cfg.num_envs)
     ckpt = load_checkpoint(run_dir, checkpoint, with_buffer=False)
     restore_agent(agent, ckpt, with_buffer=False)
     return agent, cfg, ckpt.step
@@ -66,13 +59,11 @@ def _load(
 def load_agent(
     run_dir: str | Path,
     checkpoint: str | int = "latest",
-    *,
-    factory: AgentFactory | None = None,
 ) -> tuple[Agent, TrainConfig]:
     """The agent of a run's checkpoint (built as in training, for ``num_envs`` sub-environments,
     without its replay memory) and the run's :class:`TrainConfig`. Evaluation calls
     ``act(obs, explore=False)`` on batches of one."""
-    agent, cfg, _ = _load(run_dir, checkpoint, factory)
+    agent, cfg, _ = _load(run_dir, checkpoint)
     return agent, cfg
 
 
@@ -119,7 +110,7 @@ def check_observations(agent: Agent, env: gym.Env, env_id: str | None) -> None:
     expected = getattr(agent, "obs_shape", None)
     got = tuple(env.observation_space.shape or ())
     if expected is not None and tuple(expected) != got:
-        raise ValueError(
+        raise ConfigError(
             f"the policy reads observations of shape {tuple(expected)}, but {env_id or 'the env'} "
             f"gives {got}: evaluate on the env it was trained on (or one with its observations)"
         )
@@ -135,7 +126,7 @@ def run_episode(
 ) -> tuple[dict[str, Any], list[np.ndarray]]:
     """Drive one deterministic episode; (per-episode record, frames every ``frame_every``).
     ``after_act(obs, base_env)`` runs after every decision, before the step."""
-    from kerb.drive import drive
+    from kerb.train.rollout import drive
 
     table = env.tiling.table if agent.discrete else None
     start_episodes = getattr(agent, "start_episodes", None)
@@ -177,13 +168,14 @@ def run_episode(
 
 
 def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
-    """The metrics of DESIGN.md over per-episode records (means over episodes).
+    """The metrics of ``kerb eval`` over per-episode records (means over episodes).
 
     Interaction with other cars is totalled over the episodes: ``distance_km`` (the sum of the
     episodes' ``distance_m``, net progress along the track centreline, 0 for an episode that
     ends behind its start), ``collisions`` (the sum
     of the episodes' control steps in contact with another car, see
-    :class:`kerb.drive.DriveRecord`) and ``collisions_per_km`` = collisions / distance_km, None
+    :class:`kerb.train.rollout.DriveRecord`) and ``collisions_per_km`` = collisions /
+    distance_km, None
     when the episodes made no net progress (distance_km <= 0); likewise ``collision_events``
     (contacts, each counted once however many steps it lasts) and ``collision_events_per_km``.
     """
@@ -221,7 +213,6 @@ def evaluate(
     checkpoint: str | int = "latest",
     env_kwargs: Mapping[str, Any] | None = None,
     env: gym.Env | None = None,
-    factory: AgentFactory | None = None,
     max_steps: int | None = None,
 ) -> dict[str, Any]:
     """Evaluate a run directory's checkpoint (or an agent) over ``episodes`` deterministic
@@ -239,7 +230,7 @@ def evaluate(
     """
     info: dict[str, Any] = {}
     if isinstance(source, str | Path):
-        agent, cfg, step = _load(source, checkpoint, factory)
+        agent, cfg, step = _load(source, checkpoint)
         env_id = env_id or cfg.env_id
         env_kwargs = cfg.env_options if env_kwargs is None else env_kwargs
         track = track or cfg.eval_track
@@ -293,7 +284,6 @@ def render_episode(
     frame_every: int = 4,
     fps: float = 12.0,
     attention: bool = False,
-    factory: AgentFactory | None = None,
 ) -> dict[str, Any]:
     """Drive one deterministic episode of a run's checkpoint and write it as a GIF (the env's
     ``rgb_array`` frames, every ``frame_every``-th step); the episode record plus ``out``.
@@ -302,7 +292,7 @@ def render_episode(
     from kerb.sim.render import write_gif
     from kerb.viz.attention import attention_frame, attention_layout
 
-    agent, cfg, step = _load(run_dir, checkpoint, factory)
+    agent, cfg, step = _load(run_dir, checkpoint)
     layout = attention_layout(agent) if attention else None
     overlays: list[np.ndarray] = []
     decisions = [0]

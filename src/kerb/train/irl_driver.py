@@ -19,87 +19,25 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-from kerb.agents.irl import ProjectionIRL
+from kerb.agents.irl import WARM_STARTS, IRLConfig, ProjectionIRL
 from kerb.envs.rewards import TERMS
 from kerb.fileio import atomic_write_text
 from kerb.train.checkpoint import CHECKPOINTS_DIR
-from kerb.train.config import TrainConfig, write_run_config
+from kerb.train.config import RunConfig, TrainConfig, write_run_config
+
+__all__ = ["CLONE_DIR", "IRL_FEATURES", "WARM_STARTS", "IRLConfig", "irl_train"]
 
 IRL_FEATURES = ("speed_along", "off_centre", "lateral_speed", "speed_limit", "off_track")
 """Reward terms the learnt reward weighs (the features phi)."""
 IRL_FILE = "irl.json"
 CLONE_DIR = "clone"
 """Run directory (under the IRL run's) of the demonstrator's clone for ``warm_start=clone``."""
-WARM_STARTS = ("none", "nearest", "clone")
-
-
-@dataclass(frozen=True)
-class IRLConfig:
-    """Options of ``kerb train --algo irl key=value`` (the solver is DDAC with its defaults)."""
-
-    seed: int = 0
-    """Seed of the initial random weights (the DDAC runs use the run's seed)."""
-    expert: str = "pcontroller"
-    """The demonstrator whose feature expectations the learnt reward must reproduce."""
-    iterations: int = 6
-    """Most RL problems solved (after the initial one)."""
-    iteration_steps: int = 200_000
-    """DDAC training budget per RL problem [env steps]."""
-    tolerance: float = 1.0
-    """Stop when the margin ||mu_E - mu_bar|| is below this (discounted feature sums)."""
-    gamma: float = 0.999
-    """Discount of the feature expectations (per 20 ms step: a 20 s horizon; at 0.99 the
-    first 2 s after the start, where every policy looks alike, dominate them)."""
-    rollout_steps: int = 3000
-    """Steps of each feature rollout (60 s; fewer if the car leaves the road)."""
-    tracks: tuple[str, ...] = ("training",)
-    """Tracks of the feature rollouts (from the start line)."""
-    warm_start: str = "clone"
-    """Where each RL problem's actor (and target actor) starts; the critics learn the new
-    reward from scratch. ``none``: a fresh DDAC; a reward whose progress weight is small can
-    then leave it standing still where driving pays more. ``nearest``: the policy nearest the
-    demonstrator so far. ``clone``: a clone of the demonstrator (DAgger, ``clone_rounds`` x
-    ``clone_round_steps`` labels, trained once into ``DIR/clone``), so that every problem
-    starts from the demonstrator's value under its reward and can only be driven up from
-    there, as the projection method's guarantee asks of the solver (measured: the only
-    setting whose policies were worth more than the demonstrator under their rewards, and the
-    smallest margins; README "Apprenticeship learning and IRL")."""
-    actor_warmup: int = 10_000
-    """With a warm start: DDAC critic steps before its first actor step (DDAC's
-    ``actor_warmup``), so that the actor does not follow an untrained critic away from where
-    it started."""
-    clone_rounds: int = 8
-    """DAgger rounds of the ``clone`` warm start."""
-    clone_round_steps: int = 20_000
-    """Env transitions per DAgger round of the ``clone`` warm start."""
-
-    def __post_init__(self) -> None:
-        if self.expert != "pcontroller":
-            raise ValueError(f"unknown expert {self.expert!r}; choose pcontroller")
-        if self.iterations < 1 or self.iteration_steps < 1 or self.rollout_steps < 1:
-            raise ValueError("iterations, iteration_steps and rollout_steps must be >= 1")
-        if not self.tolerance > 0 or not 0.0 < self.gamma <= 1.0:
-            raise ValueError(f"need tolerance > 0 and gamma in (0, 1], got {self.tolerance}, "
-                             f"{self.gamma}")  # fmt: skip
-        if not self.tracks:
-            raise ValueError("tracks needs at least one track")
-        # Run directories written before warm_start had choices saved it as a bool.
-        legacy = {"true": "nearest", "false": "none"}.get(str(self.warm_start).lower())
-        if legacy is not None:
-            object.__setattr__(self, "warm_start", legacy)
-        if self.warm_start not in WARM_STARTS:
-            raise ValueError(
-                f"warm_start must be one of {', '.join(WARM_STARTS)}, got {self.warm_start!r}"
-            )
-        if self.actor_warmup < 0 or self.clone_rounds < 2 or self.clone_round_steps < 1:
-            raise ValueError("need actor_warmup >= 0, clone_rounds >= 2, clone_round_steps >= 1")
 
 
 def reward_weights(w: np.ndarray) -> dict[str, float]:
@@ -168,26 +106,20 @@ def _nearest_run(log: dict[str, Any]) -> Path | None:
     return Path(min(done, key=lambda it: it["distance_to_expert"])["run_dir"])
 
 
-def warm_actor_factory(source: Path, seed: int, prefix: str = "actor") -> Any:
-    """An agent factory: the registry's DDAC (seeded with ``seed``, as without a factory) with
-    the actor and target actor set to the network ``prefix`` of ``source``'s latest checkpoint
-    (``actor`` of a DDAC run, ``model`` of a DAgger clone of the same widths); a resumed run
-    then loads its own checkpoint over them."""
+def warm_actor_init(source: Path, prefix: str = "actor") -> Any:
+    """An agent initialiser: sets a fresh DDAC's actor and target actor to the network
+    ``prefix`` of ``source``'s latest checkpoint (``actor`` of a DDAC run, ``model`` of a
+    DAgger clone of the same widths); a resumed run then loads its own checkpoint over them."""
     from kerb.agents.common import check_module_state
     from kerb.train.checkpoint import load_checkpoint
-    from kerb.train.config import registry_factory
 
-    def factory(algo: str, obs_space: Any, action_space: Any, num_envs: int,
-                overrides: dict[str, str]) -> Any:  # fmt: skip
+    def init(agent: Any) -> None:
         state = load_checkpoint(source, "latest", with_buffer=False).agent_state
-        opts = {"seed": str(seed), **overrides}
-        agent = registry_factory(algo, obs_space, action_space, num_envs, opts)
         for name in ("actor", "target_actor"):
             module = getattr(agent, name)
             module.load_state_dict(check_module_state(module, state, prefix))
-        return agent
 
-    return factory
+    return init
 
 
 def _train_clone(cfg: TrainConfig, irl: IRLConfig, root: Path, progress: bool) -> Path:
@@ -199,9 +131,9 @@ def _train_clone(cfg: TrainConfig, irl: IRLConfig, root: Path, progress: bool) -
     steps = irl.clone_rounds * irl.clone_round_steps
     options = {
         "expert": irl.expert,
-        "rounds": str(irl.clone_rounds),
-        "round_steps": str(irl.clone_round_steps),
-        "hidden": ",".join(str(h) for h in DDACConfig().actor_hidden),
+        "rounds": irl.clone_rounds,
+        "round_steps": irl.clone_round_steps,
+        "regression": {"hidden": list(DDACConfig().actor_hidden)},
     }
     train_to_end(dataclasses.replace(cfg, algo="dagger", steps=steps), options, run_dir, progress)
     return run_dir
@@ -214,10 +146,10 @@ def _finished(run_dir: Path, steps: int) -> bool:
 
 def train_to_end(
     cfg: TrainConfig,
-    overrides: dict[str, str],
+    overrides: dict[str, Any],
     run_dir: Path,
     progress: bool,
-    factory: Any = None,
+    init_agent: Any = None,
 ) -> None:
     """Train ``cfg`` into ``run_dir`` unless it already holds its last checkpoint: a fresh
     run, or the resume of a started one; KeyboardInterrupt when the training was
@@ -227,8 +159,8 @@ def train_to_end(
     if _finished(run_dir, cfg.steps):
         return
     resume = (run_dir / CHECKPOINTS_DIR / "latest").is_file()
-    summary = train(None if resume else cfg, overrides, run_dir, resume=resume,
-                    progress=progress, factory=factory)  # fmt: skip
+    summary = train(None if resume else cfg, None if resume else overrides, run_dir,
+                    resume=resume, progress=progress, init_agent=init_agent)  # fmt: skip
     if summary["interrupted"]:
         raise KeyboardInterrupt(summary["interrupted"])
 
@@ -240,7 +172,7 @@ def irl_train(
 
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
-    write_run_config(root, cfg, {}, irl)
+    write_run_config(root, RunConfig(cfg, irl))
     env = cfg.env_options
     mean = lambda act: np.mean(  # noqa: E731
         [rollout_features(cfg.env_id, env, t, act, irl.rollout_steps, irl.gamma)
@@ -262,12 +194,11 @@ def irl_train(
         sub = dataclasses.replace(
             cfg, algo="ddac", steps=irl.iteration_steps, env_kwargs=tuple(sorted(env_i.items()))
         )
-        factory, overrides = None, {}
+        init, overrides = None, {}
         if source is not None:
-            prefix = "model" if source == clone else "actor"
-            factory = warm_actor_factory(source, cfg.seed, prefix)
-            overrides = {"actor_warmup": str(irl.actor_warmup)}
-        train_to_end(sub, overrides, run_dir, progress, factory)
+            init = warm_actor_init(source, "model" if source == clone else "actor")
+            overrides = {"actor_warmup": irl.actor_warmup}
+        train_to_end(sub, overrides, run_dir, progress, init)
         warm = None if source is None else str(source)
         entry = {"weights": w.tolist(), "run_dir": str(run_dir), "warm_start_from": warm}
         log["iterations"].append(entry)

@@ -15,6 +15,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from kerb.errors import ConfigError, RunDirError
 from kerb.fileio import atomic_write_text
 
 METRICS_FILE = "metrics.jsonl"
@@ -39,7 +40,7 @@ def read_metrics(run_dir: str | Path) -> list[dict[str, Any]]:
     """The lines of a run's ``metrics.jsonl`` (a truncated last line is skipped)."""
     path = Path(run_dir) / METRICS_FILE
     if not path.is_file():
-        raise FileNotFoundError(f"{path} does not exist: no metrics logged in {run_dir}")
+        raise RunDirError(f"{path} does not exist: no metrics logged in {run_dir}")
     rows = []
     for line in path.read_text().splitlines():
         if not line.strip():
@@ -79,7 +80,7 @@ class Logger:
             self._truncate(resume_step)
             self._last_step = resume_step
         elif self.path.exists():
-            raise ValueError(f"{self.path} exists already; resume the run or pick a new one")
+            raise ConfigError(f"{self.path} exists already; resume the run or pick a new one")
         self._file = open(self.path, "a", buffering=1 << 16)  # noqa: SIM115
         self._pending_step: int | None = None
         self._pending: dict[str, float | None] = {}

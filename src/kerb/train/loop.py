@@ -20,7 +20,7 @@ import threading
 import time
 import warnings
 from collections import deque
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from kerb.agents.base import Agent
+from kerb.agents.irl import IRLConfig
 from kerb.train.checkpoint import (
     STATE_FILE,
     CheckpointError,
@@ -41,15 +42,15 @@ from kerb.train.checkpoint import (
     snapshot_env,
 )
 from kerb.train.config import (
-    AgentFactory,
     ConfigError,
     RunConfig,
     TrainConfig,
     action_tiling,
+    agent_config_class,
     build_agent,
-    check_agent_config,
+    make_agent_config,
     read_run_config,
-    saved_agent_overrides,
+    to_plain,
     write_run_config,
 )
 from kerb.train.evaluate import METRIC_KEYS, evaluate, make_eval_env
@@ -167,12 +168,30 @@ class _Progress:
             self._bar.stop()
 
 
+AgentInit = Callable[[Agent], None]
+"""Sets a fresh agent's weights before training (e.g. an actor from another run); a resumed
+run then loads its own checkpoint over them."""
+
+
+def _agent_config(algo: str, agent: Any, seed: int) -> tuple[Any, tuple[str, ...]]:
+    """A typed agent config from a config instance, overrides (texts or values) or None."""
+    if agent is None or isinstance(agent, Mapping):
+        config, notes = make_agent_config(algo, agent or {}, seed=seed)
+        return config, tuple(notes)
+    expected = agent_config_class(algo)
+    if not isinstance(agent, expected):
+        raise ConfigError(f"--algo {algo} takes a {expected.__name__}, got {type(agent).__name__}")
+    return agent, ()
+
+
 def _resolve_config(
-    cfg: TrainConfig | None,
-    agent_overrides: Mapping[str, str] | None,
-    out: Path,
-    resume: bool,
-) -> tuple[TrainConfig, dict[str, str], RunConfig | None]:
+    cfg: TrainConfig | RunConfig | None, agent: Any, out: Path, resume: bool
+) -> tuple[RunConfig, bool]:
+    """The run to train and whether it was read back from ``out``."""
+    if isinstance(cfg, RunConfig):
+        cfg, agent, notes = cfg.train, cfg.agent, cfg.notes
+    else:
+        notes = ()
     if not resume:
         if cfg is None:
             raise ConfigError("train() needs a TrainConfig unless resume=True")
@@ -181,7 +200,8 @@ def _resolve_config(
                 f"{out} exists and is not empty; pick a new --out or resume it with "
                 f"kerb train --resume {out}"
             )
-        return cfg, dict(agent_overrides or {}), None
+        config, more = _agent_config(cfg.algo, agent, cfg.seed)
+        return RunConfig(cfg, config, notes + more), False
     run = read_run_config(out)
     saved = run.train
     if cfg is not None:
@@ -193,35 +213,44 @@ def _resolve_config(
         if diffs:
             raise ConfigError(f"resume of {out}: the config differs in {', '.join(diffs)}")
         saved = cfg
-    if agent_overrides is not None and dict(agent_overrides) != run.agent_overrides:
-        raise ConfigError(
-            f"resume of {out}: agent overrides {dict(agent_overrides)} differ from the saved "
-            f"{run.agent_overrides}"
-        )
-    return saved, run.agent_overrides, run
+    if agent is not None:
+        given, _ = _agent_config(saved.algo, agent, saved.seed)
+        if given != run.agent:
+            raise ConfigError(
+                f"resume of {out}: the agent config {to_plain(given)} differs from the saved "
+                f"{to_plain(run.agent)}"
+            )
+    return RunConfig(saved, run.agent, run.notes), True
 
 
 def train(
-    cfg: TrainConfig | None,
-    agent_overrides: Mapping[str, str] | None,
+    cfg: TrainConfig | RunConfig | None,
+    agent: Any,
     out_dir: str | Path,
     resume: bool = False,
     progress: bool = True,
     *,
-    factory: AgentFactory | None = None,
+    init_agent: AgentInit | None = None,
 ) -> dict[str, Any]:
     """Train an agent into the run directory ``out_dir``; a summary dict.
 
-    A new run needs ``cfg`` and an empty (or absent) ``out_dir``. With ``resume=True`` the run's
-    ``config.yaml`` and latest checkpoint are read back (``cfg``, if given, may only change
-    ``steps``) and training continues exactly where the checkpoint left it. SIGINT and SIGTERM
-    save a checkpoint and return (``summary["interrupted"]`` names the signal). ``factory``
-    builds the agent instead of :func:`kerb.agents.registry.make_agent`.
+    ``agent`` is the agent's config (an instance of the registry's class for ``cfg.algo``),
+    its overrides as a mapping (texts or values), or None for its defaults; a
+    :class:`RunConfig` as ``cfg`` carries its own. A new run needs ``cfg`` and an empty (or
+    absent) ``out_dir``. With ``resume=True`` the run's ``config.yaml`` and latest checkpoint
+    are read back (``cfg``, if given, may only change ``steps``) and training continues exactly
+    where the checkpoint left it. SIGINT and SIGTERM save a checkpoint and return
+    (``summary["interrupted"]`` names the signal). ``init_agent`` sets a fresh agent's weights.
     """
     out = Path(out_dir)
-    cfg, overrides, run = _resolve_config(cfg, agent_overrides, out, resume)
+    run, resumed = _resolve_config(cfg, agent, out, resume)
+    if isinstance(run.agent, IRLConfig):
+        from kerb.train.irl_driver import irl_train
+
+        with _run_lock(out):
+            return irl_train(run.train, run.agent, out, progress=progress)
     with _run_lock(out):
-        return _Trainer(cfg, overrides, out, run, progress, factory).run()
+        return _Trainer(run, resumed, out, progress, init_agent).run()
 
 
 class _Trainer:
@@ -229,35 +258,31 @@ class _Trainer:
 
     def __init__(
         self,
-        cfg: TrainConfig,
-        overrides: dict[str, str],
+        run: RunConfig,
+        resumed: bool,
         out: Path,
-        run: RunConfig | None,
         progress: bool,
-        factory: AgentFactory | None,
+        init_agent: AgentInit | None,
     ) -> None:
         import kerb
         from kerb.envs.actions import TiledVectorActions
 
+        cfg = run.train
         self.cfg = cfg
         self.out = out
-        self.resumed = run is not None
+        self.resumed = resumed
+        for note in run.notes if not resumed else ():
+            print(f"kerb train: {note}", file=sys.stderr)
         if cfg.torch_threads:
             torch.set_num_threads(cfg.torch_threads)
         venv = kerb.make_vec(cfg.env_id, cfg.num_envs, **cfg.env_options)
         obs_space, action_space = venv.single_observation_space, venv.single_action_space
-        # A resumed run rebuilds the agent config it saved, whatever kerb's defaults are now.
-        build_with = saved_agent_overrides(run) if run is not None else overrides
-        self.agent: Agent = build_agent(
-            cfg, build_with, obs_space, action_space, cfg.num_envs, factory
-        )
+        self.agent: Agent = build_agent(cfg, run.agent, obs_space, action_space, cfg.num_envs)
+        if init_agent is not None:
+            init_agent(self.agent)
         self.eval_agent: Agent | None = None
         if cfg.eval_every:
-            self.eval_agent = build_agent(
-                cfg, build_with, obs_space, action_space, cfg.num_envs, factory
-            )
-        if run is not None:
-            check_agent_config(run, self.agent, out)
+            self.eval_agent = build_agent(cfg, run.agent, obs_space, action_space, cfg.num_envs)
         bind_expert = getattr(self.agent, "bind_expert", None)
         if bind_expert is not None:
             from kerb.agents.dagger import expert_source
@@ -271,11 +296,10 @@ class _Trainer:
         self.state = LoopState(ep_return=[0.0] * cfg.num_envs, ep_length=[0] * cfg.num_envs)
         self.env_restored = True
         self.last_checkpoint: Path | None = None
-        if run is not None:
+        if resumed:
             self._restore()
-        if run is None or cfg != run.train:
-            write_run_config(out, cfg, overrides, self.agent.config)
-        self.logger = Logger(out, resume_step=self.state.step if run is not None else None)
+        write_run_config(out, run)
+        self.logger = Logger(out, resume_step=self.state.step if resumed else None)
         self.progress = _Progress(
             progress and sys.stderr.isatty(),
             cfg.steps,

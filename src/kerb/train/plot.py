@@ -18,6 +18,7 @@ import yaml
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from kerb.errors import ConfigError
 from kerb.fileio import atomic_path
 from kerb.train.config import CONFIG_FILE
 from kerb.train.logger import read_metrics
@@ -90,7 +91,7 @@ def plot_curves(
     ``labels`` names each run (one per run directory) instead of its config differences.
     """
     if labels is not None and len(labels) != len(run_dirs):
-        raise ValueError(f"labels: {len(labels)} given for {len(run_dirs)} run directories")
+        raise ConfigError(f"labels: {len(labels)} given for {len(run_dirs)} run directories")
     if x not in ("step", "wall_time_s"):
         raise ValueError(f"x must be 'step' or 'wall_time_s', got {x!r}")
     if not run_dirs:

@@ -1,0 +1,83 @@
+# Tuned defaults of `kerb train --env kerb/LaneKeeping-v0`, per algorithm.
+# Each entry is what `kerb train --algo A --env kerb/LaneKeeping-v0 --out D` uses with no
+# overrides: `steps` (the budget), `train` (loop keys), `env` (env keywords) and `agent` (the
+# algorithm's keys, over its config class's defaults). `evidence` names the committed result
+# that measured this configuration; an entry without one has not been shown to drive.
+recommended: ddac
+algos:
+  ddac:
+    steps: 450000
+    train: &protocol
+      num_envs: 8
+      eval_every: 50000
+      eval_track: training
+      eval_max_laps: 3
+      keep_best: true
+    env: &procedural_pedal
+      track: random
+      new_track_every: 2000
+      pedal: true
+      speed_limit_kmh: 90.0
+      reward_weights: {speed_limit: 3.0}
+    agent: {}
+    evidence: benchmarks/results/learning_ddac_450000steps_seeds0-4.json
+  dqn:
+    steps: 1560000
+    train: *protocol
+    env: &procedural_tiles
+      track: random
+      new_track_every: 2000
+      speed_limit_kmh: 90.0
+      reward_weights: {speed_limit: 3.0}
+    agent: {}
+    evidence: benchmarks/results/learning_dqn_1560000steps_seeds0-4.json
+  dagger:
+    steps: 160000
+    train: &imitation
+      num_envs: 8
+      eval_every: 0
+      keep_best: false
+    env: &apprentice
+      track: random
+      new_track_every: 500
+      pedal: true
+      speed_limit_kmh: 90.0
+    agent:
+      rounds: 8
+      round_steps: 20000
+    evidence: benchmarks/results/apprenticeship_160000labels_seeds0-2.json
+  bc:
+    steps: 160000
+    train: *imitation
+    env: *apprentice
+    agent:
+      rounds: 8
+      round_steps: 20000
+    evidence: benchmarks/results/apprenticeship_160000labels_seeds0-2.json
+  irl:
+    steps: 1
+    train: *imitation
+    env:
+      track: random
+      new_track_every: 2000
+      pedal: true
+      speed_limit_kmh: 90.0
+    agent:
+      iterations: 6
+      iteration_steps: 200000
+    evidence: benchmarks/results/irl_6iterations_200ksteps_clone.json
+  drqn:
+    steps: 400000
+    train: *protocol
+    env: *procedural_tiles
+    agent: {}
+  darqn:
+    steps: 400000
+    train: *protocol
+    env: *procedural_tiles
+    agent: {}
+  qlearning:
+    steps: 200000
+    train: {num_envs: 1, eval_every: 0}
+    env: {track: oval}
+    agent: {}

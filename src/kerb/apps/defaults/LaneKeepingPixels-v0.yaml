@@ -1,0 +1,44 @@
+# Tuned defaults of `kerb train --env kerb/LaneKeepingPixels-v0` (see LaneKeeping-v0.yaml for
+# the layout). No pixel policy has been shown to drive yet (issue 16): these are the paper
+# cells' configurations, the budgets those of `kerb reproduce paper`.
+recommended: dqn
+algos:
+  dqn:
+    steps: 400000
+    train: &protocol
+      num_envs: 8
+      eval_every: 50000
+      eval_track: training
+      eval_max_laps: 3
+      keep_best: true
+    env: &procedural_tiles
+      track: random
+      new_track_every: 2000
+      speed_limit_kmh: 90.0
+      reward_weights: {speed_limit: 3.0}
+    agent: {net: cnn, buffer_size: 50000}
+  darqn:
+    steps: 400000
+    train: *protocol
+    env: *procedural_tiles
+    agent: {net: soft_attention, buffer_size: 50000}
+  drqn:
+    steps: 400000
+    train: *protocol
+    env: *procedural_tiles
+    agent: {net: lstm, buffer_size: 50000}
+  ddac:
+    steps: 400000
+    train: *protocol
+    env:
+      track: random
+      new_track_every: 2000
+      pedal: true
+      speed_limit_kmh: 90.0
+      reward_weights: {speed_limit: 3.0}
+    agent: {net: cnn, buffer_size: 50000}
+  dagger:
+    steps: 160000
+    train: {num_envs: 8, eval_every: 0, keep_best: false}
+    env: {track: random, new_track_every: 500, pedal: true, speed_limit_kmh: 90.0}
+    agent: {rounds: 8, round_steps: 20000}

@@ -1,0 +1,201 @@
+"""Driving a controller for whole laps on the embedded simulator, with the metrics of
+``kerb drive`` (docs/design.md)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+from kerb.envs.driving_env import DrivingEnv
+from kerb.sim import car as car_model
+
+Controller = Callable[[np.ndarray, DrivingEnv], np.ndarray]
+"""Maps (observation, the unwrapped env) to an action."""
+
+
+@dataclass
+class DriveRecord:
+    """What happened in one drive: metrics plus the trajectory and frames if asked for.
+
+    ``distance_m`` is the env's own ``dist_raced_m`` at the end of the episode: the net progress
+    of the ego car along the track centreline [m] (the change of its distance from the start
+    line summed over the steps, so driving backwards subtracts, a lap adds the track length, and
+    an offset from the centreline in a bend does not lengthen it). An env whose info has no
+    ``dist_raced_m`` gets the integral of ``speed_kmh`` / 3.6 * dt instead.
+
+    ``collisions`` is the env's ``collisions`` at the end of the episode: the number of control
+    steps (50 Hz by default) in whose physics update the ego car's rectangle overlapped another
+    car's (detected before the pair is pushed apart), as the step kernel counts them: +1 per
+    step with ``info["collision"]``. One sustained contact (pushing a car along) therefore
+    counts once per step in contact, not once. ``collision_events`` counts the contacts
+    instead: the steps in contact that follow a step without contact (the rising edges of
+    ``info["collision"]``; touching a second car while still touching the first is no new
+    event). Both are 0 on envs without opponents.
+    """
+
+    track: str
+    track_length_m: float
+    laps: int
+    lap_times_s: list[float]
+    off_track_steps: int
+    steps: int
+    sim_time_s: float
+    wall_time_s: float
+    mean_speed_kmh: float
+    max_speed_kmh: float
+    mean_abs_track_pos: float
+    max_abs_track_pos: float
+    steer_jerk: float
+    lateral_accel_mean: float
+    terminated: bool
+    truncated: bool
+    speed_limit_kmh: float | None
+    total_reward: float
+    distance_m: float = 0.0
+    collisions: int = 0
+    collision_events: int = 0
+    trajectory: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 2)))
+    speeds_kmh: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
+    frames: list[np.ndarray] = field(repr=False, default_factory=list)
+
+    def summary(self) -> dict[str, object]:
+        """The JSON of ``kerb drive``."""
+        return {
+            "track": self.track,
+            "track_length_m": round(self.track_length_m, 2),
+            "laps": self.laps,
+            "lap_time_s": round(self.lap_times_s[-1], 3) if self.lap_times_s else None,
+            "lap_times_s": [round(t, 3) for t in self.lap_times_s],
+            "off_track": self.off_track_steps > 0,
+            "off_track_steps": self.off_track_steps,
+            "mean_speed_kmh": round(self.mean_speed_kmh, 2),
+            "max_speed_kmh": round(self.max_speed_kmh, 2),
+            "speed_limit_kmh": self.speed_limit_kmh,
+            "mean_abs_track_pos": round(self.mean_abs_track_pos, 4),
+            "max_abs_track_pos": round(self.max_abs_track_pos, 4),
+            "steer_jerk": round(self.steer_jerk, 5),
+            "steps": self.steps,
+            "sim_time_s": round(self.sim_time_s, 2),
+            "wall_time_s": round(self.wall_time_s, 3),
+            "terminated": self.terminated,
+            "truncated": self.truncated,
+            "total_reward": round(self.total_reward, 3),
+            "distance_m": round(self.distance_m, 2),
+            "collisions": self.collisions,
+            "collision_events": self.collision_events,
+        }
+
+
+def drive(
+    env: gym.Env,
+    controller: Controller,
+    *,
+    seed: int = 0,
+    record_every: int = 0,
+    speed_limit_kmh: float | None = None,
+    steer_of: Callable[[np.ndarray], float] | None = None,
+) -> DriveRecord:
+    """Run one episode of ``env`` (a kerb env, possibly wrapped, e.g. in TiledActions) with
+    ``controller``; keep every ``record_every``-th frame. ``steer_of`` maps an action to its
+    steering command (default: the action's first component)."""
+    base: DrivingEnv = env.unwrapped
+    state = base.world.state
+    obs, info = env.reset(seed=seed)
+    xs, speeds, track_pos, steers, lateral = [], [], [], [], []
+    frames: list[np.ndarray] = []
+    lap_times: list[float] = []
+    off = 0
+    total = 0.0
+    laps_seen = 0
+    terminated = truncated = False
+    dt = base.world.config.dt_s
+    integrated_m = 0.0
+    events = 0
+    in_contact = False
+    start = time.perf_counter()
+    steps = 0
+    while not (terminated or truncated):
+        action = controller(obs, base)
+        obs, reward, terminated, truncated, info = env.step(action)
+        steps += 1
+        total += reward
+        st = state[0]
+        xs.append((st[car_model.X], st[car_model.Y]))
+        speeds.append(info["speed_kmh"])
+        track_pos.append(info["track_pos"])
+        lateral.append(st[car_model.ACCEL_Y])
+        steers.append(steer_of(action) if steer_of else float(np.asarray(action).ravel()[0]))
+        off += int(info["off_track"])
+        integrated_m += info["speed_kmh"] / 3.6 * dt
+        hit = bool(info.get("collision", False))
+        events += int(hit and not in_contact)
+        in_contact = hit
+        if info["laps"] > laps_seen:
+            laps_seen = info["laps"]
+            lap_times.append(info["lap_time_s"])
+        if record_every and steps % record_every == 0:
+            frames.append(base.render())
+    wall = time.perf_counter() - start
+    speeds_a = np.asarray(speeds)
+    pos_a = np.abs(np.asarray(track_pos))
+    steer_a = np.asarray(steers)
+    return DriveRecord(
+        track=base.track.name,
+        track_length_m=base.track.length,
+        laps=laps_seen,
+        lap_times_s=lap_times,
+        off_track_steps=off,
+        steps=steps,
+        sim_time_s=steps * dt,
+        wall_time_s=wall,
+        mean_speed_kmh=float(speeds_a.mean()) if steps else 0.0,
+        max_speed_kmh=float(speeds_a.max()) if steps else 0.0,
+        mean_abs_track_pos=float(pos_a.mean()) if steps else 0.0,
+        max_abs_track_pos=float(pos_a.max()) if steps else 0.0,
+        steer_jerk=float(np.abs(np.diff(steer_a)).mean()) if steps > 1 else 0.0,
+        lateral_accel_mean=float(np.abs(lateral).mean()) if steps else 0.0,
+        terminated=bool(terminated),
+        truncated=bool(truncated),
+        speed_limit_kmh=speed_limit_kmh,
+        total_reward=total,
+        distance_m=float(info["dist_raced_m"]) if "dist_raced_m" in info else integrated_m,
+        collisions=int(info.get("collisions", 0)),
+        collision_events=events,
+        trajectory=np.asarray(xs).reshape(-1, 2),
+        speeds_kmh=speeds_a,
+        frames=frames,
+    )
+
+
+def expert_drive(
+    track: str, laps: int, speed_limit_kmh: float, render: Path | None, seed: int = 0
+) -> tuple[dict, DriveRecord]:
+    """Drive the P-controller for ``laps`` laps from the start line; (summary, record)."""
+    from kerb.agents.experts import PController, PControllerConfig
+
+    env = DrivingEnv(
+        render_mode="rgb_array" if render else None,
+        track=track,
+        start="start_line",
+        max_laps=laps,
+        max_steps=max(15000, int(laps * 400 * 50)),
+        speed_limit_kmh=speed_limit_kmh,
+    )
+    expert = PController(PControllerConfig(speed_limit_kmh=speed_limit_kmh))
+    record = drive(
+        env,
+        lambda _obs, e: expert.act(e.scr_sensors()),
+        seed=seed,
+        record_every=4 if render else 0,
+        speed_limit_kmh=speed_limit_kmh,
+    )
+    if render:
+        from kerb.sim.render import write_gif
+
+        write_gif(record.frames, render, fps=12)
+    return record.summary(), record

@@ -1,0 +1,211 @@
+"""``kerb reproduce paper``: units run once, finished units are kept, a killed unit resumes, and
+the report's numbers are those of the units' results."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kerb.apps.cli import main
+from kerb.apps.experiments.jobs import EvalSpec, ExperimentError, JobSpec, run_unit
+from kerb.apps.experiments.paper_cells import CELLS, LAPS, cells_named, paper_jobs
+from kerb.apps.experiments.report import score_matrix
+from kerb.apps.experiments.runner import plan_units, reproduce, unit_dir
+from kerb.apps.experiments.stats import iqm
+from kerb.train.checkpoint import list_checkpoints
+from kerb.train.config import make_train_config
+
+TRACKS = ("test",)
+
+
+def tiny_job(steps: int = 400, **train: object) -> JobSpec:
+    return JobSpec(
+        name="tiny",
+        algo="dqn",
+        env_id="kerb/LaneKeeping-v0",
+        steps=steps,
+        env_kwargs=(("track", "oval"),),
+        agent_overrides=(("batch_size", "16"), ("learning_starts", "100")),
+        train=tuple(sorted({"num_envs": 2, "eval_every": 0, **train}.items())),
+        evaluation=EvalSpec(
+            "kerb/LaneKeeping-v0", TRACKS, max_laps=1, max_steps=150, checkpoint="latest"
+        ),  # fmt: skip
+    )
+
+
+def test_units_shared_by_cells_run_once_in_cell_order() -> None:
+    cells = cells_named(("lane_keeping", "replay", "smoothness"))
+    units = plan_units(cells, [0, 1])
+    assert units == [
+        ("dqn", 0), ("ddac", 0), ("dqn", 1), ("ddac", 1), ("dqn_online", 0), ("dqn_online", 1)
+    ]  # fmt: skip
+    with pytest.raises(ValueError, match="unknown cell"):
+        cells_named(("lane_keeping", "nope"))
+
+
+def test_every_cell_names_jobs_with_valid_train_configs() -> None:
+    for tier in ("full", "quick"):
+        jobs = paper_jobs(tier, ("test", "g-track-1"))
+        for cell in CELLS:
+            for arm in cell.arms:
+                job = jobs[arm]
+                fields = {**dict(job.train), "steps": job.steps, "seed": 0}
+                make_train_config(job.algo, job.env_id, fields, dict(job.env_kwargs))
+    full = paper_jobs("full", TRACKS)
+    # The budgets of the measured benchmarks: DQN's is 20 minutes at one core's rate.
+    assert (full["dqn"].steps, full["ddac"].steps, full["dagger"].steps) == (
+        1_560_000, 450_000, 160_000
+    )  # fmt: skip
+    assert dict(full["dqn_online"].agent_overrides)["replay"] == "false"
+    assert "replay" not in dict(full["dqn"].agent_overrides)
+    assert dict(full["glimpse"].agent_overrides)["net"] == "glimpse"
+    # The best validation checkpoint is judged where the job keeps one, else the last.
+    assert full["dqn"].evaluation.checkpoint == "best"
+    assert full["dagger"].evaluation.checkpoint == "latest"
+    with pytest.raises(ValueError, match="tier"):
+        paper_jobs("medium", TRACKS)
+
+
+def test_a_finished_unit_is_read_back_and_a_changed_job_is_refused(tmp_path: Path) -> None:
+    job = tiny_job()
+    first = run_unit(job, 0, tmp_path / "u")
+    assert first["train"]["steps"] == 400
+    assert first["resumed"] is False
+    assert set(first["eval"]) == set(TRACKS)
+    assert first["eval"]["test"]["laps_mean"] == 0.0
+    assert json.loads((tmp_path / "u" / "result.json").read_text()) == first
+    metrics = tmp_path / "u" / "run" / "metrics.jsonl"
+    stamp = metrics.stat().st_mtime_ns
+    assert run_unit(job, 0, tmp_path / "u") == first
+    assert metrics.stat().st_mtime_ns == stamp  # not trained again
+    with pytest.raises(ExperimentError, match="another job"):
+        run_unit(tiny_job(steps=500), 0, tmp_path / "u")
+
+
+def test_a_killed_unit_resumes_from_its_last_checkpoint(tmp_path: Path) -> None:
+    job = tiny_job(steps=40_000, checkpoint_every=2_000)
+    unit = tmp_path / "u"
+    code = (
+        "import pickle, sys; from kerb.apps.experiments.jobs import run_unit; "
+        "run_unit(pickle.loads(bytes.fromhex(sys.argv[1])), 0, sys.argv[2])"
+    )
+    import pickle
+
+    proc = subprocess.Popen([sys.executable, "-c", code, pickle.dumps(job).hex(), str(unit)])
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            ckpts = list_checkpoints(unit / "run") if (unit / "run").exists() else []
+            if any(p.name != "step_000000000" for p in ckpts):
+                break
+            time.sleep(0.2)
+        assert proc.poll() is None, "the unit finished before it could be killed"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert not (unit / "result.json").exists()
+    result = run_unit(job, 0, unit)
+    assert result["resumed"] is True
+    assert result["train"]["steps"] == 40_000
+
+
+def test_reproduce_writes_the_report_from_the_units_and_resumes(tmp_path: Path) -> None:
+    lines: list[str] = []
+    report = reproduce(
+        tmp_path, quick=True, cells=("smoothness",), seeds=2, workers=1, log=lines.append
+    )
+    text = (tmp_path / "report.md").read_text()
+    assert "3. Steering smoothness" in text and "IQM [95% CI]" in text
+    assert report["cells"]["smoothness"]["finished_units"] == 4
+    assert "smoothness" not in report["cells_not_run"] and "attention" in report["cells_not_run"]
+    assert "Cells not in this run:" in text and "(`--cells attention`)" in text
+    # Every number comes from the units' result.json: recompute one.
+    results = {
+        (j, s): json.loads((unit_dir(tmp_path, j, s) / "result.json").read_text())
+        for j in ("dqn", "ddac")
+        for s in (0, 1)
+    }
+    tracks = tuple(report["tracks"])
+    jerk = report["cells"]["smoothness"]["steer_jerk"]["dqn"]["iqm"]["value"]
+    metric = next(m for m in CELLS[2].metrics if m.key == "steer_jerk")
+    assert jerk == pytest.approx(iqm(score_matrix(results, "dqn", [0, 1], tracks, metric)))
+    assert np.isfinite(jerk) and jerk > 0.0
+    again: list[str] = []
+    reproduce(tmp_path, quick=True, cells=("smoothness",), seeds=2, workers=1, log=again.append)
+    assert "4 units (4 already finished)" in again[0]
+    only: list[str] = []
+    reproduce(tmp_path, quick=True, cells=("smoothness", "replay"), seeds=2, report_only=True,
+              log=only.append)  # fmt: skip
+    assert "6 units (4 already finished)" in only[0] and "report only" in only[0]
+    assert not unit_dir(tmp_path, "dqn_online", 0).exists()  # nothing ran
+    assert "Units finished: 2 of 4" in (tmp_path / "report.md").read_text()
+    with pytest.raises(ExperimentError, match="tier"):
+        reproduce(tmp_path, quick=False, cells=("smoothness",), seeds=2, log=again.append)
+    # A finished unit of a changed job is refused, not reported as the new job's result.
+    path = unit_dir(tmp_path, "ddac", 1) / "result.json"
+    changed = json.loads(path.read_text())
+    changed["spec"]["steps"] += 1
+    path.write_text(json.dumps(changed))
+    with pytest.raises(ExperimentError, match="holds another job"):
+        reproduce(tmp_path, quick=True, cells=("smoothness",), seeds=2, log=again.append)
+    assert score_matrix(results, "dqn", [0, 1], tracks, LAPS).shape == (2, len(tracks))
+
+
+def test_the_cli_names_bad_cells_and_too_few_seeds(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit):
+        main(["reproduce", "paper", "--out", str(tmp_path), "--cells", "lane_keeping,nope"])
+    assert "unknown cell" in capsys.readouterr().err
+    assert main(["reproduce", "paper", "--out", str(tmp_path), "--seeds", "1", "--quick"]) == 2
+    assert "--seeds must be >= 2" in capsys.readouterr().err
+
+
+def test_units_run_as_ray_tasks_on_a_local_cluster(tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    lines: list[str] = []
+    report = reproduce(
+        tmp_path, quick=True, cells=("apprenticeship",), seeds=2, ray_address="local",
+        log=lines.append,
+    )  # fmt: skip
+    assert report["cells"]["apprenticeship"]["finished_units"] == 4
+    for job in ("dagger", "bc"):
+        for seed in (0, 1):
+            result = json.loads((unit_dir(tmp_path, job, seed) / "result.json").read_text())
+            assert result["train"]["steps"] == 2 * 1_200
+    assert sum(line.startswith("  finished") for line in lines) == 4
+
+
+def test_a_label_is_not_part_of_the_job() -> None:
+    import dataclasses
+
+    job = tiny_job()
+    assert dataclasses.replace(job, label="renamed").to_plain() == job.to_plain()
+
+
+def test_lower_is_better_metrics_compare_the_right_way_round() -> None:
+    from kerb.apps.experiments.paper_cells import JERK, Cell
+    from kerb.apps.experiments.report import _metric_section
+
+    jobs = {"a": tiny_job(), "b": tiny_job()}
+    cell = Cell("c", "c", "claim", ("a", "b"), (JERK,))
+    smooth = {("a", s): {"eval": {"test": {"steer_jerk": 0.01 + 0.001 * s}}} for s in range(5)}
+    abrupt = {("b", s): {"eval": {"test": {"steer_jerk": 0.30 + 0.01 * s}}} for s in range(5)}
+    _, data = _metric_section(cell, JERK, jobs, {**smooth, **abrupt}, list(range(5)), TRACKS)
+    cmp = data["comparison"]
+    assert cmp["difference"] < 0 and cmp["a_better_clearly"] is True
+    assert cmp["probability_of_improvement"] == 1.0
+    _, data = _metric_section(cell, JERK, jobs, {("a", s): abrupt[("b", s)] for s in range(5)}
+                              | {("b", s): smooth[("a", s)] for s in range(5)},
+                              list(range(5)), TRACKS)  # fmt: skip
+    assert data["comparison"]["a_better_clearly"] is False

@@ -1,0 +1,67 @@
+"""The kerb command end to end (in-process, through kerb.apps.cli.main)."""
+
+import json
+
+import pytest
+
+from kerb.apps.cli import main
+
+
+def run(capsys: pytest.CaptureFixture, *argv: str) -> tuple[int, str, str]:
+    code = main(list(argv))
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_tracks_list_json(capsys: pytest.CaptureFixture) -> None:
+    code, out, _ = run(capsys, "tracks", "list", "--json")
+    assert code == 0
+    rows = json.loads(out)["tracks"]
+    builtin = [r for r in rows if r["source"] == "builtin"]
+    assert len(builtin) >= 5
+    assert all(r["length_m"] > 500 for r in builtin)
+
+
+def test_tracks_show_writes_png(capsys: pytest.CaptureFixture, tmp_path) -> None:
+    out_png = tmp_path / "t.png"
+    code, _, _ = run(capsys, "tracks", "show", "oval", "--out", str(out_png))
+    assert code == 0
+    assert out_png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_tracks_show_unknown_is_a_clear_error(capsys: pytest.CaptureFixture, tmp_path) -> None:
+    code, _, err = run(capsys, "tracks", "show", "atlantis", "--out", str(tmp_path / "x.png"))
+    assert code == 2
+    assert "atlantis" in err
+
+
+def test_drive_expert_json(capsys: pytest.CaptureFixture, tmp_path) -> None:
+    gif = tmp_path / "d.gif"
+    code, out, _ = run(
+        capsys,
+        "drive",
+        "--expert",
+        "--track",
+        "oval",
+        "--laps",
+        "1",
+        "--render",
+        str(gif),
+        "--json",
+    )
+    assert code == 0
+    data = json.loads(out)
+    for key in ("laps", "lap_time_s", "off_track", "mean_speed_kmh", "speed_limit_kmh",
+                "mean_abs_track_pos"):  # fmt: skip
+        assert key in data
+    assert data["laps"] == 1 and data["off_track"] is False
+    assert gif.read_bytes()[:6] in (b"GIF89a", b"GIF87a")
+
+
+def test_bench_sim_json(capsys: pytest.CaptureFixture) -> None:
+    code, out, _ = run(capsys, "bench", "sim", "--seconds", "0.2", "--num-envs", "64", "--json")
+    assert code == 0
+    data = json.loads(out)
+    assert data["single_env_steps_per_s"] > 0
+    assert data["batched_car_steps_per_s"] > 0
+    assert data["num_envs"] == 64
