@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from _provenance import finish, provenance
 
 import kerb  # noqa: F401  (registers the env ids)
 from kerb.apps.protocol import held_out_tracks
@@ -99,6 +100,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     parser.add_argument("--keep-runs", type=Path, default=None)
     args = parser.parse_args()
+    prov = provenance()
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     runs: dict[str, list[dict[str, Any]]] = {"dagger": [], "bc": []}
     with tempfile.TemporaryDirectory() as tmp:
@@ -131,6 +133,7 @@ def main() -> None:
         "held_out_tracks": held_out_tracks(),
         "summary": summary,
         "runs": runs,
+        "provenance": finish(prov),
     }
     args.out.mkdir(parents=True, exist_ok=True)
     labels = args.rounds * args.round_steps

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from _provenance import finish, provenance
 
 import kerb  # noqa: F401  (registers the env ids)
 from kerb.apps.protocol import TRAINING_ENV, held_out_tracks
@@ -90,6 +91,7 @@ def main() -> None:
     irl = IRLConfig(
         iterations=args.iterations, iteration_steps=args.iteration_steps, warm_start=args.warm_start
     )
+    prov = provenance()
     t0 = time.perf_counter()
     log = irl_train(cfg, irl, args.run, progress=False)
     wall = time.perf_counter() - t0
@@ -134,6 +136,7 @@ def main() -> None:
         "expert_held_out": expert,
         "iterations": iterations,
         **extra,
+        "provenance": finish(prov),
     }  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)
     warm = {"none": "", "nearest": "_warm", "clone": "_clone"}[args.warm_start]

@@ -4,8 +4,18 @@ For each seed, ``kerb.train`` runs the algorithm on ``kerb/LaneKeeping-v0`` over
 circuits for at most ``--minutes`` of wall time; the final policy then drives 3 laps of each
 held-out track (the built-in ``test`` layout and, when installed, TORCS's g-track-1). With
 ``--sb3``, Stable-Baselines3's counterpart (TD3 for ddac, DQN over the same tiles for dqn) trains
-on the same env for the same number of env steps on the same machine, and is evaluated the same
-way: the wall-time ratio is reported.
+for the same number of env steps on the same machine right after, set up like with like
+(:func:`sb3_model`): the same natively batched env (``kerb.make_vec`` behind SB3's VecEnv API:
+the same number of envs, env keywords, seed and track schedule), the network sizes and
+activation, batch, replay size, learning starts, gradient steps per transition, discount,
+target updates and exploration of kerb's agent config, read from the run. What still differs is
+written into the result (``sb3.differs``). Both final policies are evaluated the same way (kerb's
+checkpoint picked on the validation track is reported apart, as ``eval``).
+
+Throughput, measured in the same invocation: kerb's env steps/s over the logged windows of its
+training loop (collection and updates; its evaluation and checkpoint time excluded) and SB3's
+over ``model.learn``; the result has both and ``kerb_over_sb3_steps_per_s``, their ratio per
+seed and its mean.
 
 Run: ``.venv/bin/python benchmarks/learning_speed.py --algo ddac --seeds 5 --minutes 10 --sb3``
 (about seeds x 2 x minutes). Writes ``benchmarks/results/learning_<algo>_seeds<A>-<B>.json``.
@@ -15,21 +25,22 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import tempfile
 import time
 from pathlib import Path
 from typing import Any, ClassVar
 
-import gymnasium as gym
 import numpy as np
 import yaml
 
 import kerb  # noqa: F401  (registers the env ids)
 from kerb.apps.protocol import TRAINING_ENV, VALIDATION_TRACK, held_out_tracks
-from kerb.envs.actions import ActionTiling, TiledActions
+from kerb.envs.actions import ActionTiling, TiledVectorActions
 from kerb.fileio import atomic_write_text
 from kerb.train.config import make_train_config
-from kerb.train.evaluate import evaluate
+from kerb.train.evaluate import evaluate, load_agent
+from kerb.train.logger import read_metrics
 from kerb.train.loop import train
 
 ENV_ID = "kerb/LaneKeeping-v0"
@@ -105,36 +116,280 @@ def kerb_run(
     final = {t: evaluate(out, ENV_ID, t, episodes=1, seed=0, max_laps=3) for t in held_out_tracks()}
     return {
         "train": summary,
+        "throughput": kerb_throughput(out),
         "eval": {t: _short(e) for t, e in evals.items()},
         "eval_final_policy": {t: _short(e) for t, e in final.items()},
     }
 
 
-def sb3_run(algo: str, seed: int, steps: int) -> dict[str, Any]:
-    """Stable-Baselines3's TD3 (ddac) or DQN (dqn, same tiles) for ``steps`` env steps."""
+def kerb_throughput(run_dir: Path) -> dict[str, Any]:
+    """Env steps/s of kerb's training loop over its logged windows (``charts/steps_per_s``, each
+    window's time without the evaluations and checkpoints in it), and the updates/s."""
+    steps = seconds = updates = 0.0
+    prev = 0
+    total_updates = None
+    for row in read_metrics(run_dir):
+        total_updates = row.get("charts/updates", total_updates)
+        rate = row.get("charts/steps_per_s")
+        if rate is None:
+            continue
+        d = row["step"] - prev
+        prev = row["step"]
+        if d > 0 and rate > 0:
+            steps += d
+            seconds += d / rate
+            updates += d / rate * row.get("charts/updates_per_s", 0.0)
+    if not seconds:
+        raise SystemExit(f"no charts/steps_per_s logged in {run_dir}")
+    return {
+        "steps": int(steps),
+        "seconds": seconds,
+        "steps_per_s": steps / seconds,
+        "updates": None if total_updates is None else int(total_updates),
+        "updates_per_s": updates / seconds,
+    }
+
+
+def _sb3_vec_env(venv: Any) -> Any:
+    """kerb's native vector env (the batched world kerb's own loop steps, with its track
+    schedule) behind Stable-Baselines3's VecEnv API: same-step autoreset, the episode's last
+    observation in ``info["terminal_observation"]`` and ``info["TimeLimit.truncated"]`` on a
+    truncation (so SB3 bootstraps it, as kerb does)."""
+    from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+
+    class _Adapter(VecEnv):
+        def __init__(self) -> None:
+            super().__init__(venv.num_envs, venv.single_observation_space, venv.single_action_space)
+            self._actions: np.ndarray | None = None
+
+        def reset(self) -> np.ndarray:
+            obs, _ = venv.reset(seed=self._seeds[0])
+            self._reset_seeds()
+            return obs
+
+        def step_async(self, actions: np.ndarray) -> None:
+            self._actions = actions
+
+        def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
+            obs, rewards, terminated, truncated, info = venv.step(self._actions)
+            dones = terminated | truncated
+            infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+            for i in np.flatnonzero(dones):
+                infos[i]["terminal_observation"] = info["final_obs"][i]
+                infos[i]["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
+            return obs, rewards.astype(np.float32), dones, infos
+
+        def close(self) -> None:
+            venv.close()
+
+        def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
+            return [getattr(venv, attr_name)] * len(self._get_indices(indices))
+
+        def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
+            raise NotImplementedError("kerb's vector env has no per-env attributes to set")
+
+        def env_method(self, method_name: str, *args: Any, indices: Any = None, **kw: Any) -> list:
+            raise NotImplementedError("kerb's vector env has no per-env methods")
+
+        def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
+            return [False] * len(self._get_indices(indices))
+
+    return _Adapter()
+
+
+def _decaying_gaussian_noise(num_envs: int, dim: int, cfg: Any, seed: int) -> Any:
+    """kerb DDAC's exploration noise for SB3: Gaussian, its std a fraction of the action
+    half-range (SB3 adds it in the [-1, 1] scaled space, which is the same), decaying linearly
+    from ``noise_sigma`` to ``noise_sigma_end`` over ``noise_decay_steps`` transitions."""
+    from stable_baselines3.common.noise import NormalActionNoise, VectorizedActionNoise
+
+    class _Noise(VectorizedActionNoise):
+        def __init__(self) -> None:  # one generator for all envs (no deep copies per env)
+            self.n_envs = num_envs
+            self.base_noise = NormalActionNoise(np.zeros(dim), np.ones(dim))
+            self.noises = [self.base_noise] * num_envs
+            self.rng = np.random.default_rng(seed)
+            self.transitions = 0
+
+        def __call__(self) -> np.ndarray:
+            decay = cfg.noise_decay_steps
+            frac = min(self.transitions / decay, 1.0) if decay else 0.0
+            sigma = cfg.noise_sigma + frac * (cfg.noise_sigma_end - cfg.noise_sigma)
+            self.transitions += num_envs
+            return self.rng.normal(0.0, sigma, (num_envs, dim))
+
+        def reset(self, indices: Any = None) -> None:
+            pass
+
+    return _Noise()
+
+
+def _activation(name: str) -> Any:
+    import torch
+
+    table = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh, "elu": torch.nn.ELU}
+    if name not in table:
+        raise SystemExit(f"no SB3 counterpart of kerb's activation {name!r}")
+    return table[name]
+
+
+def _updates_per_vector_step(cfg: Any, num_envs: int) -> int:
+    """kerb's gradient steps per vector step: ``gradient_steps`` every ``train_every``
+    transitions over ``num_envs`` sub-environments (SB3 trains once per vector step)."""
+    per_step = num_envs * cfg.gradient_steps / cfg.train_every
+    if per_step != int(per_step) or per_step < 1:
+        raise SystemExit(
+            f"kerb's {cfg.gradient_steps} gradient steps every {cfg.train_every} transitions over "
+            f"{num_envs} envs is {per_step:g} per vector step: SB3 needs a whole number >= 1"
+        )
+    return int(per_step)
+
+
+def sb3_model(algo: str, kerb_cfg: Any, venv: Any, seed: int, steps: int) -> tuple[Any, dict]:
+    """The SB3 counterpart of kerb's agent config ``kerb_cfg``, matched field by field, and a
+    record of the settings and of what still differs."""
     from stable_baselines3 import DQN, TD3
 
-    # One env: "random" draws a new procedural track at every reset.
-    env = gym.make(ENV_ID, **{k: v for k, v in train_env(algo).items() if k != "new_track_every"})
+    n = venv.num_envs
+    updates = _updates_per_vector_step(kerb_cfg, n)
+    common = {
+        "buffer_size": kerb_cfg.buffer_size,
+        "learning_starts": kerb_cfg.learning_starts,
+        "batch_size": kerb_cfg.batch_size,
+        "gamma": kerb_cfg.gamma,
+        "train_freq": (1, "step"),
+        "gradient_steps": updates,
+        "seed": seed,
+        "verbose": 0,
+    }
+    if algo == "dqn":
+        # SB3 updates the target once per vector step at most: k polyak updates of weight tau
+        # per step (kerb: one every target_update_every gradient steps) are one of 1-(1-tau)^k.
+        hard = kerb_cfg.target_update == "hard"
+        tau = 1.0 if hard else kerb_cfg.tau
+        per_step = updates / kerb_cfg.target_update_every
+        if per_step >= 1:
+            interval, tau = n, 1.0 - (1.0 - tau) ** per_step
+        else:
+            interval = int(round(n / per_step))
+        settings = {
+            **common,
+            "policy_kwargs": {
+                "net_arch": list(kerb_cfg.hidden),
+                "activation_fn": _activation(kerb_cfg.activation),
+            },
+            "learning_rate": kerb_cfg.lr,
+            "tau": tau,
+            "target_update_interval": interval,
+            "exploration_initial_eps": kerb_cfg.epsilon_start,
+            "exploration_final_eps": kerb_cfg.epsilon_end,
+            # Over 1 when kerb's decay outlasts the budget: SB3's linear schedule then stops
+            # short of the final epsilon at the end, as kerb's does.
+            "exploration_fraction": kerb_cfg.epsilon_decay_steps / steps,
+            "max_grad_norm": kerb_cfg.grad_clip if kerb_cfg.grad_clip else math.inf,
+        }
+        differs = [
+            "SB3's DQN is not Double DQN"
+            + (" (kerb's is: double=True)" if kerb_cfg.double else " (nor is kerb's here)"),
+            f"SB3 acts uniformly at random for the first {kerb_cfg.learning_starts} transitions "
+            "(kerb: epsilon-greedy on its schedule)",
+        ]
+        if not kerb_cfg.huber:
+            differs.append("SB3's DQN loss is Huber (kerb's here is the squared error)")
+        if not kerb_cfg.replay:
+            raise SystemExit("kerb's DQN without replay has no SB3 counterpart")
+        model = DQN("MlpPolicy", venv, **settings)
+    else:
+        if kerb_cfg.noise != "gaussian":
+            raise SystemExit(f"kerb's {kerb_cfg.noise!r} noise has no SB3 counterpart here")
+        dim = venv.action_space.shape[0]
+        settings = {
+            **common,
+            "policy_kwargs": {
+                "net_arch": {"pi": list(kerb_cfg.actor_hidden), "qf": list(kerb_cfg.critic_hidden)},
+                "activation_fn": _activation(kerb_cfg.activation),
+                "n_critics": 2 if kerb_cfg.twin_critics else 1,
+            },
+            "learning_rate": kerb_cfg.critic_lr,
+            "tau": kerb_cfg.tau,
+            "policy_delay": kerb_cfg.policy_delay,
+            "target_policy_noise": kerb_cfg.target_noise if kerb_cfg.target_smoothing else 0.0,
+            "target_noise_clip": kerb_cfg.target_noise_clip,
+        }
+
+        class TD3TwoRates(TD3):
+            """SB3's TD3 with kerb's two Adam learning rates (SB3 gives both nets one)."""
+
+            def _update_learning_rate(self, optimizers: Any) -> None:
+                for opt, lr in ((self.actor.optimizer, kerb_cfg.actor_lr),
+                                (self.critic.optimizer, kerb_cfg.critic_lr)):  # fmt: skip
+                    for group in opt.param_groups:
+                        group["lr"] = lr
+
+        noise = _decaying_gaussian_noise(n, dim, kerb_cfg, seed)
+        model = TD3TwoRates("MlpPolicy", venv, action_noise=noise, **settings)
+        noise_text = (
+            f"gaussian {kerb_cfg.noise_sigma} -> {kerb_cfg.noise_sigma_end} "
+            f"over {kerb_cfg.noise_decay_steps} transitions"
+        )
+        settings = {
+            **settings,
+            "actor_lr": kerb_cfg.actor_lr,
+            "critic_lr": kerb_cfg.critic_lr,
+            "action_noise": noise_text,
+        }
+        differs = [
+            f"SB3 acts uniformly at random for the first {kerb_cfg.learning_starts} transitions "
+            "(kerb: its initial actor plus the exploration noise)",
+        ]
+        if kerb_cfg.grad_clip:
+            differs.append(f"SB3's TD3 does not clip gradients (kerb: {kerb_cfg.grad_clip})")
+        if kerb_cfg.actor_warmup:
+            differs.append(f"SB3's TD3 has no actor warm-up (kerb: {kerb_cfg.actor_warmup})")
+    differs += [
+        "weight initialisation and the random streams are each library's own",
+        "kerb evaluates on the validation track every eval_every steps and keeps the best "
+        "checkpoint; SB3 does not (the throughput of both excludes that evaluation time)",
+    ]
+    plain = {k: (v.__name__ if isinstance(v, type) else v) for k, v in settings.items()}
+    plain["policy_kwargs"] = {
+        k: (v.__name__ if isinstance(v, type) else v) for k, v in settings["policy_kwargs"].items()
+    }
+    return model, {"settings": plain, "differs": differs}
+
+
+def sb3_run(algo: str, seed: int, steps: int, kerb_run_dir: Path) -> dict[str, Any]:
+    """Stable-Baselines3's TD3 (ddac) or DQN (dqn, the same tiles) for ``steps`` env steps, set
+    up as kerb's run in ``kerb_run_dir`` was (:func:`sb3_model`), on the same native vector env
+    (its ``num_envs``, env keywords and seed, hence the same procedural tracks at the same
+    steps), then evaluated as kerb's final policy is."""
+    agent, cfg = load_agent(kerb_run_dir)
+    kerb_cfg = agent.config
+    venv = kerb.make_vec(ENV_ID, cfg.num_envs, **cfg.env_options)
     tiling = None
     if algo == "dqn":
-        tiling = ActionTiling()
-        env = TiledActions(env, tiling)
-        model = DQN("MlpPolicy", env, seed=seed, verbose=0)
-    else:
-        model = TD3("MlpPolicy", env, seed=seed, verbose=0)
+        tiling = kerb_cfg.tiling
+        venv = TiledVectorActions(venv, tiling)
+    env = _sb3_vec_env(venv)
+    env.seed(cfg.seed)
+    model, record = sb3_model(algo, kerb_cfg, env, seed, steps)
     t0 = time.perf_counter()
     model.learn(total_timesteps=steps)
     wall = time.perf_counter() - t0
+    env.close()
     policy = SB3Policy(model, discrete=algo == "dqn", tiling=tiling)
     evals = {
         t: evaluate(policy, ENV_ID, t, episodes=1, seed=0, max_laps=3, env_kwargs=train_env(algo))
         for t in held_out_tracks()
     }
     return {
-        "steps": steps,
+        "steps": int(model.num_timesteps),
+        "num_envs": cfg.num_envs,
         "wall_time_s": wall,
-        "steps_per_s": steps / wall,
+        "steps_per_s": model.num_timesteps / wall,
+        "updates": int(model._n_updates),
+        "updates_per_s": model._n_updates / wall,
+        **record,
         "eval": {t: _short(e) for t, e in evals.items()},
     }
 
@@ -171,7 +426,10 @@ def main() -> None:
             run_dir = runs_root / f"{args.algo}_seed{seed}"
             row["kerb"] = kerb_run(args.algo, seed, args.minutes, run_dir, args.steps)
             if args.sb3:
-                row["sb3"] = sb3_run(args.algo, seed, row["kerb"]["train"]["steps"])
+                row["sb3"] = sb3_run(args.algo, seed, row["kerb"]["train"]["steps"], run_dir)
+                row["kerb_over_sb3_steps_per_s"] = (
+                    row["kerb"]["throughput"]["steps_per_s"] / row["sb3"]["steps_per_s"]
+                )
             rows.append(row)
             print(json.dumps(_line(row)))
     tracks = held_out_tracks()
@@ -188,8 +446,11 @@ def main() -> None:
         "runs": rows,
     }
     if args.sb3:
-        ratios = [r["sb3"]["wall_time_s"] / r["kerb"]["train"]["wall_time_s"] for r in rows]
-        result["sb3_wall_time_over_kerb_same_steps"] = float(np.mean(ratios))
+        ratios = [r["kerb_over_sb3_steps_per_s"] for r in rows]
+        result["kerb_over_sb3_steps_per_s"] = float(np.mean(ratios))
+        result["kerb_over_sb3_steps_per_s_per_seed"] = ratios
+        result["sb3_settings"] = rows[0]["sb3"]["settings"]
+        result["sb3_differs"] = rows[0]["sb3"]["differs"]
     args.out.mkdir(parents=True, exist_ok=True)
     budget = f"{args.steps}steps" if args.steps else f"{args.minutes:g}min"
     tag = f"_{args.tag}" if args.tag else ""
@@ -206,8 +467,11 @@ def _line(row: dict[str, Any]) -> dict[str, Any]:
         "kerb_wall_s": k["train"]["wall_time_s"],
         "kerb_laps": {t: e["laps_mean"] for t, e in k["eval"].items()},
     }
+    out["kerb_steps_per_s"] = round(k["throughput"]["steps_per_s"], 1)
     if "sb3" in row:
         out["sb3_wall_s"] = round(row["sb3"]["wall_time_s"], 1)
+        out["sb3_steps_per_s"] = round(row["sb3"]["steps_per_s"], 1)
+        out["kerb_over_sb3_steps_per_s"] = round(row["kerb_over_sb3_steps_per_s"], 2)
         out["sb3_laps"] = {t: e["laps_mean"] for t, e in row["sb3"]["eval"].items()}
     return out
 

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from _provenance import finish, provenance
 
 import kerb  # noqa: F401  (registers the env ids)
 from kerb.apps.experiments.stats import compare, mean_ci
@@ -99,6 +100,7 @@ def main() -> None:
         help="merge result files of the same budget (seeds run in parallel) instead of training",
     )  # fmt: skip
     args = parser.parse_args()
+    prov = provenance()
     runs: dict[str, list[dict[str, Any]]] = {a: [] for a in args.algos}
     if args.combine:
         for path in args.combine:
@@ -133,6 +135,7 @@ def main() -> None:
     if set(args.algos) == set(ALGOS) and len(seeds) > 1:
         result["drqn_vs_dqn"] = compare(scores["drqn"], scores["dqn"])
     args.out.mkdir(parents=True, exist_ok=True)
+    result["provenance"] = finish(prov)
     name = f"partial_observability_{args.steps}steps_seeds{seeds[0]}-{seeds[-1]}.json"
     atomic_write_text(args.out / name, json.dumps(result, indent=2))
     print(json.dumps({k: v for k, v in result.items() if k != "runs"}, indent=2))

@@ -38,8 +38,8 @@ brake while ``curLapTime`` < 0, :func:`hold_until_start`).
 
 Run (about 2 minutes on 2 busy cores)::
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/torcs_fidelity.py
-    # --tracks g-track-1,aalborg,e-track-2 --laps 2 --run-dir DIR --checkpoint best
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/torcs_fidelity.py --run-dir DIR
+    # --tracks g-track-1,aalborg,e-track-2 --laps 2 --checkpoint best
     # --transfer-laps 3 --throughput-steps 6000 --port 3601 --no-ablations
     # --parts fidelity,throughput,transfer
 
@@ -81,7 +81,6 @@ from kerb.torcs import bridge  # noqa: E402
 
 SPEED_LIMIT_KMH = 90.0
 DEFAULT_TRACKS = ("g-track-1", "aalborg", "e-track-2")
-DEFAULT_RUN_DIR = Path("/work/runs_bench/final/ddac_seed1")
 IDLE_EXIT_S = 30.0
 """TORCS quits by itself this long after the last client datagram (against orphans)."""
 SCR_ENV_ID = "kerb/TorcsSCR-v0"
@@ -1047,7 +1046,12 @@ def main() -> None:
     )
     parser.add_argument("--tracks", default=",".join(DEFAULT_TRACKS))
     parser.add_argument("--laps", type=int, default=2)
-    parser.add_argument("--run-dir", type=Path, default=DEFAULT_RUN_DIR)
+    parser.add_argument(
+        "--run-dir",
+        type=Path,
+        default=None,
+        help="the kerb train run directory of the transfer part (needed with it)",
+    )
     parser.add_argument("--checkpoint", default="best")
     parser.add_argument("--transfer-laps", type=int, default=3)
     parser.add_argument("--throughput-steps", type=int, default=6000)
@@ -1062,6 +1066,8 @@ def main() -> None:
     args = parser.parse_args()
     signal.signal(signal.SIGTERM, _on_sigterm)
     parts = [p.strip() for p in args.parts.split(",") if p.strip()]
+    if "transfer" in parts and args.run_dir is None:
+        parser.error("the transfer part needs --run-dir DIR (a `kerb train` run directory)")
 
     install = bridge.find_torcs()
     if not install.bridge_installed():

@@ -10,10 +10,13 @@ import torch
 from steer1d import Steer1D
 
 from kerb.agents.base import Agent
-from kerb.agents.dagger import BCAgent, DAggerAgent, DAggerConfig
+from kerb.agents.dagger import REGRESSION, BCAgent, DAggerAgent, DAggerConfig
+from kerb.agents.imitation import BCConfig
 from kerb.agents.registry import make_agent
 
-CFG = DAggerConfig(rounds=4, round_steps=800, hidden=(16,), epochs=60, patience=8)
+CFG = DAggerConfig(
+    rounds=4, round_steps=800, regression=BCConfig(hidden=(16,), epochs=60, patience=8)
+)
 
 
 def make(cfg: DAggerConfig = CFG, cls: type = DAggerAgent) -> tuple[DAggerAgent, Steer1D]:
@@ -94,6 +97,28 @@ def test_training_without_a_demonstrator_is_a_clear_error() -> None:
 def test_rounds_that_do_not_divide_by_the_batch_keep_their_length() -> None:
     # 8 sub-environments, rounds of 100 transitions: a round ends mid vector step, and the
     # overshoot counts towards the next one, so 4 rounds fit exactly in 400 transitions.
-    agent, env = make(dataclasses.replace(CFG, round_steps=100, epochs=2))
+    regression = dataclasses.replace(CFG.regression, epochs=2)
+    agent, env = make(dataclasses.replace(CFG, round_steps=100, regression=regression))
     rounds = drive(agent, env, 50)
     assert len(rounds) == 4 and agent.round == 4
+
+
+def test_the_refit_is_a_nested_config_with_dagger_defaults() -> None:
+    # The regression fields of kerb 0.1 (flat, with DAgger's own defaults) are one nested
+    # BCConfig now: same effective values, and the refit draws from the agent's seed.
+    cfg = DAggerConfig(seed=5)
+    assert cfg.regression == REGRESSION == BCConfig(epochs=30, patience=4)
+    assert cfg.bc == dataclasses.replace(REGRESSION, seed=5)
+    assert (cfg.bc.hidden, cfg.bc.lr, cfg.bc.batch_size) == ((64, 64), 1e-3, 256)
+    assert (cfg.bc.val_fraction, cfg.bc.weight_decay) == (0.1, 0.0)
+    env = Steer1D(2, seed=0)
+    spaces = (env.single_observation_space, env.single_action_space)
+    agent = make_agent("bc", *spaces, 2, {"regression.hidden": "[8, 8]", "regression.lr": "3e-4"})
+    assert agent.config.regression.hidden == (8, 8) and agent.config.bc.lr == 3e-4
+    assert agent.config.regression.epochs == 30 and agent.config.schedule == "expert"
+    assert [m.out_features for m in agent.model.modules() if hasattr(m, "out_features")][:2] == [
+        8,
+        8,
+    ]
+    with pytest.raises(ValueError, match="epochs"):
+        make_agent("dagger", *spaces, 2, {"regression.epochs": "0"})

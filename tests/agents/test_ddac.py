@@ -330,7 +330,7 @@ def test_make_agent_with_overrides() -> None:
     [
         ("ddac", {"batch_sise": "128"}, "unknown ddac option 'batch_sise'"),
         ("ddac", {"batch_size": "lots"}, "batch_size.*integer"),
-        ("ddac", {"twin_critics": "maybe"}, "twin_critics.*true or false"),
+        ("ddac", {"twin_critics": "maybe"}, "twin_critics.*boolean"),
         ("ddac", {"actor_hidden": "64,x"}, "actor_hidden"),
         ("ddac", {"noise": "pink"}, "noise"),
         ("dqn", {"gamma": "1.5"}, "gamma"),

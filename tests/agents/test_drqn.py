@@ -13,7 +13,7 @@ from steer1d import Steer1D, interrupted_run
 
 from kerb.agents.base import Agent
 from kerb.agents.dqn import DQNAgent, DQNConfig
-from kerb.agents.drqn import DARQNAgent, DRQNAgent, DRQNConfig
+from kerb.agents.drqn import DRQNAgent, DRQNConfig, dqn_agent
 from kerb.agents.registry import make_agent
 
 SMALL = DRQNConfig(
@@ -138,7 +138,8 @@ def test_bad_configs_are_named() -> None:
 def test_darqn_defaults_to_soft_attention_over_sensor_groups() -> None:
     space = gym.spaces.Box(-1.0, 1.0, (29,), np.float32)
     agent = make_agent("darqn", space, gym.spaces.Discrete(21), 2, {"rnn_hidden": "16"})
-    assert isinstance(agent, DARQNAgent) and agent.config.net == "soft_attention"
+    assert isinstance(agent, DRQNAgent) and agent.algo == "darqn"
+    assert agent.config.net == "soft_attention"
     obs = np.random.default_rng(0).uniform(-1, 1, (3, 2, 29)).astype(np.float32)
     with torch.no_grad():
         _, _, info = agent.q_net(
@@ -180,3 +181,57 @@ def test_glimpse_agent_trains_its_location_network_with_reinforce() -> None:
     agent.start_episodes(np.ones(1, bool))
     second = [agent.act(obs[:1], explore=False) for _ in range(3)]
     np.testing.assert_array_equal(first, second)
+
+
+# --- recurrence is a net= choice of --algo dqn ----------------------------------------------
+
+
+def test_dqn_with_a_recurrent_net_is_drqn() -> None:
+    shared = {"hidden": "16", "rnn_hidden": "8", "lr": "1e-3", "batch_size": "8",
+              "buffer_size": "2000", "train_every": "8", "learning_starts": "40",
+              "seq_len": "4"}  # fmt: skip
+    dqn = make_agent("dqn", OBS_SPACE, ACTION_SPACE, 2, {"net": "lstm", **shared})
+    drqn = make_agent("drqn", OBS_SPACE, ACTION_SPACE, 2, shared)
+    assert type(dqn) is type(drqn) is DRQNAgent
+    assert (dqn.algo, drqn.algo) == ("dqn", "drqn")  # what its checkpoints are checked against
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        obs = rng.uniform(-1, 1, (2, 2)).astype(np.float32)
+        steps = [agent.act(obs, explore=True) for agent in (dqn, drqn)]
+        np.testing.assert_array_equal(*steps)
+        for agent, a in zip((dqn, drqn), steps, strict=True):
+            agent.observe(obs, a, np.ones(2), obs, np.zeros(2, bool), np.zeros(2, bool))
+            agent.update()
+    assert dqn.updates == drqn.updates > 0
+    a, b = dqn.state_dict(), drqn.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert type(dqn_agent(OBS_SPACE, ACTION_SPACE, DQNConfig())) is DQNAgent
+    with pytest.raises(ValueError, match="net=lstm is recurrent"):
+        DQNAgent(OBS_SPACE, ACTION_SPACE, DQNConfig(net="lstm"))
+    with pytest.raises(ValueError, match="net=mlp is feed-forward"):
+        DRQNAgent(OBS_SPACE, ACTION_SPACE, DQNConfig())
+
+
+def test_glimpse_forces_stored_sequences_and_recurrence_forces_replay() -> None:
+    from kerb.agents.registry import make_config
+    from kerb.errors import ConfigError
+    from kerb.typed_config import build
+
+    reason = DRQNConfig.implied({"net": "glimpse", "seq_mode": "zero"})["seq_mode"]
+    assert reason[0] == "stored" and "net=glimpse" in reason[1]
+    assert DRQNConfig.implied({"net": "lstm", "seq_mode": "zero"}) == {}
+    assert make_config("darqn", {"net": "glimpse"}).seq_mode == "stored"
+    assert make_config("dqn", {"net": "glimpse"}).seq_mode == "stored"
+    with pytest.raises(ConfigError, match="seq_mode.*net=glimpse"):
+        make_config("darqn", {"net": "glimpse", "seq_mode": "zero"})
+    # A tuned default without replay (the paper's online cell) and a recurrent net: replay on.
+    cfg, notes = build(DQNConfig, {"net": "gru"}, base={"replay": False}, where="dqn")
+    assert (
+        cfg.replay is True
+        and cfg.net == "gru"
+        and notes == ["replay=True: net=gru learns from sequence replay"]
+    )
+    with pytest.raises(ConfigError, match="replay"):
+        DQNConfig(net="lstm", replay=False)
+    with pytest.raises(ConfigError, match="replay"):
+        make_config("dqn", {"net": "lstm", "replay": "false"})

@@ -15,9 +15,9 @@ from steer1d import Steer1D, interrupted_run
 
 from kerb.agents.base import Agent
 from kerb.agents.ddac import DDACAgent, DDACConfig
-from kerb.agents.recurrent_ddac import RecurrentActor, RecurrentCritic, RecurrentDDACAgent
+from kerb.agents.recurrent_ddac import RecurrentDDACAgent
 from kerb.agents.registry import ALGOS, ddac_agent, make_agent, register_algo
-from kerb.nets.compose import RecurrentPolicy
+from kerb.nets.compose import RecurrentActor, RecurrentCritic, RecurrentPolicy
 
 ACTION_SPACE = CONTINUOUS_ACTION_SPACE
 
@@ -320,3 +320,65 @@ def test_mismatched_state_is_a_clear_error() -> None:
     ff = DDACAgent(Steer1D(4, 0).single_observation_space, ACTION_SPACE, DDACConfig(), 4)
     with pytest.raises(ValueError, match="actor.encoder"):
         agent.load_state_dict(ff.state_dict())
+
+
+# --- glimpses -----------------------------------------------------------------------------
+
+
+def _glimpse_agent(seed: int = 0) -> RecurrentDDACAgent:
+    space = gym.spaces.Box(0, 255, (16, 16, 3), np.uint8)
+    box = gym.spaces.Box(np.float32([-1, 0]), np.float32([1, 1]))
+    overrides = {"net": "glimpse", "glimpse_patch": "4", "glimpse_scales": "2", "seed": str(seed),
+                 "rnn_hidden": "8", "actor_hidden": "8", "critic_hidden": "8", "seq_len": "4",
+                 "burn_in": "1", "batch_size": "4", "learning_starts": "24", "train_every": "4",
+                 "policy_delay": "1", "buffer_size": "400"}  # fmt: skip
+    agent = make_agent("ddac", space, box, 2, overrides)
+    assert isinstance(agent, RecurrentDDACAgent) and agent.config.seq_mode == "stored"
+    return agent
+
+
+def _drive_glimpses(agent: RecurrentDDACAgent, steps: int) -> dict[str, float]:
+    rng = np.random.default_rng(0)
+    obs = rng.integers(0, 256, (2, 16, 16, 3), dtype=np.uint8)
+    metrics: dict[str, float] = {}
+    for _ in range(steps):
+        a = agent.act(obs, explore=True)
+        nxt = rng.integers(0, 256, (2, 16, 16, 3), dtype=np.uint8)
+        agent.observe(obs, a, rng.standard_normal(2), nxt, np.zeros(2, bool), np.zeros(2, bool))
+        metrics = agent.update() or metrics
+        obs = nxt
+    return metrics
+
+
+def test_ddac_with_glimpses_trains_the_location_network_with_reinforce() -> None:
+    agent = _glimpse_agent()
+    loc_before = agent.actor.core.location.weight.detach().clone()
+    metrics = _drive_glimpses(agent, 30)
+    assert {"losses/critic", "losses/actor", "losses/reinforce", "losses/baseline"} <= set(metrics)
+    assert all(np.isfinite(v) for v in metrics.values())
+    assert not torch.equal(agent.actor.core.location.weight, loc_before)
+    assert agent.last_attention["location"].shape == (2, 2)
+    # The critics only read where the actor looked: their location networks never train.
+    critic_loc = agent.critics[0].core.location.weight
+    torch.testing.assert_close(critic_loc, agent.target_critics[0].core.location.weight)
+    # Same seed, same run (glimpse noise from the agent's generator); the policy glimpses at
+    # the mean location.
+    twin = _glimpse_agent()
+    _drive_glimpses(twin, 30)
+    for p, q in zip(_params(agent), _params(twin), strict=True):
+        torch.testing.assert_close(p, q, rtol=0, atol=0)
+    obs = np.zeros((1, 16, 16, 3), np.uint8)
+    policy = agent.policy()
+    with torch.no_grad():
+        first = policy(torch.as_tensor(obs), agent.actor.initial_state(1))
+        second = policy(torch.as_tensor(obs), agent.actor.initial_state(1))
+    torch.testing.assert_close(first, second, rtol=0, atol=0)
+
+
+def test_ddac_glimpse_refuses_zero_state_windows_set_by_hand() -> None:
+    from kerb.agents.registry import make_config
+
+    with pytest.raises(ValueError, match="seq_mode"):
+        make_config("ddac", {"net": "glimpse", "seq_mode": "zero"})
+    with pytest.raises(ValueError, match="seq_mode=stored"):
+        DDACConfig(net="glimpse")

@@ -109,8 +109,10 @@ def test_export_matches_pytorch_and_describes_itself(capsys, runs, tmp_path, nam
     assert meta["env_id"] == ENV and meta["algo"] == algo
     assert meta["net"] == ("lstm" if recurrent else "mlp")
     assert json.loads(meta["obs_shape"]) == [29] and meta["obs_dtype"] == "float32"
-    assert json.loads(meta["action_low"]) == [-1.0, 0.0, 0.0]
-    assert json.loads(meta["action_high"]) == [1.0, 1.0, 1.0]
+    # DDAC's tuned default drives one pedal axis; the tiled agents keep throttle and brake apart.
+    pedal = algo == "ddac"
+    assert json.loads(meta["action_low"]) == ([-1.0, -1.0] if pedal else [-1.0, 0.0, 0.0])
+    assert json.loads(meta["action_high"]) == ([1.0, 1.0] if pedal else [1.0, 1.0, 1.0])
     assert meta["recurrent"] == str(recurrent).lower()
     policy = agent.policy().eval()
     state_size = policy.net.state_size if recurrent else 0

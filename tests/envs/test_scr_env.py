@@ -44,7 +44,7 @@ def expert_actions(embedded: DrivingEnv, steps: int) -> list[np.ndarray]:
 def test_same_numbers_as_the_embedded_env(options: dict) -> None:
     embedded = DrivingEnv(track=TRACK, start="start_line", **options)
     actions = expert_actions(embedded, 300)
-    with SCRServer(port=0, track=TRACK, auto_gear=True) as srv:
+    with SCRServer(port=0, track=TRACK, auto_gear=True, countdown_steps=0, grid_m=0.0) as srv:
         env = TorcsSCREnv(port=srv.ports[0], connect_timeout_s=5.0, **options)
         try:
             for _episode in range(2):  # the second reset restarts with meta 1
@@ -99,7 +99,7 @@ def test_dead_server_is_a_clear_bounded_error() -> None:
 
 
 def test_shutdown_truncates_and_reset_reconnects() -> None:
-    with SCRServer(port=0, track=TRACK, max_steps=20) as srv:
+    with SCRServer(port=0, track=TRACK, max_steps=20, countdown_steps=0, grid_m=0.0) as srv:
         env = TorcsSCREnv(port=srv.ports[0], connect_timeout_s=5.0)
         try:
             for _race in range(2):

@@ -284,13 +284,20 @@ def test_a_car_that_restarts_mid_race_counts_down_on_its_grid_slot(client_factor
         b.identify()
         a.send(action_message(1.0, 0.0, 1, 0.0))
         seen = []
+        focus_readings = 0
         for _ in range(COUNTDOWN_STEPS):
             sb = parse(_raw(b))
             b.send(action_message(1.0, 0.0, 1, 0.0))  # car 1 waits, car 0 steps on
             sa = parse(_raw(a))
             a.send(action_message(1.0, 0.0, 1, 0.0))
             seen.append((sa["distRaced"][0], sb["curLapTime"][0], sb["distFromStart"][0]))
+            focus_readings += sa["focus"][0] != -1.0
         sb = parse(_raw(b))
+        b.send(action_message(1.0, 0.0, 1, 0.0))
+        focus_readings += parse(_raw(a))["focus"][0] != -1.0  # the 50th step
+        # Car 0 asks for focus 0 all along: one reading a second (50 steps), even though car 1
+        # is put back on its slot after every step.
+        assert focus_readings == 1
         assert [t for _, t, _ in seen] == pytest.approx([-0.982 + 0.02 * k for k in range(49)])
         slot = length - GRID_M - 10.0
         assert all(d == pytest.approx(slot, abs=1e-3) for _, _, d in seen)

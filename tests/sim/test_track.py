@@ -112,7 +112,7 @@ def test_empty_track_is_an_error() -> None:
 
 def test_track_module_imports_no_loader() -> None:
     """kerb.sim.track is pure geometry: the loaders (layouts, torcs_xml) import it, never the
-    other way round, not even inside a function."""
+    other way round, not even inside a function (it imports nothing of kerb.sim)."""
     import ast
     from pathlib import Path
 
@@ -125,7 +125,7 @@ def test_track_module_imports_no_loader() -> None:
             imported |= {alias.name for alias in node.names}
         elif isinstance(node, ast.ImportFrom):
             imported.add(node.module or "")
-    assert not {m for m in imported if m.startswith("kerb")}, imported
+    assert not {m for m in imported if m == "kerb.sim" or m.startswith("kerb.sim.")}, imported
     # The classmethods still work: kerb.sim installed the loaders when it was imported.
     assert Track.load("oval").name == "oval"
     assert Track.procedural(5).segments == Track.load("random:5").segments

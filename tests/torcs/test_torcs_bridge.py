@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from kerb.apps.cli.torcs import add_torcs_parser
+from kerb.sim import torcs_xml
 from kerb.torcs import bridge
 
 
@@ -118,6 +119,50 @@ def test_env_overrides_find_an_installation(
     assert not fake.bridge_installed()
 
 
+def test_torcs_root_hides_an_installation_or_finds_one_under_it(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """KERB_TORCS_ROOT=DIR: every search (launcher, libraries, data, headers, plib, the
+    simulator's torcs-data tracks) looks only under DIR, as if it were /."""
+    for var in (
+        "KERB_TORCS_LAUNCHER", "KERB_TORCS_LIBDIR", "KERB_TORCS_DATADIR", "TORCS_INCLUDE",
+        torcs_xml.TORCS_DATA_ENV,
+    ):  # fmt: skip
+        monkeypatch.delenv(var, raising=False)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    monkeypatch.setenv(torcs_xml.TORCS_ROOT_ENV, str(empty))
+    with pytest.raises(bridge.TorcsError, match=f"not found under KERB_TORCS_ROOT={empty}"):
+        bridge.find_torcs()
+    assert torcs_xml.torcs_data_dirs() == [] and torcs_xml.find_torcs_track("g-track-1") is None
+    include = bridge.default_include_dir(bridge.source_dir())
+    assert include == empty / "usr" / "local" / "include" / "torcs"
+    assert not bridge.headers_present(include) and not bridge.plib_present()
+    # A TORCS laid out under the root as Debian installs it.
+    root = tmp_path / "root"
+    launcher = root / "usr" / "games" / "torcs"
+    lib = root / "usr" / "lib" / "x86_64-linux-gnu" / "torcs"
+    data = root / "usr" / "share" / "games" / "torcs"
+    launcher.parent.mkdir(parents=True)
+    launcher.write_text("#!/bin/sh\nexit 1\n")
+    launcher.chmod(0o755)
+    lib.mkdir(parents=True)
+    (lib / "torcs-bin").write_text("")
+    xml = data / "tracks" / "road" / "g-track-1" / "g-track-1.xml"
+    xml.parent.mkdir(parents=True)
+    xml.write_text("<params/>")
+    (data / "cars").mkdir()
+    monkeypatch.setenv(torcs_xml.TORCS_ROOT_ENV, str(root))
+    assert bridge.find_torcs() == bridge.TorcsInstall(launcher, lib, data)
+    assert torcs_xml.torcs_data_dirs() == [data]
+    assert torcs_xml.find_torcs_track("g-track-1") == xml
+    # Explicit locations still apply.
+    monkeypatch.setenv(torcs_xml.TORCS_DATA_ENV, str(tmp_path / "nowhere"))
+    assert torcs_xml.torcs_data_dirs() == []
+    monkeypatch.setenv("KERB_TORCS_LAUNCHER", str(empty))  # not an executable
+    assert bridge.find_torcs().launcher == launcher
+
+
 def test_a_race_without_the_bridge_says_how_to_install_it(tmp_path: Path) -> None:
     race = bridge.HeadlessRace("g-track-1", install=_fake_install(tmp_path))
     with pytest.raises(bridge.TorcsError, match="kerb torcs install"):
@@ -157,10 +202,33 @@ def test_torcs_status_json(capsys: pytest.CaptureFixture[str]) -> None:
     assert {"torcs_installed", "bridge_installed", "headers"} <= set(info)
 
 
-def test_torcs_run_reports_errors(capsys: pytest.CaptureFixture[str]) -> None:
-    args = _parser().parse_args(["torcs", "run", "--laps", "0"])
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--laps", "0"], "laps must be >= 1"),
+        (["--cars", "11"], "cars must be in 1..10"),
+        (["--restarts", "-1"], "races (restarts + 1) must be >= 1"),
+        (["--port", "65530"], "port must be in"),
+        (["--idle-exit", "-1"], "idle_exit_s must be >= 0"),
+    ],
+)
+@pytest.mark.parametrize("torcs_visible", [True, False])
+def test_torcs_run_reports_errors(
+    argv: list[str],
+    message: str,
+    torcs_visible: bool,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+    tmp_path: Path,
+) -> None:
+    """Argument errors come first, one line each, whether TORCS is installed or not."""
+    if not torcs_visible:
+        monkeypatch.setenv(torcs_xml.TORCS_ROOT_ENV, str(tmp_path))
+    args = _parser().parse_args(["torcs", "run", *argv])
     assert args.func(args) == 2
-    assert "laps must be >= 1" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert message in err and "not installed" not in err
+    assert len(err.strip().splitlines()) == 1
 
 
 def test_cpp_unit_tests(tmp_path: Path) -> None:

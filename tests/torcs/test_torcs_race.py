@@ -302,6 +302,69 @@ def test_client_identifies_again_mid_race(port_base: int) -> None:
         assert msg.startswith(RESTART)
 
 
+def test_meta_restarts_only_when_it_is_1(port_base: int) -> None:
+    """As TORCS's scr_server: meta 0.5, 0.7, 2 ... are no restart; meta 1.000 is."""
+    with _race(port_base) as race, SCRClient(race.ports[0]) as client:
+        client.identify()
+        parse(client.recv())
+        for meta in (0.5, 0.7, 0.999, 1.001, 2.0):
+            client.send(action_message(brake=1.0, gear=0, meta=meta))
+            msg = client.recv()
+            assert msg.startswith("("), (meta, msg[:40])
+        client.send(b"(accel 0)(brake 1)(gear 0)(steer 0)(meta 1)")
+        assert client.recv().startswith(RESTART)
+
+
+def test_a_second_address_can_neither_identify_nor_drive_mid_race(port_base: int) -> None:
+    """As TORCS: identification is before the race. Mid-race a second client's init and
+    actions are dropped (no answer, no takeover, no control; the log says so once); after the
+    first client's restart the second one identifies for the next race."""
+    with (
+        _race(port_base, races=2) as race,
+        SCRClient(race.ports[0]) as first,
+        SCRClient(race.ports[0], timeout_s=0.3) as second,
+    ):
+        first.identify()
+        parse(first.recv())
+        with pytest.raises(ProtocolError):
+            second.identify(total_timeout_s=0.6, interval_s=0.2)
+        for _ in range(80):  # past the countdown: the second client floors it and steers
+            second.send(action_message(accel=1.0, gear=1, steer=1.0))
+            first.send(action_message(brake=1.0, gear=1))
+            s = parse(first.recv())
+        assert s["curLapTime"][0] > 0.5
+        assert abs(s["speedX"][0]) < 1.0 and abs(s["angle"][0]) < 0.05
+        with pytest.raises(TimeoutError):
+            second.recv(0.2)
+        first.send(action_message(meta=1))
+        assert first.recv().startswith(RESTART)
+        second.identify()
+        assert parse(second.recv())["curLapTime"][0] < 0  # the next race's countdown
+        assert race.log_text().count("ignoring datagrams from 127.0.0.1:") == 1
+
+
+def test_a_silent_client_is_reported_in_the_log(port_base: int) -> None:
+    """Lockstep (the default): a client that stops answering, or sends only datagrams without
+    an action, stalls the race; the bridge says so, at most once per KERB_SCR_STALL_WARN_S."""
+    env = {"KERB_SCR_STALL_WARN_S": "0.3"}
+    with _race(port_base, env=env) as race, SCRClient(race.ports[0]) as client:
+        t0 = time.monotonic()
+        client.identify()
+        parse(client.recv())
+        for _ in range(12):
+            client.send(b"(bogus 1)")
+            time.sleep(0.1)
+        log = race.log_text()
+        warnings = [line for line in log.splitlines() if "no usable answer" in line]
+        assert 2 <= len(warnings) <= (time.monotonic() - t0) / 0.3 + 1, log
+        assert "car 0" in warnings[-1] and "datagram(s) without an action rejected" in warnings[-1]
+        assert "the race waits for it" in warnings[-1]
+        client.send(action_message(brake=1.0, gear=0))  # answering again: the race goes on
+        assert parse(client.recv())["curLapTime"][0] == pytest.approx(-0.962)
+        client.send(action_message(meta=1))
+        assert client.recv().startswith(RESTART)
+
+
 def test_two_cars_see_each_other(port_base: int) -> None:
     with _race(port_base, cars=2) as race:
         assert race.ports == [port_base, port_base + 1]

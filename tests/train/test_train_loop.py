@@ -172,7 +172,7 @@ def test_sigkill_leaves_a_usable_checkpoint_and_resume_matches(tmp_path) -> None
     assert not [p for p in (run / "checkpoints").iterdir() if p.name.startswith(".tmp-")]
 
     reference = tmp_path / "reference"
-    train(dataclasses.replace(cfg, checkpoint_every=0), read_run_config(run).agent_overrides,
+    train(dataclasses.replace(cfg, checkpoint_every=0), read_run_config(run).agent,
           reference, progress=False)  # fmt: skip
     rows = read_metrics(run)
     assert _strictly_increasing(_steps(rows))

@@ -6,6 +6,8 @@ DRQN/DARQN and the recurrent DDAC keep it the same way. ``start_episodes`` (afte
 :func:`kerb.nets.recurrent.reset_where` (the one place that resets) and keeps the state fed to
 the network (``state_in``, what stored-state sequence replay stores); ``state`` is the state
 after the step. A batch of another size (evaluation acts on batches of one) starts afresh.
+A glimpse core's state ends with the location it chose, so stored states replay where the actor
+looked (:func:`chosen_locations`).
 """
 
 from __future__ import annotations
@@ -20,6 +22,19 @@ from kerb.nets.recurrent import reset_where
 
 KEYS = ("acting/state", "acting/state_in", "acting/starts")
 """Entries of :meth:`RecurrentActing.state_dict` (part of an agent's checkpoint)."""
+
+ATTENTION_KEYS = ("attention", "location")
+"""Per-step core outputs a recurrent agent keeps in ``last_attention`` for drawing: soft
+attention weights (B, N) over the feature map positions, or the glimpse location (B, 2) in
+[-1, 1]."""
+
+
+def chosen_locations(states: torch.Tensor) -> torch.Tensor:
+    """The glimpse locations (T, N, 2) an actor chose at each step of a replayed window: the
+    location part (last two values) of the next step's stored state; the last step, whose
+    successor is not in the window, keeps the previous location."""
+    loc = states[..., -2:]
+    return torch.cat([loc[1:], loc[-1:]], dim=0)
 
 
 class RecurrentActing:

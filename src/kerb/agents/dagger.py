@@ -16,6 +16,7 @@ network alone.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -35,6 +36,7 @@ from kerb.agents.imitation import (
     predict_actions,
     train_regression,
 )
+from kerb.errors import ConfigError
 from kerb.nets.mlp import mlp_actor
 
 EXPERTS = ("pcontroller",)
@@ -42,9 +44,15 @@ EXPERTS = ("pcontroller",)
 SCHEDULES = ("linear", "exponential", "expert")
 
 
+REGRESSION = BCConfig(epochs=30, patience=4)
+"""DAgger's refit: :class:`~kerb.agents.imitation.BCConfig` with fewer epochs and less
+patience (each round refits on all labels so far)."""
+
+
 @dataclass(frozen=True)
 class DAggerConfig:
-    """Hyper-parameters of :class:`DAggerAgent` (``kerb train --algo dagger key=value``)."""
+    """Hyper-parameters of :class:`DAggerAgent` (``kerb train --algo dagger key=value``;
+    the refit's as ``regression.KEY=VALUE``)."""
 
     seed: int = 0
     """Seed of the mixing draws, the validation split and the network's weights."""
@@ -59,43 +67,30 @@ class DAggerConfig:
     behaviour cloning)."""
     decay: float = 0.5
     """Per-round factor of the exponential schedule."""
-    hidden: tuple[int, ...] = (64, 64)
-    """Hidden widths of the regression network."""
-    lr: float = 1e-3
-    """AdamW learning rate of each refit."""
-    batch_size: int = 256
-    """Labels per gradient step."""
-    epochs: int = 30
-    """Most epochs per refit."""
-    val_fraction: float = 0.1
-    """Share of the labels held out for early stopping."""
-    patience: int = 4
-    """Epochs without a better validation loss before a refit stops."""
-    weight_decay: float = 0.0
-    """AdamW weight decay."""
+    regression: BCConfig = REGRESSION
+    """The regression network and each refit (hidden widths, AdamW, epochs, early stopping);
+    its ``seed`` is replaced by ``seed``."""
 
     def __post_init__(self) -> None:
         if self.expert not in EXPERTS:
-            raise ValueError(f"unknown expert {self.expert!r}; choose one of {', '.join(EXPERTS)}")
+            raise ConfigError(f"unknown expert {self.expert!r}; choose one of {', '.join(EXPERTS)}")
         if self.schedule not in SCHEDULES:
-            raise ValueError(
+            raise ConfigError(
                 f"schedule must be one of {', '.join(SCHEDULES)}, got {self.schedule!r}"
             )
         if self.rounds < 2 or self.round_steps < 1:
-            raise ValueError(f"need rounds >= 2 and round_steps >= 1, got {self.rounds}, "
-                             f"{self.round_steps}")  # fmt: skip
-        self.bc  # noqa: B018  (validates the regression fields)
+            raise ConfigError(
+                f"need rounds >= 2 and round_steps >= 1, got {self.rounds}, {self.round_steps}"
+            )
+        if not isinstance(self.regression, BCConfig):
+            raise ConfigError(f"regression must be a BCConfig, got {self.regression!r}")
         if self.schedule != "expert":
             self.mixing  # noqa: B018
 
     @property
     def bc(self) -> BCConfig:
-        """The refit's settings."""
-        return BCConfig(
-            hidden=self.hidden, lr=self.lr, batch_size=self.batch_size, epochs=self.epochs,
-            val_fraction=self.val_fraction, patience=self.patience, seed=self.seed,
-            weight_decay=self.weight_decay,
-        )  # fmt: skip
+        """The refit's settings: ``regression`` with the agent's ``seed``."""
+        return dataclasses.replace(self.regression, seed=self.seed)
 
     @property
     def mixing(self) -> MixingSchedule:
@@ -122,7 +117,7 @@ def expert_source(name: str, venv: object) -> Callable[[], np.ndarray]:
     from kerb.agents.experts import PController, PControllerConfig
 
     if name not in EXPERTS:
-        raise ValueError(f"unknown expert {name!r}; choose one of {', '.join(EXPERTS)}")
+        raise ConfigError(f"unknown expert {name!r}; choose one of {', '.join(EXPERTS)}")
     task_config = venv.task.config
     limit = task_config.speed_limit_kmh
     limit = limit if limit and math.isfinite(limit) else DEFAULT_SPEED_LIMIT_KMH
@@ -154,15 +149,17 @@ class DAggerAgent:
         if not isinstance(obs_space, gym.spaces.Box) or not isinstance(
             action_space, gym.spaces.Box
         ):
-            raise ValueError(f"{self.algo} needs Box observations and actions, got "
-                             f"{obs_space} and {action_space}")  # fmt: skip
+            raise ConfigError(
+                f"{self.algo} needs Box observations and actions, got {obs_space} and "
+                f"{action_space}"
+            )
         self.num_envs = int(num_envs)
         self.obs_shape = tuple(obs_space.shape)
         self.low = np.asarray(action_space.low, dtype=np.float32)
         self.high = np.asarray(action_space.high, dtype=np.float32)
         self.rng, _ = rng.make_generators(cfg.seed)
         with common.seeded_init(cfg.seed):
-            self.model = mlp_actor(self.obs_shape, self.low, self.high, cfg.hidden)
+            self.model = mlp_actor(self.obs_shape, self.low, self.high, cfg.regression.hidden)
         self.labels = DAggerAggregate(self.obs_shape, int(self.low.shape[0]))
         self._expert: Callable[[], np.ndarray] | None = None
         self.env_steps = 0
@@ -192,7 +189,7 @@ class DAggerAgent:
         if not explore:
             return model
         if self._expert is None:
-            raise ValueError(f"{self.algo} needs a demonstrator: train with --expert pcontroller")
+            raise ConfigError(f"{self.algo} needs a demonstrator: train with --expert pcontroller")
         expert = np.asarray(self._expert(), dtype=np.float32)
         if expert.shape != model.shape:
             raise ValueError(f"expert actions {expert.shape}, the policy's {model.shape}")

@@ -25,6 +25,7 @@ import torch
 from torch import nn
 
 from kerb.agents.common import seeded_init
+from kerb.errors import ConfigError
 from kerb.nets.mlp import Actor, mlp_actor
 from kerb.rng import make_generators
 
@@ -56,21 +57,21 @@ class BCConfig:
 
     def __post_init__(self) -> None:
         if any(int(h) < 1 for h in self.hidden):
-            raise ValueError(f"hidden widths must be >= 1, got {self.hidden}")
+            raise ConfigError(f"hidden widths must be >= 1, got {self.hidden}")
         if not (math.isfinite(self.lr) and self.lr > 0):
-            raise ValueError(f"lr must be > 0, got {self.lr}")
+            raise ConfigError(f"lr must be > 0, got {self.lr}")
         if self.batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+            raise ConfigError(f"batch_size must be >= 1, got {self.batch_size}")
         if self.epochs < 1:
-            raise ValueError(f"epochs must be >= 1, got {self.epochs}")
+            raise ConfigError(f"epochs must be >= 1, got {self.epochs}")
         if not 0.0 < self.val_fraction < 1.0:
-            raise ValueError(f"val_fraction must be in (0, 1), got {self.val_fraction}")
+            raise ConfigError(f"val_fraction must be in (0, 1), got {self.val_fraction}")
         if self.patience < 1:
-            raise ValueError(f"patience must be >= 1, got {self.patience}")
+            raise ConfigError(f"patience must be >= 1, got {self.patience}")
         if not self.weight_decay >= 0.0:
-            raise ValueError(f"weight_decay must be >= 0, got {self.weight_decay}")
+            raise ConfigError(f"weight_decay must be >= 0, got {self.weight_decay}")
         if not self.min_delta >= 0.0:
-            raise ValueError(f"min_delta must be >= 0, got {self.min_delta}")
+            raise ConfigError(f"min_delta must be >= 0, got {self.min_delta}")
 
 
 @dataclass
@@ -249,11 +250,11 @@ class MixingSchedule:
 
     def __post_init__(self) -> None:
         if int(self.rounds) != self.rounds or self.rounds < 2:
-            raise ValueError(f"rounds must be an integer >= 2, got {self.rounds}")
+            raise ConfigError(f"rounds must be an integer >= 2, got {self.rounds}")
         if self.kind not in ("linear", "exponential"):
-            raise ValueError(f"kind must be 'linear' or 'exponential', got {self.kind!r}")
+            raise ConfigError(f"kind must be 'linear' or 'exponential', got {self.kind!r}")
         if not 0.0 < self.decay < 1.0:
-            raise ValueError(f"decay must be in (0, 1), got {self.decay}")
+            raise ConfigError(f"decay must be in (0, 1), got {self.decay}")
 
     def __call__(self, round_index: int) -> float:
         if round_index < 0:

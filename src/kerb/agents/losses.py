@@ -185,3 +185,22 @@ def window_returns(
     for t in range(steps - 2, -1, -1):
         out[t] = reward[t] + gamma * (1.0 - done[t]) * out[t + 1]
     return out
+
+
+def glimpse_reinforce_loss(
+    log_prob: torch.Tensor,
+    baseline: torch.Tensor,
+    reward: torch.Tensor,
+    done: torch.Tensor,
+    mask: torch.Tensor,
+    bootstrap: torch.Tensor,
+    gamma: float,
+) -> tuple[torch.Tensor, Metrics]:
+    """:func:`reinforce_loss` for the glimpse locations chosen over windows of T > 1 steps
+    (all (T, N) but ``bootstrap`` (N,)): the location l_t chosen at step t decides the glimpse
+    of step t + 1, so its ``log_prob`` and ``baseline`` at t are credited with the
+    :func:`window_returns` from t + 1 (``bootstrap`` values the last step); only where step
+    t + 1 counts (``mask``) and belongs to the same episode (not ``done`` at t)."""
+    returns = window_returns(reward, done, bootstrap, gamma)
+    credit = mask[1:] * (1.0 - done[:-1])
+    return reinforce_loss(log_prob[:-1], returns[1:], baseline[:-1], credit)

@@ -18,11 +18,11 @@ import gymnasium as gym
 
 from kerb.agents.base import Agent
 from kerb.agents.dagger import BCAgent, CloningConfig, DAggerAgent, DAggerConfig
-from kerb.agents.ddac import DDACAgent, DDACConfig
-from kerb.agents.dqn import DQNAgent, DQNConfig
-from kerb.agents.drqn import DARQNAgent, DARQNConfig, DRQNAgent, DRQNConfig
+from kerb.agents.ddac import DDACConfig
+from kerb.agents.dqn import DQNConfig
+from kerb.agents.drqn import DARQNConfig, DRQNAgent, DRQNConfig, dqn_agent
 from kerb.agents.irl import IRLConfig
-from kerb.agents.recurrent_ddac import RecurrentDDACAgent
+from kerb.agents.recurrent_ddac import ddac_agent
 from kerb.agents.tabular import QLearningAgent, QLearningConfig
 from kerb.errors import ConfigError
 from kerb.typed_config import build, field_types, split_pairs, to_plain
@@ -32,26 +32,12 @@ AgentFactory = Callable[..., Agent]
 num_envs) -> Agent."""
 
 
-def ddac_agent(
-    obs_space: gym.Space,
-    action_space: gym.Space,
-    config: DDACConfig | None = None,
-    num_envs: int = 1,
-) -> DDACAgent | RecurrentDDACAgent:
-    """``--algo ddac``: :class:`DDACAgent` for a feed-forward ``net`` (mlp, fusion, cnn),
-    :class:`RecurrentDDACAgent` for a recurrent one (lstm, gru, soft_attention)."""
-    cfg = config or DDACConfig()
-    if cfg.actor_spec.recurrent:
-        return RecurrentDDACAgent(obs_space, action_space, cfg, num_envs)
-    return DDACAgent(obs_space, action_space, cfg, num_envs)
-
-
 ALGOS: dict[str, tuple[type, AgentFactory | None]] = {
     "qlearning": (QLearningConfig, QLearningAgent),
-    "dqn": (DQNConfig, DQNAgent),
+    "dqn": (DQNConfig, dqn_agent),
     "ddac": (DDACConfig, ddac_agent),
     "drqn": (DRQNConfig, DRQNAgent),
-    "darqn": (DARQNConfig, DARQNAgent),
+    "darqn": (DARQNConfig, DRQNAgent),
     "bc": (CloningConfig, BCAgent),
     "dagger": (DAggerConfig, DAggerAgent),
     "irl": (IRLConfig, None),

@@ -9,6 +9,7 @@ import time
 import gymnasium as gym
 import numpy as np
 
+from kerb.sim import car
 from kerb.sim.layouts import DEFAULT_TRACK
 from kerb.sim.track import Track
 from kerb.sim.world import World
@@ -60,9 +61,9 @@ def bench_batched(seconds: float, track: str, num_envs: int) -> dict:
         rng.uniform(-2, 2, num_envs),
         rng.uniform(10, 30, num_envs),
     )
-    actions = np.zeros((num_envs, 5))
-    actions[:, 0] = rng.uniform(-0.05, 0.05, num_envs)
-    actions[:, 1] = 0.4
+    actions = np.zeros((num_envs, car.N_ACTION))
+    actions[:, car.A_STEER] = rng.uniform(-0.05, 0.05, num_envs)
+    actions[:, car.A_ACCEL] = 0.4
 
     def step(_: int) -> None:
         world.step(actions)

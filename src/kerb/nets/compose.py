@@ -15,6 +15,11 @@ Recurrent (an encoder, then a core that carries a state across steps):
   the CNN map of the image, or on a sensor vector the embeddings of the sensor groups.
 - ``glimpse``: RAM's glimpse network on images: the CNN only sees the glimpse patches, a
   location network trained with REINFORCE picks where the next glimpse goes.
+
+Whole networks of a composition: :func:`build_q_network` (Q-values over action tiles),
+:func:`build_actor` (a bounded action) and :func:`build_critic` (Q(s, a)); for a recurrent
+composition they are :class:`RecurrentQNetwork`, :class:`RecurrentActor` and
+:class:`RecurrentCritic` over time-major sequences, each with its own encoder and core.
 """
 
 from __future__ import annotations
@@ -23,14 +28,28 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
 from kerb.envs.observations import PRESETS, ObservationSpec
+from kerb.errors import ConfigError
 from kerb.nets.attention import GlimpseCore, SoftAttentionCore
 from kerb.nets.cnn import ImageCNN
 from kerb.nets.fusion import SensorFusion, sensor_groups
-from kerb.nets.mlp import MLPEncoder, activation_module
+from kerb.nets.mlp import (
+    Actor,
+    ActorHead,
+    Critic,
+    CriticHead,
+    MLPEncoder,
+    QHead,
+    QNetwork,
+    activation_module,
+    mlp_actor,
+    mlp_critic,
+    mlp_q_network,
+)
 from kerb.nets.recurrent import RecurrentCore, SequenceEncoder
 
 FEEDFORWARD_NETS = ("mlp", "fusion", "cnn")
@@ -62,13 +81,13 @@ class NetSpec:
 
     def __post_init__(self) -> None:
         if self.name not in NETS:
-            raise ValueError(f"unknown net {self.name!r}; choose one of {', '.join(NETS)}")
+            raise ConfigError(f"unknown net {self.name!r}; choose one of {', '.join(NETS)}")
         if not self.hidden or any(h < 1 for h in self.hidden):
-            raise ValueError(f"hidden needs at least one positive width, got {self.hidden}")
+            raise ConfigError(f"hidden needs at least one positive width, got {self.hidden}")
         if self.rnn_hidden < 1 or self.glimpse_patch < 1 or self.glimpse_scales < 1:
-            raise ValueError("rnn_hidden, glimpse_patch and glimpse_scales must be positive")
+            raise ConfigError("rnn_hidden, glimpse_patch and glimpse_scales must be positive")
         if not self.glimpse_loc_std > 0:
-            raise ValueError(f"glimpse_loc_std must be > 0, got {self.glimpse_loc_std}")
+            raise ConfigError(f"glimpse_loc_std must be > 0, got {self.glimpse_loc_std}")
 
     @property
     def recurrent(self) -> bool:
@@ -88,11 +107,11 @@ def observation_keys(spec: NetSpec, obs_size: int) -> str | tuple[str, ...]:
             keys = tuple(k.strip() for k in spec.obs_keys.split(",") if k.strip())
         size = ObservationSpec.from_keys(keys).size
         if size != obs_size:
-            raise ValueError(f"obs_keys={spec.obs_keys!r} give {size} values, the env {obs_size}")
+            raise ConfigError(f"obs_keys={spec.obs_keys!r} give {size} values, the env {obs_size}")
         return keys
     matches = [p for p in PRESETS if ObservationSpec.from_keys(p).size == obs_size]
     if not matches:
-        raise ValueError(
+        raise ConfigError(
             f"no observation preset has {obs_size} values; set obs_keys= to the env's sensors"
         )
     return matches[0]
@@ -156,10 +175,10 @@ def build_encoder(spec: NetSpec, obs_shape: Sequence[int]) -> nn.Module:
         return MLPEncoder(shape, spec.hidden, spec.activation)
     if is_image(shape):
         if name == "fusion":
-            raise ValueError("net=fusion needs a sensor-vector observation; use net=cnn on images")
+            raise ConfigError("net=fusion needs a sensor-vector observation; use net=cnn on images")
         return _ImageFeatures(shape, spec.hidden[-1], spec.activation)
     if len(shape) != 1:
-        raise ValueError(f"net={spec.name} needs a sensor vector or an image, got shape {shape}")
+        raise ConfigError(f"net={spec.name} needs a sensor vector or an image, got shape {shape}")
     return _fusion(spec, shape[0])
 
 
@@ -179,7 +198,7 @@ def build_recurrent(spec: NetSpec, obs_shape: Sequence[int]) -> tuple[nn.Module,
         return SequenceEncoder(mapper), core
     if spec.name == "glimpse":
         if not is_image(shape):
-            raise ValueError("net=glimpse needs an image observation (kerb/LaneKeepingPixels-v0)")
+            raise ConfigError("net=glimpse needs an image observation (kerb/LaneKeepingPixels-v0)")
         core = GlimpseCore(
             shape,
             patch=spec.glimpse_patch,
@@ -224,12 +243,157 @@ class RecurrentQNetwork(nn.Module):
         return q[0]
 
 
+class RecurrentActor(nn.Module):
+    """``sequence encoder -> core -> ActorHead``, then the affine map of (-1, 1) onto the action
+    box [``action_low``, ``action_high``]: observations (T, B, ...) to actions (T, B, A)."""
+
+    def __init__(
+        self,
+        encoder: nn.Module,
+        core: nn.Module,
+        head: ActorHead,
+        action_low: np.ndarray | Sequence[float],
+        action_high: np.ndarray | Sequence[float],
+    ) -> None:
+        super().__init__()
+        low = torch.as_tensor(np.asarray(action_low, dtype=np.float32))
+        high = torch.as_tensor(np.asarray(action_high, dtype=np.float32))
+        if low.shape != high.shape or low.ndim != 1 or not bool(torch.all(high > low)):
+            raise ValueError(f"need 1-d action bounds with high > low, got {low} and {high}")
+        self.encoder = encoder
+        self.core = core
+        self.head = head
+        self.register_buffer("action_scale", (high - low) / 2.0)
+        self.register_buffer("action_bias", (high + low) / 2.0)
+
+    @property
+    def state_size(self) -> int:
+        """Width S of the core's state (B, S)."""
+        return int(self.core.state_size)
+
+    def initial_state(self, batch_size: int) -> torch.Tensor:
+        """The zero state (B, S)."""
+        return self.core.initial_state(batch_size)
+
+    def forward(
+        self, obs: torch.Tensor, state: torch.Tensor, starts: torch.Tensor, **core_kwargs: Any
+    ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """Actions (T, B, A) in the box, the final state (B, S) and the core's per-step info
+        (``"states"`` (T, B, S): the state after each step) of observations (T, B, ...) from
+        ``state`` (B, S), resetting it where ``starts`` (T, B) bool is true; ``core_kwargs``
+        go to the core (the replayed ``locations`` of a glimpse core)."""
+        y, state, info = self.core(self.encoder(obs), state, starts, **core_kwargs)
+        return self.action_bias + self.action_scale * self.head(y), state, info
+
+    def step_from(self, obs: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
+        """Actions (N, A) of single observations (N, ...) each read from its own state (N, S),
+        with no episode start in between."""
+        starts = torch.zeros(1, obs.shape[0], dtype=torch.bool)
+        actions, _, _ = self.forward(obs.unsqueeze(0), states, starts)
+        return actions[0]
+
+
+class RecurrentCritic(nn.Module):
+    """``sequence encoder -> core`` over observations, then a :class:`CriticHead` over the
+    core's output h_t (T, B, F) and the action a_t (T, B, A): Q (T, B). The state summarises
+    the observations only; the action enters at the head."""
+
+    def __init__(self, encoder: nn.Module, core: nn.Module, head: CriticHead) -> None:
+        super().__init__()
+        self.encoder = encoder
+        self.core = core
+        self.head = head
+
+    @property
+    def state_size(self) -> int:
+        """Width S of the core's state (B, S)."""
+        return int(self.core.state_size)
+
+    def initial_state(self, batch_size: int) -> torch.Tensor:
+        """The zero state (B, S)."""
+        return self.core.initial_state(batch_size)
+
+    def features(
+        self, obs: torch.Tensor, state: torch.Tensor, starts: torch.Tensor, **core_kwargs: Any
+    ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """The core's outputs h (T, B, F), final state (B, S) and info (``"states"``
+        (T, B, S)) of observations (T, B, ...), resetting where ``starts`` (T, B) is true."""
+        return self.core(self.encoder(obs), state, starts, **core_kwargs)
+
+    def forward(
+        self,
+        obs: torch.Tensor,
+        actions: torch.Tensor,
+        state: torch.Tensor,
+        starts: torch.Tensor,
+        **core_kwargs: Any,
+    ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """Q (T, B) of observations (T, B, ...) and actions (T, B, A) in env units, the final
+        state (B, S) and the core's per-step info."""
+        h, state, info = self.features(obs, state, starts, **core_kwargs)
+        return self.head(h, actions), state, info
+
+    def step_from(
+        self, obs: torch.Tensor, actions: torch.Tensor, states: torch.Tensor
+    ) -> torch.Tensor:
+        """Q (N,) of single observations (N, ...) and actions (N, A), each observation read
+        from its own state (N, S) with no episode start in between."""
+        starts = torch.zeros(1, obs.shape[0], dtype=torch.bool)
+        q, _, _ = self.forward(obs.unsqueeze(0), actions.unsqueeze(0), states, starts)
+        return q[0]
+
+
+def build_q_network(
+    spec: NetSpec, obs_shape: Sequence[int], num_actions: int
+) -> QNetwork | RecurrentQNetwork:
+    """Q-values over ``num_actions`` tiles: encoder (and core) of ``spec`` and a linear Q head
+    (``mlp``: :func:`~kerb.nets.mlp.mlp_q_network`)."""
+    if spec.recurrent:
+        encoder, core = build_recurrent(spec, obs_shape)
+        return RecurrentQNetwork(encoder, core, QHead(core.out_dim, num_actions))
+    if spec.name == "mlp":
+        return mlp_q_network(obs_shape, num_actions, spec.hidden, spec.activation)
+    encoder = build_encoder(spec, obs_shape)
+    return QNetwork(encoder, QHead(encoder.out_dim, num_actions))
+
+
+def build_actor(
+    spec: NetSpec, obs_shape: Sequence[int], low: np.ndarray, high: np.ndarray
+) -> Actor | RecurrentActor:
+    """An action in the box [``low``, ``high``] (A,): encoder (and core) of ``spec`` and a tanh
+    head (``mlp``: TD3's actor, :func:`~kerb.nets.mlp.mlp_actor`)."""
+    if spec.recurrent:
+        encoder, core = build_recurrent(spec, obs_shape)
+        return RecurrentActor(encoder, core, ActorHead(core.out_dim, len(low)), low, high)
+    if spec.name == "mlp":
+        return mlp_actor(obs_shape, low, high, spec.hidden, spec.activation)
+    encoder = build_encoder(spec, obs_shape)
+    return Actor(encoder, ActorHead(encoder.out_dim, len(low)), low, high)
+
+
+def build_critic(
+    spec: NetSpec, obs_shape: Sequence[int], action_dim: int
+) -> Critic | RecurrentCritic:
+    """Q(s, a): the features of ``spec``'s encoder (and core) and the action into an MLP head
+    over ``spec.hidden`` (``mlp``: TD3's layout, [observation, action] into that MLP,
+    :func:`~kerb.nets.mlp.mlp_critic`)."""
+    if spec.recurrent:
+        encoder, core = build_recurrent(spec, obs_shape)
+        return RecurrentCritic(
+            encoder, core, CriticHead(core.out_dim, action_dim, spec.hidden, spec.activation)
+        )
+    if spec.name == "mlp":
+        return mlp_critic(obs_shape, action_dim, spec.hidden, spec.activation)
+    encoder = build_encoder(spec, obs_shape)
+    return Critic(encoder, CriticHead(encoder.out_dim, action_dim, spec.hidden, spec.activation))
+
+
 class RecurrentPolicy(nn.Module):
     """One decision of a recurrent network, for profiling and export: observations (B, ...) and
     the state (B, S) to outputs (B, ...) and the next state; the caller resets the state to zero
     at an episode start."""
 
-    def __init__(self, net: RecurrentQNetwork) -> None:
+    def __init__(self, net: RecurrentQNetwork | RecurrentActor) -> None:
         super().__init__()
         self.net = net
 

@@ -371,10 +371,16 @@ class SCRServer:
         neither counts a lap nor restarts ``curLapTime``)."""
         s, t = self._grid_slot(car.index)
         k = car.index
-        self.world.place(np.array([k]), np.array([s]), np.array([t]), np.zeros(1), 0.0)
+        w = self.world
+        # place() recomputes every car's sensors: keep the others' focus readings (a second
+        # computation in the same step would see their 1 s cool-down and say -1).
+        focus = w.sensors[:, SLICES["focus"]].copy()
+        w.place(np.array([k]), np.array([s]), np.array([t]), np.zeros(1), 0.0)
+        others = np.arange(w.sensors.shape[0]) != k
+        w.sensors[others, SLICES["focus"]] = focus[others]
         if s < 0.0:
-            self.world.laps[k] = -1
-            self.world.lap_started[k] = True
+            w.laps[k] = -1
+            w.lap_started[k] = True
 
     def _reset_car(self, car: _Car) -> None:
         self._place_car(car)
@@ -605,7 +611,8 @@ class SCRServer:
             car.stats.stall_warnings += 1
             assert car.addr is not None
             mode = (
-                "the race waits for it (lockstep; a reply timeout, timeout_ms, lets it go on)"
+                "the race waits for it (lockstep; a reply timeout, kerb serve --timeout-ms MS, "
+                "lets the race go on without it)"
                 if self.config.timeout_ms is None
                 else f"it keeps its previous controls ({car.stats.timeouts} reply timeouts)"
             )

@@ -209,3 +209,25 @@ def test_lower_is_better_metrics_compare_the_right_way_round() -> None:
                               | {("b", s): smooth[("a", s)] for s in range(5)},
                               list(range(5)), TRACKS)  # fmt: skip
     assert data["comparison"]["a_better_clearly"] is False
+
+
+def test_constant_arms_print_no_welch_p() -> None:
+    from kerb.apps.experiments.paper_cells import JERK, Cell
+    from kerb.apps.experiments.report import _metric_section
+
+    jobs = {"a": tiny_job(), "b": tiny_job()}
+    cell = Cell("c", "c", "claim", ("a", "b"), (JERK,))
+    for jerk_b in (0.02, 0.05):
+        results = {("a", s): {"eval": {"test": {"steer_jerk": 0.02}}} for s in range(3)}
+        results |= {("b", s): {"eval": {"test": {"steer_jerk": jerk_b}}} for s in range(3)}
+        lines, data = _metric_section(cell, JERK, jobs, results, list(range(3)), TRACKS)
+        assert data["comparison"]["welch_p_value"] is None
+        text = "\n".join(lines)
+        assert "Welch p = n/a (every seed alike in both arms);" in text
+        assert "Welch p = 1" not in text and "Welch p = 0" not in text
+        json.dumps(data, allow_nan=False)
+    # With variance in one arm the p-value is printed.
+    results[("b", 0)] = {"eval": {"test": {"steer_jerk": 0.2}}}
+    lines, data = _metric_section(cell, JERK, jobs, results, list(range(3)), TRACKS)
+    p = data["comparison"]["welch_p_value"]
+    assert 0.0 < p < 1.0 and f"Welch p = {p:.2g};" in "\n".join(lines)

@@ -36,6 +36,21 @@ def test_compare_separated_and_overlapping_groups() -> None:
     assert not mixed["a_better_clearly"] and mixed["welch_p_value"] > 0.3
 
 
+@pytest.mark.parametrize("b", [[2.0, 2.0, 2.0], [5.0, 5.0, 5.0]])
+def test_welch_p_is_undefined_when_both_arms_are_constant(b: list[float]) -> None:
+    same = compare([2.0, 2.0, 2.0], b)
+    assert same["welch_p_value"] is None
+    assert same["difference"] == same["difference_ci_low"] == same["difference_ci_high"]
+    assert same["a_better_clearly"] is False
+    # One constant arm is enough for Welch's test (the other carries the variance).
+    one = compare([2.0, 2.0, 2.0], [1.0, 2.0, 3.0])
+    assert one["welch_p_value"] == pytest.approx(1.0)
+    # t = 3 / sqrt(1 / 3) with Welch's 2 degrees of freedom: p = 1 - t / sqrt(t^2 + 2).
+    lower = compare([5.0, 5.0, 5.0], [1.0, 2.0, 3.0])
+    t = 3.0 / np.sqrt(1.0 / 3.0)
+    assert lower["welch_p_value"] == pytest.approx(1.0 - t / np.sqrt(t * t + 2.0), rel=1e-9)
+
+
 def test_bad_input_is_named() -> None:
     with pytest.raises(ValueError, match="at least 2"):
         mean_ci([1.0])

@@ -159,12 +159,19 @@ def _metric_section(
             )
             data["comparison"] = {**cmp, "a_better_clearly": bool(clearly), "arms": [a, b],
                                   "probability_of_improvement": poi}  # fmt: skip
+            # Welch's test is undefined without variance: "n/a", never a p of 0 or 1.
+            p_text = _fmt(cmp["welch_p_value"], 2)
+            if (
+                cmp["welch_p_value"] is None
+                and np.ptp(x.mean(axis=1)) == np.ptp(y.mean(axis=1)) == 0
+            ):
+                p_text += " (every seed alike in both arms)"
             lines += [
                 "",
                 f"{jobs[a].title} - {jobs[b].title}: {_fmt(cmp['difference'])} "
                 f"[{_fmt(cmp['difference_ci_low'])}, {_fmt(cmp['difference_ci_high'])}] "
                 f"(95% bootstrap CI of the difference of seed means), Welch p = "
-                f"{_fmt(cmp['welch_p_value'], 2)}; P({jobs[a].title} better) = {_fmt(poi, 2)}.",
+                f"{p_text}; P({jobs[a].title} better) = {_fmt(poi, 2)}.",
             ]
     return lines, data
 

@@ -47,12 +47,17 @@ def compare(
     a: Sequence[float], b: Sequence[float], confidence: float = CONFIDENCE, seed: int = 0
 ) -> dict[str, Any]:
     """``a`` against ``b`` (independent seeds): each mean with its interval, the difference of
-    means ``a - b`` with its two-sample bootstrap interval, and Welch's t-test p-value."""
+    means ``a - b`` with its two-sample bootstrap interval, and Welch's t-test p-value.
+
+    Where both arms are constant (zero variance) Welch's t statistic is undefined (0 / 0, or
+    d / 0): ``welch_p_value`` is None ("n/a" in a report), not 0 or 1, and the interval of the
+    difference collapses to the difference. So is it where scipy gives no finite p-value."""
     x, y = _values(a, "compare a"), _values(b, "compare b")
     diff = float(x.mean() - y.mean())
+    p_value: float | None
     if np.all(x == x[0]) and np.all(y == y[0]):
         low = high = diff
-        p_value = 0.0 if diff != 0 else 1.0
+        p_value = None
     else:
         res = stats.bootstrap(
             (x, y), lambda u, v: np.mean(u) - np.mean(v), confidence_level=confidence,
@@ -60,6 +65,8 @@ def compare(
         )  # fmt: skip
         low, high = float(res.confidence_interval.low), float(res.confidence_interval.high)
         p_value = float(stats.ttest_ind(x, y, equal_var=False).pvalue)
+        if not np.isfinite(p_value):
+            p_value = None
     return {
         "a": mean_ci(x, confidence, seed),
         "b": mean_ci(y, confidence, seed),
