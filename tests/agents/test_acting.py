@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from kerb.agents.acting import RecurrentActing
+from kerb.agents.acting import RecurrentActing, chosen_locations
 
 
 def make(batch: int = 3) -> RecurrentActing:
@@ -52,3 +52,11 @@ def test_state_dict_round_trip_and_named_errors() -> None:
         other.load_state_dict(
             {k: v for k, v in acting.state_dict().items() if k != "acting/starts"}
         )
+
+
+def test_chosen_locations_are_the_next_steps_stored_locations() -> None:
+    # Stored states (T=3, N=1, S=4): [h, loc_x, loc_y]; the location chosen at step t is in the
+    # state stored with step t + 1, the last step keeps the one before.
+    states = torch.tensor([[[9.0, 9.0, 0.1, 0.2]], [[9.0, 9.0, 0.3, 0.4]], [[9.0, 9.0, 0.5, 0.6]]])
+    expected = torch.tensor([[[0.3, 0.4]], [[0.5, 0.6]], [[0.5, 0.6]]])
+    torch.testing.assert_close(chosen_locations(states), expected)

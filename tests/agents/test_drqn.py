@@ -137,7 +137,9 @@ def test_bad_configs_are_named() -> None:
 
 def test_darqn_defaults_to_soft_attention_over_sensor_groups() -> None:
     space = gym.spaces.Box(-1.0, 1.0, (29,), np.float32)
-    agent = make_agent("darqn", space, gym.spaces.Discrete(21), 2, {"rnn_hidden": "16"})
+    agent = make_agent(
+        "darqn", space, gym.spaces.Discrete(21), 2, {"rnn_hidden": "16", "obs_keys": "default"}
+    )
     assert isinstance(agent, DRQNAgent) and agent.algo == "darqn"
     assert agent.config.net == "soft_attention"
     obs = np.random.default_rng(0).uniform(-1, 1, (3, 2, 29)).astype(np.float32)

@@ -260,9 +260,10 @@ def _named_params(agent: RecurrentDDACAgent) -> dict[str, torch.Tensor]:
 def test_soft_attention_over_sensor_groups_builds_and_updates() -> None:
     space = gym.spaces.Box(-1.0, 1.0, (29,), np.float32)
     box = gym.spaces.Box(np.float32([-1, 0, 0]), np.float32([1, 1, 1]))
-    overrides = {"net": "soft_attention", "rnn_hidden": "8", "actor_hidden": "8",
-                 "critic_hidden": "8", "seq_len": "3", "batch_size": "4", "learning_starts": "8",
-                 "train_every": "2", "policy_delay": "1", "buffer_size": "200"}  # fmt: skip
+    overrides = {"net": "soft_attention", "obs_keys": "default", "rnn_hidden": "8",
+                 "actor_hidden": "8", "critic_hidden": "8", "seq_len": "3", "batch_size": "4",
+                 "learning_starts": "8", "train_every": "2", "policy_delay": "1",
+                 "buffer_size": "200"}  # fmt: skip
     agent = make_agent("ddac", space, box, 2, overrides)
     assert isinstance(agent, RecurrentDDACAgent)
     obs = np.random.default_rng(0).uniform(-1, 1, (3, 2, 29)).astype(np.float32)

@@ -43,7 +43,8 @@ def test_train_eval_render_plot(capsys: pytest.CaptureFixture, tmp_path, algo: s
     assert summary["steps"] == 2000 and summary["algo"] == algo
     assert (out / "config.yaml").is_file() and (out / "checkpoints" / "latest").is_file()
 
-    code, text, err = run(capsys, "eval", out, "--track", "oval", "--episodes", 2, "--json")
+    code, text, err = run(capsys, "eval", out, "--track", "oval", "--episodes", 2, "--json",
+                          "--checkpoint", "latest")  # fmt: skip
     assert code == 0, err
     result = json.loads(text)
     for key in ("mean_return", "laps_mean", "off_track_rate", "mean_abs_track_pos",
@@ -52,8 +53,14 @@ def test_train_eval_render_plot(capsys: pytest.CaptureFixture, tmp_path, algo: s
     assert result["checkpoint_step"] == 2000 and len(result["per_episode"]) == 2
     assert json.loads(Path(result["out"]).read_text())["mean_return"] == result["mean_return"]
 
-    code, text, _ = run(capsys, "eval", out)
-    assert code == 0 and "on test" in text
+    # By default the run is judged by the checkpoint its validation evaluations picked, on the
+    # run's evaluation track (the tuned default validates on the `training` layout).
+    best = (out / "checkpoints" / "best").read_text().strip()
+    code, text, _ = run(capsys, "eval", out, "--json")
+    assert code == 0
+    judged = json.loads(text)
+    assert judged["track"] == "training"
+    assert best.endswith(f"step_{judged['checkpoint_step']:09d}")
 
     gif = tmp_path / "episode.gif"
     code, text, err = run(capsys, "render", out, "--out", gif, "--track", "oval")
@@ -136,7 +143,8 @@ def test_apprenticeship_trains_with_the_pcontroller(capsys, tmp_path, algo: str)
     code, text, err = run(capsys, "train", "--algo", algo, "--expert", "pcontroller", "--env",
                           "kerb/LaneKeeping-v0", "--steps", 1600, "--out", out, "--json",
                           "num_envs=2", "eval_every=0", "checkpoint_every_s=0", "env.track=oval",
-                          "rounds=2", "round_steps=800", "hidden=16", "epochs=5")  # fmt: skip
+                          "rounds=2", "round_steps=800", "regression.hidden=16",
+                          "regression.epochs=5")  # fmt: skip
     assert code == 0, err
     assert json.loads(text)["steps"] == 1600
     metrics = [m for m in read_metrics(out) if "charts/expert_share" in m]

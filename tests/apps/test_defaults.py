@@ -55,7 +55,7 @@ def test_the_demo_and_the_protocol_read_the_table() -> None:
     run = demo_run_config()
     tuned = defaults.tuned("ddac", "kerb/LaneKeeping-v0")
     assert run.train.steps == tuned.steps == 450_000
-    assert TRAINING_ENV == tuned.env
+    assert tuned.env == TRAINING_ENV
 
 
 def test_kerb_train_without_algo_uses_the_recommended_one(tmp_path, capsys) -> None:

@@ -97,7 +97,7 @@ def test_config_yaml_round_trip(tmp_path) -> None:
     assert dict(run.train.env_kwargs)["reward_weights"] == (("speed_along", 2.0),)
 
 
-OLD_DAGGER_CONFIG = """# kerb run: kerb train --resume DIR, kerb eval DIR and kerb render DIR read this.
+OLD_DAGGER_CONFIG = """# kerb run (written by kerb 0.1.0)
 kerb_version: 0.1.0
 train:
   algo: dagger

@@ -60,9 +60,10 @@ class OffPolicyConfig:
     net: str = "mlp"
     """Network composition (``kerb.nets.compose``): feed-forward ``mlp``, ``fusion``, ``cnn``;
     recurrent ``lstm``, ``gru``, ``soft_attention``, ``glimpse`` (sequence replay)."""
-    obs_keys: str = "auto"
-    """SCR sensors of the observation vector for ``fusion`` and attention (``auto``: the preset
-    of the observation's size)."""
+    obs_keys: str | tuple[str, ...] = "auto"
+    """The observation vector's layout for ``fusion`` and attention: a preset name or SCR
+    sensor names. ``kerb train`` sets it from the env; ``auto`` is only for networks that
+    read no layout (``mlp``, ``cnn``, ``lstm`` ...): the others refuse to guess it."""
     activation: str = "relu"
     """Hidden activation (see ``kerb.nets.ACTIVATIONS``)."""
     gamma: float = 0.99

@@ -67,9 +67,10 @@ class NetSpec:
     """Encoder widths: MLP hidden layers; the last one is the feature width of every encoder."""
     activation: str = "relu"
     """Hidden activation."""
-    obs_keys: str = "auto"
-    """SCR sensors of a sensor-vector observation, for ``fusion`` and ``soft_attention``: a
-    preset name, comma-separated sensor names, or ``auto`` (the preset of that size)."""
+    obs_keys: str | tuple[str, ...] = "auto"
+    """The layout of a sensor-vector observation, for ``fusion`` and ``soft_attention``: a
+    preset name or SCR sensor names (the env's ``obs_keys``); ``auto`` when no layout is known,
+    which those nets refuse: the layout is never guessed from the vector's length."""
     rnn_hidden: int = 128
     """Width of the recurrent state h (an LSTM's state holds h and c)."""
     glimpse_patch: int = 8
@@ -100,21 +101,20 @@ def is_image(obs_shape: Sequence[int]) -> bool:
 
 
 def observation_keys(spec: NetSpec, obs_size: int) -> str | tuple[str, ...]:
-    """The SCR sensor keys of a sensor vector of ``obs_size`` values (see ``NetSpec.obs_keys``)."""
-    if spec.obs_keys != "auto":
-        keys: str | tuple[str, ...] = spec.obs_keys
-        if spec.obs_keys not in PRESETS:
-            keys = tuple(k.strip() for k in spec.obs_keys.split(",") if k.strip())
-        size = ObservationSpec.from_keys(keys).size
-        if size != obs_size:
-            raise ConfigError(f"obs_keys={spec.obs_keys!r} give {size} values, the env {obs_size}")
-        return keys
-    matches = [p for p in PRESETS if ObservationSpec.from_keys(p).size == obs_size]
-    if not matches:
+    """The SCR sensor keys of a sensor vector of ``obs_size`` values (``NetSpec.obs_keys``,
+    checked against the size); ConfigError when the layout is not given."""
+    if spec.obs_keys == "auto":
         raise ConfigError(
-            f"no observation preset has {obs_size} values; set obs_keys= to the env's sensors"
+            f"net={spec.name} reads the observation's sensor groups, so it needs their layout: "
+            "set obs_keys= to the env's (kerb train does it from the env)"
         )
-    return matches[0]
+    keys: str | tuple[str, ...] = spec.obs_keys
+    if isinstance(keys, str) and keys not in PRESETS:
+        keys = tuple(k.strip() for k in keys.split(",") if k.strip())
+    size = ObservationSpec.from_keys(keys).size
+    if size != obs_size:
+        raise ConfigError(f"obs_keys={spec.obs_keys!r} give {size} values, the env {obs_size}")
+    return keys
 
 
 class _ImageFeatures(nn.Module):

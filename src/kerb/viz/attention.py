@@ -17,6 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 from PIL import Image, ImageDraw
 
+from kerb.errors import ConfigError
+
 SCALE = 4
 """Upscaling of the egocentric image in the frame (nearest neighbour)."""
 
@@ -40,7 +42,7 @@ def attention_layout(agent: object) -> AttentionLayout:
     if net == "glimpse":
         return AttentionLayout("glimpse", patch=cfg.glimpse_patch, scales=cfg.glimpse_scales)
     if net != "soft_attention" or not hasattr(agent, "q_net"):
-        raise ValueError(
+        raise ConfigError(
             f"--attention needs a run with attention (--algo darqn, net=soft_attention or "
             f"net=glimpse); this run's net is {net!r}"
         )

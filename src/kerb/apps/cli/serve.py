@@ -9,7 +9,9 @@ import sys
 import threading
 from typing import Any
 
+from kerb.errors import KerbError
 from kerb.scr import DEFAULT_HOST, DEFAULT_PORT, MAX_CARS
+from kerb.scr.server import COUNTDOWN_STEPS, GRID_M
 
 
 def _summary_line(stats: dict[str, Any]) -> str:
@@ -36,9 +38,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
             timeout_ms=args.timeout_ms,
             auto_gear=args.auto_gear,
             single_race=args.once,
+            countdown_steps=args.countdown_steps,
+            grid_m=args.grid_m,
         )
         server = SCRServer(config)
-    except (ValueError, OSError) as err:
+    except (KerbError, ValueError, OSError) as err:
         print(f"kerb serve: error: {err}", file=sys.stderr)
         return 2
     ports = server.ports
@@ -92,6 +96,18 @@ def add_serve_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
     )
     p.add_argument(
         "--auto-gear", action="store_true", help="shift automatically, ignore the clients' gear"
+    )
+    p.add_argument(
+        "--countdown-steps",
+        type=int,
+        default=COUNTDOWN_STEPS,
+        help="sensor messages before the start, curLapTime < 0, car held (TORCS: %(default)s)",
+    )
+    p.add_argument(
+        "--grid-m",
+        type=float,
+        default=GRID_M,
+        help="start this far behind the line [m] (TORCS: %(default)s; 0: on the line)",
     )
     p.add_argument("--once", action="store_true", help="stop when the first race ends")
     p.add_argument("--json", action="store_true", help="print the final counters as JSON")

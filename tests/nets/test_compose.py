@@ -1,0 +1,65 @@
+"""Whole networks by name: the Q-network, actor and critic of each composition."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from kerb.errors import ConfigError
+from kerb.nets.compose import (
+    NetSpec,
+    RecurrentActor,
+    RecurrentCritic,
+    RecurrentPolicy,
+    RecurrentQNetwork,
+    build_actor,
+    build_critic,
+    build_q_network,
+)
+from kerb.nets.mlp import Actor, Critic, QNetwork
+
+LOW, HIGH = np.float32([-1.0, 0.0]), np.float32([1.0, 4.0])
+
+
+@pytest.mark.parametrize("name", ["mlp", "fusion", "lstm", "soft_attention"])
+def test_each_composition_builds_q_actor_and_critic_on_sensor_vectors(name: str) -> None:
+    spec = NetSpec(name=name, hidden=(8,), rnn_hidden=6, obs_keys="default")
+    torch.manual_seed(0)
+    q, actor, critic = (
+        build_q_network(spec, (29,), 5),
+        build_actor(spec, (29,), LOW, HIGH),
+        build_critic(spec, (29,), 2),
+    )
+    obs = torch.rand(3, 29) * 2 - 1
+    action = torch.rand(3, 2)
+    if not spec.recurrent:
+        assert (type(q), type(actor), type(critic)) == (QNetwork, Actor, Critic)
+        assert q(obs).shape == (3, 5) and critic(obs, action).shape == (3,)
+        a = actor(obs)
+    else:
+        assert isinstance(q, RecurrentQNetwork) and isinstance(actor, RecurrentActor)
+        assert isinstance(critic, RecurrentCritic)
+        starts = torch.ones(1, 3, dtype=torch.bool)
+        values, state, _ = q(obs[None], q.initial_state(3), starts)
+        assert values.shape == (1, 3, 5) and state.shape == (3, q.state_size)
+        qa, _, _ = critic(obs[None], action[None], critic.initial_state(3), starts)
+        assert qa.shape == (1, 3)
+        a, _ = RecurrentPolicy(actor)(obs, actor.initial_state(3))
+    assert a.shape == (3, 2) and bool(torch.all((a >= torch.from_numpy(LOW)) & (a <= 4.0)))
+
+
+def test_the_mlp_critic_keeps_td3s_layout() -> None:
+    # [observation, action] into the MLP of critic widths: the encoder only flattens.
+    critic = build_critic(NetSpec(name="mlp", hidden=(7, 7)), (29,), 2)
+    assert not list(critic.encoder.parameters())
+    assert critic.head.net[0].in_features == 31 and critic.head.net[-1].out_features == 1
+
+
+def test_a_layout_is_never_guessed_from_the_vector_length() -> None:
+    """29 values are the default preset's size, but a custom 29-value layout is not it: nets
+    that read sensor groups need the layout given."""
+    with pytest.raises(ConfigError, match="needs their layout: set obs_keys="):
+        build_q_network(NetSpec(name="fusion", hidden=(8,)), (29,), 5)
+    with pytest.raises(ConfigError, match=r"obs_keys='paper' give \d+ values, the env 29"):
+        build_q_network(NetSpec(name="fusion", hidden=(8,), obs_keys="paper"), (29,), 5)
