@@ -6,6 +6,8 @@
 2. The same controller for one lap of the built-in ``training`` circuit among 5 scripted
    opponents (``kerb/Traffic-v0``'s traffic, ``num_opponents=5``; the controller ignores them):
    laps, contacts (``collision_events``) and off-track steps.
+3. Every track of the installed torcs-data (``kerb.torcs.bridge.find_torcs().tracks()``) read
+   with ``Track.load``: whether it imports, its category and centreline length.
 
 Run: ``.venv/bin/python benchmarks/expert_laps.py``; writes
 ``benchmarks/results/expert_laps.json`` (with ``provenance``). Under a minute.
@@ -25,6 +27,7 @@ from kerb.apps.protocol import held_out_tracks
 from kerb.envs.driving_env import DrivingEnv
 from kerb.fileio import atomic_write_text
 from kerb.sim.layouts import builtin_names
+from kerb.sim.track import Track
 from kerb.train.rollout import drive, expert_drive
 
 KEEP = (
@@ -63,11 +66,31 @@ def main() -> None:
         env.close()
     traffic = {k: rec.summary().get(k) for k in KEEP}
     print("traffic", json.dumps(traffic), flush=True)
+    torcs_tracks: dict[str, Any] = {}
+    try:
+        from kerb.torcs.bridge import find_torcs
+
+        installed = find_torcs().tracks()
+    except Exception as err:  # noqa: BLE001
+        installed = {}
+        torcs_tracks["error"] = f"{type(err).__name__}: {err}"
+    for name, category in sorted(installed.items()):
+        try:
+            length = round(Track.load(name).length, 2)
+            torcs_tracks[name] = {"category": category, "imports": True, "length_m": length}
+        except Exception as err:  # noqa: BLE001
+            torcs_tracks[name] = {"category": category, "imports": False, "error": str(err)}
+    ok = sum(1 for v in torcs_tracks.values() if isinstance(v, dict) and v.get("imports"))
+    print(f"torcs-data: {ok} of {len(installed)} tracks import", flush=True)
     result = {
         "controller": f"PController, {args.speed_limit:g} km/h limit, from the start line",
         "laps_asked": args.laps,
         "drives": drives,
         "traffic_training_5_opponents_1_lap": traffic,
+        "builtin_tracks": builtin_names(),
+        "torcs_tracks_installed": len(installed),
+        "torcs_tracks_importing": ok,
+        "torcs_tracks": torcs_tracks,
         "provenance": finish(prov),
     }
     args.out.mkdir(parents=True, exist_ok=True)

@@ -17,7 +17,7 @@ onnxruntime as ``kerb profile DIR`` reports them, and the two int8 files in onnx
 The weights of short runs are not those of a trained policy: sizes are the architecture's
 (2x128 networks), the parity and int8 errors those of these weights.
 
-Run: ``.venv/bin/python benchmarks/export_cost.py [--steps 20000]``; writes
+Run: ``.venv/bin/python benchmarks/export_cost.py [--steps 50000]``; writes
 ``benchmarks/results/export_cost.json`` (with ``provenance``).
 """
 
@@ -126,7 +126,7 @@ def measure(run_dir: Path, work: Path) -> dict[str, Any]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--steps", type=int, default=20_000, help="per training run")
+    parser.add_argument("--steps", type=int, default=50_000, help="per training run")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--ddac-run", type=Path, default=None)
     parser.add_argument("--dqn-run", type=Path, default=None)

@@ -142,7 +142,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--train-seconds", type=float, default=120.0, help="0: no training")
     parser.add_argument("--learning-starts", type=int, default=800)
-    parser.add_argument("--log-every", type=int, default=200)
+    parser.add_argument("--log-every", type=int, default=100)
     parser.add_argument("--wait-quiet", type=float, default=0.0)
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     parser.add_argument("--name", default="pixel_cost.json")

@@ -1,7 +1,9 @@
 """Algorithm names -> (config class, agent factory), and agents built from ``key=value``
 overrides. An agent factory is an agent class or a function with its signature,
-``(obs_space, action_space, config, num_envs) -> Agent`` (``ddac`` picks the feed-forward or the
-recurrent DDAC by ``net``).
+``(obs_space, action_space, config, num_envs) -> Agent``. Recurrence is a ``net`` choice:
+``dqn`` and ``ddac`` pick the feed-forward or the recurrent agent by it, and ``drqn`` and
+``darqn`` are ``dqn`` with a recurrent default net. ``irl`` solves a sequence of RL problems and
+has no single agent (its trainer is :mod:`kerb.train.irl_driver`).
 
 ``kerb train --algo NAME key=value ...`` types each override by its config field with the one
 parser of :mod:`kerb.typed_config` and applies it to the frozen default config, whose

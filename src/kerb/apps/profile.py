@@ -59,15 +59,11 @@ def profile_policy(
 
 def profile_run(run_dir: str | Path, checkpoint: str | int = "latest") -> dict[str, Any]:
     """:func:`profile_policy` of a run's checkpoint, with the run's algorithm, env and net."""
-    import kerb
+    from kerb.envs.vector_env import env_spaces
     from kerb.train.evaluate import load_agent
 
     agent, cfg = load_agent(run_dir, checkpoint)
-    probe = kerb.make_vec(cfg.env_id, 1, **cfg.env_options)
-    try:
-        space = probe.single_observation_space
-    finally:
-        probe.close()
+    space, _ = env_spaces(cfg.env_id, **cfg.env_options)
     policy = agent.policy()
     result = profile_policy(policy, tuple(space.shape), space.dtype)
     result.update(profile_onnx(policy, tuple(space.shape), space.dtype, agent.discrete))

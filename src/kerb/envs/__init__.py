@@ -16,6 +16,7 @@ _LAZY = {
     "TaskConfig": "kerb.envs.core",
     "DrivingVectorEnv": "kerb.envs.vector_env",
     "make_vec": "kerb.envs.vector_env",
+    "env_spaces": "kerb.envs.vector_env",
     "ActionTiling": "kerb.envs.actions",
     "TiledActions": "kerb.envs.actions",
     "TiledVectorActions": "kerb.envs.actions",

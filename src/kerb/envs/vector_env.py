@@ -105,3 +105,13 @@ def make_vec(env_id: str, num_envs: int = 1, **kwargs: Any) -> DrivingVectorEnv:
         raise ValueError(f"kerb.make_vec builds kerb envs only, got {env_id!r}")
     merged = {**spec.kwargs, **kwargs}
     return DrivingVectorEnv(num_envs, **merged)
+
+
+def env_spaces(env_id: str, **kwargs: Any) -> tuple[gym.Space, gym.Space]:
+    """The (observation, action) spaces of one sub-environment of ``env_id`` with ``kwargs``:
+    what an agent for that env is built for."""
+    probe = make_vec(env_id, 1, **kwargs)
+    try:
+        return probe.single_observation_space, probe.single_action_space
+    finally:
+        probe.close()

@@ -211,9 +211,8 @@ def build_recurrent(spec: NetSpec, obs_shape: Sequence[int]) -> tuple[nn.Module,
     raise ValueError(f"net={spec.name} is feed-forward; use build_encoder")
 
 
-class RecurrentQNetwork(nn.Module):
-    """``encoder -> core -> Q head`` over time-major sequences: observations (T, B, ...) to
-    Q-values (T, B, num_actions), the final state and the core's per-step info."""
+class _RecurrentStack(nn.Module):
+    """``encoder -> core -> head`` over time-major sequences; the state is the core's."""
 
     def __init__(self, encoder: nn.Module, core: nn.Module, head: nn.Module) -> None:
         super().__init__()
@@ -223,10 +222,17 @@ class RecurrentQNetwork(nn.Module):
 
     @property
     def state_size(self) -> int:
+        """Width S of the core's state (B, S)."""
         return int(self.core.state_size)
 
     def initial_state(self, batch_size: int) -> torch.Tensor:
+        """The zero state (B, S)."""
         return self.core.initial_state(batch_size)
+
+
+class RecurrentQNetwork(_RecurrentStack):
+    """``encoder -> core -> Q head`` over time-major sequences: observations (T, B, ...) to
+    Q-values (T, B, num_actions), the final state and the core's per-step info."""
 
     def forward(
         self, obs: torch.Tensor, state: torch.Tensor, starts: torch.Tensor, **core_kwargs: Any
@@ -243,7 +249,7 @@ class RecurrentQNetwork(nn.Module):
         return q[0]
 
 
-class RecurrentActor(nn.Module):
+class RecurrentActor(_RecurrentStack):
     """``sequence encoder -> core -> ActorHead``, then the affine map of (-1, 1) onto the action
     box [``action_low``, ``action_high``]: observations (T, B, ...) to actions (T, B, A)."""
 
@@ -255,25 +261,13 @@ class RecurrentActor(nn.Module):
         action_low: np.ndarray | Sequence[float],
         action_high: np.ndarray | Sequence[float],
     ) -> None:
-        super().__init__()
+        super().__init__(encoder, core, head)
         low = torch.as_tensor(np.asarray(action_low, dtype=np.float32))
         high = torch.as_tensor(np.asarray(action_high, dtype=np.float32))
         if low.shape != high.shape or low.ndim != 1 or not bool(torch.all(high > low)):
             raise ValueError(f"need 1-d action bounds with high > low, got {low} and {high}")
-        self.encoder = encoder
-        self.core = core
-        self.head = head
         self.register_buffer("action_scale", (high - low) / 2.0)
         self.register_buffer("action_bias", (high + low) / 2.0)
-
-    @property
-    def state_size(self) -> int:
-        """Width S of the core's state (B, S)."""
-        return int(self.core.state_size)
-
-    def initial_state(self, batch_size: int) -> torch.Tensor:
-        """The zero state (B, S)."""
-        return self.core.initial_state(batch_size)
 
     def forward(
         self, obs: torch.Tensor, state: torch.Tensor, starts: torch.Tensor, **core_kwargs: Any
@@ -293,25 +287,10 @@ class RecurrentActor(nn.Module):
         return actions[0]
 
 
-class RecurrentCritic(nn.Module):
+class RecurrentCritic(_RecurrentStack):
     """``sequence encoder -> core`` over observations, then a :class:`CriticHead` over the
     core's output h_t (T, B, F) and the action a_t (T, B, A): Q (T, B). The state summarises
     the observations only; the action enters at the head."""
-
-    def __init__(self, encoder: nn.Module, core: nn.Module, head: CriticHead) -> None:
-        super().__init__()
-        self.encoder = encoder
-        self.core = core
-        self.head = head
-
-    @property
-    def state_size(self) -> int:
-        """Width S of the core's state (B, S)."""
-        return int(self.core.state_size)
-
-    def initial_state(self, batch_size: int) -> torch.Tensor:
-        """The zero state (B, S)."""
-        return self.core.initial_state(batch_size)
 
     def features(
         self, obs: torch.Tensor, state: torch.Tensor, starts: torch.Tensor, **core_kwargs: Any

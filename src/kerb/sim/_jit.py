@@ -17,6 +17,10 @@ from typing import Any
 
 from numba import njit
 
+PARALLEL_MIN_CARS = 256
+"""Worlds, car and traffic steps with at least this many cars run the parallel kernels (below
+it, numba's thread start-up costs more than it saves)."""
+
 
 def fingerprint(*values: Any) -> str:
     """A short hex digest of the ``repr`` of ``values`` (for a cache ``key``)."""

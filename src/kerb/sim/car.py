@@ -77,7 +77,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from kerb.sim._jit import serial_and_parallel
+from kerb.sim._jit import PARALLEL_MIN_CARS, serial_and_parallel
 from kerb.sim._params import ParamLayout
 
 # --- state columns ------------------------------------------------------------------------
@@ -728,9 +728,6 @@ def _step_cars_impl(
 
 step_cars_serial, step_cars_parallel = serial_and_parallel(_step_cars_impl)
 """Numba kernels (serial, parallel) of :func:`step_cars`, same arguments, same results."""
-
-PARALLEL_MIN_CARS = 256
-"""``step_cars`` runs the parallel kernel from this many cars on."""
 
 
 def step_cars(

@@ -16,7 +16,7 @@ from kerb.sim import car as car_model
 from kerb.sim import sensors as scr_sensors
 from kerb.sim import track as trk
 from kerb.sim import traffic
-from kerb.sim._jit import serial_and_parallel
+from kerb.sim._jit import PARALLEL_MIN_CARS, serial_and_parallel
 from kerb.sim.scr_fields import (
     COL,
     DEFAULT_TRACK_ANGLES_DEG,
@@ -24,10 +24,6 @@ from kerb.sim.scr_fields import (
     N_SENSORS,
     SLICES,
 )
-
-PARALLEL_MIN_CARS = 256
-"""Worlds with at least this many cars run the parallel kernels."""
-
 
 COL_ANGLE = COL["angle"]
 COL_CUR_LAP = COL["curLapTime"]

@@ -15,6 +15,7 @@ import gymnasium as gym
 import numpy as np
 
 from kerb.agents.base import Agent
+from kerb.envs.vector_env import env_spaces
 from kerb.errors import ConfigError
 from kerb.sim.layouts import HELD_OUT_TRACK
 from kerb.train.checkpoint import load_checkpoint, restore_agent
@@ -41,15 +42,10 @@ progress."""
 
 
 def _load(run_dir: str | Path, checkpoint: str | int) -> tuple[Agent, TrainConfig, int]:
-    import kerb
 
     run = read_run_config(run_dir)
     cfg = run.train
-    probe = kerb.make_vec(cfg.env_id, 1, **cfg.env_options)
-    try:
-        obs_space, action_space = probe.single_observation_space, probe.single_action_space
-    finally:
-        probe.close()
+    obs_space, action_space = env_spaces(cfg.env_id, **cfg.env_options)
     agent = build_agent(cfg, run.agent, obs_space, action_space, cfg.num_envs)
     ckpt = load_checkpoint(run_dir, checkpoint, with_buffer=False)
     restore_agent(agent, ckpt, with_buffer=False)

@@ -112,7 +112,7 @@ def export_run(
     check it against PyTorch on a seeded rollout of ``batch`` x ``steps`` observations and,
     with ``int8``, write and measure the quantised model (``int8_float_first``: its first
     matrix product kept in float, see :func:`quantize_int8`). Returns a JSON-ready report."""
-    import kerb
+    from kerb.envs.vector_env import env_spaces
     from kerb.train.checkpoint import read_train_state, resolve_checkpoint
     from kerb.train.config import action_tiling, read_run_config
     from kerb.train.evaluate import load_agent
@@ -131,11 +131,7 @@ def export_run(
     if not isinstance(policy, nn.Module):
         raise ExportError(f"{what}: the policy is a {type(policy).__name__}, not a torch module")
     policy.eval()
-    probe = kerb.make_vec(cfg.env_id, 1, **cfg.env_options)
-    try:
-        obs_space, action_space = probe.single_observation_space, probe.single_action_space
-    finally:
-        probe.close()
+    obs_space, action_space = env_spaces(cfg.env_id, **cfg.env_options)
     sig = policy_signature(policy, obs_space.shape, obs_space.dtype, agent.discrete)
     table = action_tiling(agent).table if agent.discrete else None
     metadata: dict[str, Any] = {

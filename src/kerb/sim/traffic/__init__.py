@@ -26,6 +26,7 @@ This package re-exports their public names, so ``from kerb.sim.traffic import X`
 
 from __future__ import annotations
 
+from kerb.sim._jit import PARALLEL_MIN_CARS
 from kerb.sim.traffic.collisions import (
     DAMAGE_PER_IMPULSE,
     FRONT_DAMAGE_FACTOR,
@@ -38,7 +39,6 @@ from kerb.sim.traffic.collisions import (
 )
 from kerb.sim.traffic.config import (
     N_PARAMS,
-    PARALLEL_MIN_CARS,
     PARAMS,
     G,
     TrafficConfig,

@@ -13,8 +13,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from kerb.sim._jit import serial_and_parallel
-from kerb.sim.traffic.config import PARALLEL_MIN_CARS
+from kerb.sim._jit import PARALLEL_MIN_CARS, serial_and_parallel
 
 DAMAGE_PER_IMPULSE = 0.1
 """Damage points per N s of contact impulse (TORCS ``CAR_DAMMAGE``)."""

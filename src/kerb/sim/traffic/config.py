@@ -24,9 +24,6 @@ from kerb.sim.car import STEER_LOCK_RAD
 G = 9.81
 """Gravity [m/s^2]."""
 
-PARALLEL_MIN_CARS = 256
-"""The wrappers pick the parallel kernels from this many cars on (``parallel=None``)."""
-
 
 @dataclass(frozen=True)
 class TrafficConfig:

@@ -23,10 +23,10 @@ import math
 import numpy as np
 from numba import prange
 
-from kerb.sim._jit import cached_njit, fingerprint, serial_and_parallel
+from kerb.sim._jit import PARALLEL_MIN_CARS, cached_njit, fingerprint, serial_and_parallel
 from kerb.sim.car import A_ACCEL, A_BRAKE, A_CLUTCH, A_GEAR, A_STEER
 from kerb.sim.track import CURV, LEN, S0, WIDTH, find_piece, heading_at, pose_at, wrap_angle
-from kerb.sim.traffic.config import PARALLEL_MIN_CARS, PARAMS, TrafficConfig
+from kerb.sim.traffic.config import PARAMS, TrafficConfig
 
 LANE_KEEP_BAND = 1.0
 """Within this lateral distance of its lane centre [m] the driver aims straight at it."""
