@@ -33,6 +33,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 import yaml
+from _provenance import finish, provenance
 
 import kerb  # noqa: F401  (registers the env ids)
 from kerb.apps.protocol import TRAINING_ENV, VALIDATION_TRACK, held_out_tracks
@@ -417,6 +418,7 @@ def main() -> None:
     args = parser.parse_args()
     ENV_OVERRIDES.update(_key_values(args.env, convert=True))
     AGENT_OVERRIDES.update(_key_values(args.agent, convert=False))
+    prov = provenance()
     rows = []
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     with tempfile.TemporaryDirectory() as tmp:
@@ -451,6 +453,7 @@ def main() -> None:
         result["kerb_over_sb3_steps_per_s_per_seed"] = ratios
         result["sb3_settings"] = rows[0]["sb3"]["settings"]
         result["sb3_differs"] = rows[0]["sb3"]["differs"]
+    result["provenance"] = finish(prov)
     args.out.mkdir(parents=True, exist_ok=True)
     budget = f"{args.steps}steps" if args.steps else f"{args.minutes:g}min"
     tag = f"_{args.tag}" if args.tag else ""

@@ -31,7 +31,7 @@ FAST = {"max_steps": 40}
 SB3_BOX_WARNING = r".*We recommend you to use a symmetric and normalized Box action space"
 GYM_BOX_WARNING = r".*For Box action spaces, we recommend using a symmetric and normalized space"
 # The two action-space recommendations are the only warnings let through, and only by their
-# message: the action space is the SCR protocol's (DESIGN.md's contract), steer in [-1, 1],
+# message: the action space is the SCR protocol's (docs/design.md's contract), steer in [-1, 1],
 # accel and brake in [0, 1] (SB3 asks for [-1, 1]) and the manual gear in -1..6 (Gymnasium asks
 # for [-1, 1] or [0, 1]). It is a recommendation, not a mismatch: SB3's squashed policies
 # (SAC, TD3, DDPG) rescale [-1, 1] onto the Box and PPO/A2C clip to it. Whoever wants the
