@@ -65,3 +65,50 @@ def test_bench_sim_json(capsys: pytest.CaptureFixture) -> None:
     assert data["single_env_steps_per_s"] > 0
     assert data["batched_car_steps_per_s"] > 0
     assert data["num_envs"] == 64
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["drive", "--expert", "--laps", "0"], "argument --laps: must be >= 1, got 0"),
+        (["drive", "--expert", "--speed-limit", "-5"], "argument --speed-limit: must be a finite"),
+        (["bench", "sim", "--num-envs", "0"], "argument --num-envs: must be >= 1"),
+        (["bench", "sim", "--seconds", "nan"], "argument --seconds: must be a finite number"),
+        (["demos", "record", "--expert", "--out", "d", "--episodes", "0"], "--episodes: must be"),
+        (["drive", "--expert", "--track", "nosuch"], "unknown track 'nosuch'"),
+        (["eval", "no/such/run"], "is not a kerb run directory"),
+        (["train", "--env", "kerb/NoSuch-v0", "--out", "x"], "unknown env id 'kerb/NoSuch-v0'"),
+        (
+            ["train", "--algo", "dqn", "--env", "kerb/LaneKeeping-v0", "--out", "x", "lr=abc"],
+            "lr='abc': Input should be a valid number",
+        ),
+        (
+            ["train", "--algo", "dqn", "--env", "kerb/LaneKeeping-v0", "--out", "x", "num_envs=0"],
+            "out of range: num_envs=0",
+        ),
+        (
+            [
+                "train",
+                "--algo",
+                "dqn",
+                "--env",
+                "kerb/LaneKeeping-v0",
+                "--out",
+                "x",
+                "lr=1",
+                "lr=2",
+            ],
+            "'lr' is given twice",
+        ),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(capsys, argv: list[str], message: str) -> None:
+    """Every user error: exit 2 and one line naming the problem, never a traceback."""
+    try:
+        code = main(argv)
+    except SystemExit as exit_:  # argparse's usage errors
+        code = exit_.code
+    captured = capsys.readouterr()
+    assert code == 2 and "Traceback" not in captured.err
+    error_lines = [line for line in captured.err.splitlines() if "error" in line]
+    assert len(error_lines) == 1 and message in error_lines[0], captured.err

@@ -118,7 +118,7 @@ class TrainConfig:
         bad = [name for name, ok in checks.items() if not ok]
         if bad:
             values = ", ".join(f"{n}={getattr(self, n)!r}" for n in bad)
-            raise ConfigError(f"invalid train config value(s): {values}")
+            raise ConfigError(f"out of range: {values}")
         if not self.algo:
             raise ConfigError("algo must be a non-empty algorithm name")
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -381,6 +382,31 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- argument types -----------------------------------------------------------------------
+
+
+def _positive_int(text: str) -> int:
+    """An integer >= 1 (argparse reports anything else as a usage error)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    """A finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
 # --- parser -------------------------------------------------------------------------------
 
 
@@ -405,8 +431,8 @@ def build_parser() -> argparse.ArgumentParser:
     drv = sub.add_parser("drive", help="drive the P-controller expert")
     drv.add_argument("--expert", action="store_true", help="drive the P-controller demonstrator")
     drv.add_argument("--track", default=DEFAULT_TRACK)
-    drv.add_argument("--laps", type=int, default=1)
-    drv.add_argument("--speed-limit", type=float, default=90.0, help="[km/h]")
+    drv.add_argument("--laps", type=_positive_int, default=1)
+    drv.add_argument("--speed-limit", type=_positive_float, default=90.0, help="[km/h]")
     drv.add_argument("--render", type=Path, default=None, help="write a GIF of the drive")
     drv.add_argument("--seed", type=int, default=0)
     drv.add_argument("--json", action="store_true")
@@ -415,8 +441,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="throughput benchmarks")
     bsub = bench.add_subparsers(dest="bench_command", required=True)
     bs = bsub.add_parser("sim", help="simulator steps per second")
-    bs.add_argument("--seconds", type=float, default=3.0)
-    bs.add_argument("--num-envs", type=int, default=4096)
+    bs.add_argument("--seconds", type=_positive_float, default=3.0)
+    bs.add_argument("--num-envs", type=_positive_int, default=4096)
     bs.add_argument("--track", default=DEFAULT_TRACK)
     bs.add_argument("--json", action="store_true")
     bs.set_defaults(func=cmd_bench_sim)
@@ -424,7 +450,9 @@ def build_parser() -> argparse.ArgumentParser:
     trn = sub.add_parser("train", help="train an agent into a run directory")
     trn.add_argument("--algo", default=None, help="algorithm (kerb.agents.registry.ALGOS)")
     trn.add_argument("--env", default=None, help="env id, e.g. kerb/LaneKeeping-v0")
-    trn.add_argument("--steps", type=int, default=None, help="env steps (default: per algo)")
+    trn.add_argument(
+        "--steps", type=_positive_int, default=None, help="env steps (default: per algo)"
+    )
     trn.add_argument("--seed", type=int, default=None)
     trn.add_argument("--out", type=Path, default=None, help="new run directory")
     trn.add_argument("--resume", type=Path, default=None, metavar="DIR", help="continue a run")
@@ -445,14 +473,16 @@ def build_parser() -> argparse.ArgumentParser:
     ev = sub.add_parser("eval", help="evaluate a run's checkpoint from the start line")
     ev.add_argument("run_dir", type=Path)
     ev.add_argument("--track", default=None, help="default: the run's eval_track")
-    ev.add_argument("--episodes", type=int, default=None, help="default: the run's eval_episodes")
+    ev.add_argument(
+        "--episodes", type=_positive_int, default=None, help="default: the run's eval_episodes"
+    )
     ev.add_argument("--env", default=None, help="env id (default: the run's)")
     ev.add_argument(
         "--checkpoint",
         default="auto",
         help="auto (best if the run kept one, else latest), latest, best, a step or step_XXXXXXXXX",
     )
-    ev.add_argument("--max-laps", type=int, default=3)
+    ev.add_argument("--max-laps", type=_positive_int, default=3)
     ev.add_argument("--seed", type=int, default=0)
     ev.add_argument("--json", action="store_true")
     ev.set_defaults(func=cmd_eval)
@@ -462,10 +492,12 @@ def build_parser() -> argparse.ArgumentParser:
     rec = demos_sub.add_parser("record", help="record the P-controller's driving")
     rec.add_argument("--expert", action="store_true", help="the P-controller drives")
     rec.add_argument("--env", default="kerb/LaneKeeping-v0")
-    rec.add_argument("--episodes", type=int, default=5)
+    rec.add_argument("--episodes", type=_positive_int, default=5)
     rec.add_argument("--seed", type=int, default=0)
-    rec.add_argument("--max-steps", type=int, default=None, help="per episode")
-    rec.add_argument("--speed-limit", type=float, default=None, help="km/h (default: the env's)")
+    rec.add_argument("--max-steps", type=_positive_int, default=None, help="per episode")
+    rec.add_argument(
+        "--speed-limit", type=_positive_float, default=None, help="km/h (default: the env's)"
+    )
     rec.add_argument("--out", type=Path, required=True)
     rec.add_argument("--json", action="store_true")
     rec.add_argument("env_options", nargs="*", metavar="KEY=VALUE", help="env options (track=...)")
@@ -482,7 +514,7 @@ def build_parser() -> argparse.ArgumentParser:
     rnd.add_argument("--out", type=Path, required=True)
     rnd.add_argument("--track", default=None, help="default: the run's eval_track")
     rnd.add_argument("--checkpoint", default="auto")
-    rnd.add_argument("--max-laps", type=int, default=1)
+    rnd.add_argument("--max-laps", type=_positive_int, default=1)
     rnd.add_argument(
         "--attention", action="store_true", help="show the soft attention or glimpse locations"
     )
@@ -500,7 +532,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="the main job: see README")
     demo.add_argument("--out", default="runs/demo")
-    demo.add_argument("--steps", type=int, default=None, help="training budget [env steps]")
+    demo.add_argument(
+        "--steps", type=_positive_int, default=None, help="training budget [env steps]"
+    )
     demo.add_argument("--seed", type=int, default=0)
     demo.set_defaults(func=cmd_demo)
 
