@@ -22,10 +22,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _provenance import finish, provenance
 
 import kerb  # noqa: F401  (registers the env ids)
 from kerb.apps.protocol import held_out_tracks
+from kerb.apps.provenance import finish, provenance
 from kerb.fileio import atomic_write_text
 from kerb.train.config import make_train_config
 from kerb.train.evaluate import evaluate

@@ -23,8 +23,8 @@ import json
 from pathlib import Path
 
 import numpy as np
-from _provenance import finish, provenance
 
+from kerb.apps.provenance import finish, provenance
 from kerb.fileio import atomic_write_text
 from kerb.sim import car
 

@@ -19,9 +19,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _provenance import finish, provenance
 from torcs_fidelity import expert_in_kerb, expert_in_torcs
 
+from kerb.apps.provenance import finish, provenance
 from kerb.fileio import atomic_write_text
 from kerb.sim.scr_fields import COL
 

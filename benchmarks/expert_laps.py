@@ -20,10 +20,9 @@ import json
 from pathlib import Path
 from typing import Any
 
-from _provenance import finish, provenance
-
 from kerb.agents.experts import PController, PControllerConfig
 from kerb.apps.protocol import held_out_tracks
+from kerb.apps.provenance import finish, provenance
 from kerb.envs.driving_env import DrivingEnv
 from kerb.fileio import atomic_write_text
 from kerb.sim.layouts import builtin_names

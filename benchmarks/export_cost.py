@@ -33,8 +33,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _provenance import finish, provenance
 
+from kerb.apps.provenance import finish, provenance
 from kerb.fileio import atomic_write_text
 
 ENV_ID = "kerb/LaneKeeping-v0"

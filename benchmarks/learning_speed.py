@@ -33,10 +33,10 @@ from typing import Any, ClassVar
 
 import numpy as np
 import yaml
-from _provenance import finish, provenance
 
 import kerb  # noqa: F401  (registers the env ids)
 from kerb.apps.protocol import TRAINING_ENV, VALIDATION_TRACK, held_out_tracks
+from kerb.apps.provenance import finish, provenance
 from kerb.envs.actions import ActionTiling, TiledVectorActions
 from kerb.fileio import atomic_write_text
 from kerb.train.config import make_train_config

@@ -24,11 +24,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _provenance import finish, provenance
 
 import kerb  # noqa: F401  (registers the env ids)
 from kerb.apps.experiments.stats import compare, mean_ci
 from kerb.apps.protocol import TRAINING_ENV, VALIDATION_TRACK, held_out_tracks
+from kerb.apps.provenance import finish, provenance
 from kerb.fileio import atomic_write_text
 from kerb.train.config import make_train_config
 from kerb.train.evaluate import evaluate

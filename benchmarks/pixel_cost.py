@@ -29,11 +29,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _provenance import finish, provenance, wait_for_quiet
 
 import kerb
 from kerb.apps.defaults import tuned
 from kerb.apps.profile import profile_policy
+from kerb.apps.provenance import finish, provenance, wait_for_quiet
 from kerb.fileio import atomic_write_text
 from kerb.train.config import build_agent, make_run_config
 

@@ -19,8 +19,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from _provenance import finish, provenance, wait_for_quiet
-
+from kerb.apps.provenance import finish, provenance, wait_for_quiet
 from kerb.fileio import atomic_write_text
 
 

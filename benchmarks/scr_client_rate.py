@@ -34,7 +34,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-from _provenance import finish, provenance, wait_for_quiet
+from kerb.apps.provenance import finish, provenance, wait_for_quiet
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "tests" / "scr"))

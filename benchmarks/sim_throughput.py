@@ -3,7 +3,8 @@
 Every step computes the full SCR sensor set (19 rangefinders, 5 focus rays, 36 opponent sectors
 and the scalars). Run: ``.venv/bin/python benchmarks/sim_throughput.py [--seconds S]
 [--repeats R] [--name NAME]``; writes ``benchmarks/results/NAME`` (default
-``sim_throughput.json``) with the provenance of the run (``_provenance.py``) and prints a table.
+``sim_throughput.json``) with the provenance of the run (``kerb.apps.provenance``) and prints
+a table.
 With ``--repeats R`` every case is measured R times in turn; the file keeps each repeat
 (``repeats``) and, at the top level, the median of each case.
 """
@@ -16,10 +17,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _provenance import finish, provenance, wait_for_quiet
 
 import kerb  # noqa: F401  (registers the env ids)
 from kerb.apps.bench import bench_batched, bench_single_env
+from kerb.apps.provenance import finish, provenance, wait_for_quiet
 from kerb.fileio import atomic_write_text
 from kerb.sim.layouts import DEFAULT_TRACK
 from kerb.sim.track import Track

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from kerb.apps.protocol import HELD_OUT_TRACK, VALIDATION_TRACK, held_out_tracks
+from kerb.apps.provenance import finish, provenance
 from kerb.fileio import atomic_write_text
 
 ENV_ID = "kerb/LaneKeeping-v0"
@@ -46,6 +47,7 @@ def run_demo(out: str | Path, *, steps: int | None = None, seed: int = 0) -> dic
     out = Path(out)
     run_dir = out / "run"
     out.mkdir(parents=True, exist_ok=True)
+    prov = provenance()
     t0 = time.perf_counter()
     if (run_dir / "config.yaml").exists():
         print(f"Resuming the demo's training run in {run_dir} ...")
@@ -83,6 +85,7 @@ def run_demo(out: str | Path, *, steps: int | None = None, seed: int = 0) -> dic
         "expert": {t: _expert_reference(t) for t in evaluations},
         "machine": f"{platform.machine()}, {_cores()} cores, Python {platform.python_version()}",
     }
+    report["provenance"] = finish(prov)
     atomic_write_text(out / "report.json", json.dumps(report, indent=2))
     atomic_write_text(out / "report.md", _markdown(report))
     return report

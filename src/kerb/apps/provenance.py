@@ -1,9 +1,10 @@
-"""Where a benchmark result came from: commit, date, machine, versions, command, wall time.
+"""Where a result came from: commit, date, machine, versions, command, wall time.
 
-Every result file a benchmark writes carries a ``provenance`` object, so that each number the
-README quotes can be traced to the code and the machine that produced it::
+Every result file a benchmark writes, and the demo's report, carries a ``provenance`` object,
+so that each number the README quotes can be traced to the code and the machine that
+produced it::
 
-    from _provenance import Timer, provenance
+    from kerb.apps.provenance import Timer, provenance
 
     with Timer() as timer:
         result = measure()
@@ -37,16 +38,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-REPO = Path(__file__).resolve().parent.parent
-
 VERSIONED = ("numpy", "numba", "torch", "gymnasium", "kerb")
 
 
 def _git(*args: str) -> str | None:
     try:
-        out = subprocess.run(
-            ["git", *args], cwd=REPO, capture_output=True, text=True, timeout=30, check=True
-        )
+        out = subprocess.run(["git", *args], capture_output=True, text=True, timeout=30, check=True)
     except (OSError, subprocess.SubprocessError):
         return None
     return out.stdout
