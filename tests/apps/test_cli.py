@@ -112,3 +112,15 @@ def test_bad_input_is_one_line_and_exit_2(capsys, argv: list[str], message: str)
     assert code == 2 and "Traceback" not in captured.err
     error_lines = [line for line in captured.err.splitlines() if "error" in line]
     assert len(error_lines) == 1 and message in error_lines[0], captured.err
+
+
+def test_a_bug_keeps_its_traceback(monkeypatch) -> None:
+    """Only user errors (KerbError) become one line: anything else is a bug and propagates."""
+    import kerb.apps.bench
+
+    def broken(**_kwargs: object) -> None:
+        raise ValueError("a bug, not the user's input")
+
+    monkeypatch.setattr(kerb.apps.bench, "bench_sim", broken)
+    with pytest.raises(ValueError, match="a bug"):
+        main(["bench", "sim", "--seconds", "0.1"])

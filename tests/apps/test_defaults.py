@@ -93,3 +93,20 @@ def test_a_pair_without_tuned_defaults_asks_for_steps(tmp_path, capsys) -> None:
     argv = ["train", "--algo", "qlearning", "--env", "kerb/Traffic-v0", "--out", str(tmp_path)]
     assert main(argv) == 2
     assert "no tuned default for --algo qlearning on kerb/Traffic-v0" in capsys.readouterr().err
+
+
+def test_the_paper_cells_take_their_full_budgets_from_the_table() -> None:
+    from kerb.apps.experiments.paper_cells import paper_jobs
+
+    jobs = paper_jobs("full", ("test",))
+    lane, flicker, pixels = (
+        "kerb/LaneKeeping-v0",
+        "kerb/LaneKeepingFlicker-v0",
+        "kerb/LaneKeepingPixels-v0",
+    )
+    assert jobs["ddac"].steps == defaults.steps("ddac", lane)
+    assert jobs["dqn"].steps == defaults.steps("dqn", lane)
+    assert jobs["drqn_flicker"].steps == defaults.steps("drqn", flicker)
+    assert jobs["cnn"].steps == defaults.steps("dqn", pixels)
+    dagger = defaults.tuned("dagger", lane)
+    assert jobs["dagger"].steps == dagger.agent["rounds"] * dagger.agent["round_steps"]
