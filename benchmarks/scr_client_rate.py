@@ -24,15 +24,14 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import os
-import signal
 import socket
-import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
+
+from torcs_fidelity import _kerb_serve
 
 from kerb.apps.provenance import finish, provenance, wait_for_quiet
 
@@ -54,32 +53,12 @@ def free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-def _kerb_exe() -> str:
-    exe = Path(sys.executable).parent / "kerb"
-    return str(exe) if exe.is_file() else "kerb"
-
-
 @contextlib.contextmanager
 def kerb_serve(port: int) -> Iterator[int]:
-    """``kerb serve`` on ``port`` in its own process group; killed on exit."""
-    proc = subprocess.Popen(
-        [_kerb_exe(), "serve", "--track", TRACK, "--port", str(port)],
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
-        env=dict(os.environ, OMP_NUM_THREADS="1", NUMBA_NUM_THREADS="1"),
-    )
-    try:
+    """``kerb serve`` on ``port`` in its own process group (torcs_fidelity's); killed on
+    exit."""
+    with _kerb_serve(TRACK, port):
         yield port
-    finally:
-        for sig in (signal.SIGINT, signal.SIGKILL):
-            if proc.poll() is not None:
-                break
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(proc.pid, sig)
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                proc.wait(timeout=10)
 
 
 @contextlib.contextmanager
