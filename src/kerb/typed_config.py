@@ -24,7 +24,6 @@ library's configs need no pydantic to be read or constructed in code.
 from __future__ import annotations
 
 import dataclasses
-import math
 import types
 from collections.abc import Iterable, Mapping, Sequence
 from enum import Enum
@@ -40,6 +39,9 @@ from kerb.errors import ConfigError
 
 NONE_WORDS = frozenset({"~", "null", "none"})
 """Texts (any case) that mean None."""
+BOOL_WORDS = {"true": True, "yes": True, "on": True, "1": True,
+              "false": False, "no": False, "off": False, "0": False}  # fmt: skip
+"""Texts (any case) of a boolean field."""
 
 
 # --- types ----------------------------------------------------------------------------------
@@ -76,6 +78,14 @@ def _takes_text(hint: Any) -> bool:
     if hint in (str, Path):
         return True
     return get_origin(hint) is Literal and all(isinstance(a, str) for a in get_args(hint))
+
+
+def _is_bool(hint: Any) -> bool:
+    """``bool`` or ``bool | None``."""
+    args = _union_args(hint)
+    if args is not None:
+        return [a for a in args if a is not type(None)] == [bool]
+    return hint is bool
 
 
 def _allows_none(hint: Any) -> bool:
@@ -122,7 +132,10 @@ def _scalar(text: str) -> Any:
 
 
 def parse_text(text: str, hint: Any = Any) -> Any:
-    """The value written as ``text`` for a field of type ``hint``, before validation."""
+    """The value written as ``text`` for a field of type ``hint``, before validation (booleans
+    already as booleans, so that settings can be compared before it)."""
+    if _is_bool(hint) and text.strip().lower() in BOOL_WORDS:
+        return BOOL_WORDS[text.strip().lower()]
     if _takes_text(hint):
         if text.strip().lower() in NONE_WORDS and _allows_none(hint):
             return None
@@ -177,8 +190,6 @@ def to_plain(obj: Any) -> Any:
         return str(obj)
     if isinstance(obj, np.generic):
         return obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return obj
     if obj is None or isinstance(obj, bool | int | float | str):
         return obj
     raise ConfigError(f"cannot write {type(obj).__name__} value {obj!r} as plain data")
@@ -219,7 +230,7 @@ def _check_keys(cls: type, values: Mapping[str, Any], where: str, prefix: str = 
             _check_keys(nested, value, where, f"{prefix}{key}.")
 
 
-def _validation_message(err: ValidationError, values: Mapping[str, Any]) -> str:
+def _validation_message(err: ValidationError) -> str:
     parts = []
     for e in err.errors():
         loc = ".".join(str(p) for p in e["loc"])
@@ -241,7 +252,7 @@ def validate(cls: type, values: Mapping[str, Any], where: str) -> Any:
     try:
         return _adapter(cls).validate_python(prepared)
     except ValidationError as err:
-        raise ConfigError(f"invalid {where} config: {_validation_message(err, values)}") from None
+        raise ConfigError(f"invalid {where} config: {_validation_message(err)}") from None
     except (ValueError, TypeError) as err:
         raise ConfigError(f"invalid {where} config: {err}") from None
 
@@ -282,32 +293,38 @@ def field_type(cls: type, dotted: str, where: str) -> Any:
     return current
 
 
-def typed_overrides(cls: type, texts: Mapping[str, str], where: str) -> dict[str, Any]:
-    """Dotted ``key -> text`` overrides as a nested mapping of parsed values for ``cls``."""
+def typed_overrides(cls: type, given: Mapping[str, Any], where: str) -> dict[str, Any]:
+    """Dotted ``key -> text or value`` overrides as a nested mapping of plain values for
+    ``cls`` (texts parsed by :func:`parse_text`). A field set both as a whole and by one of
+    its own fields is an error, in either order."""
     tree: dict[str, Any] = {}
-    for dotted, text in texts.items():
-        value = parse_text(text, field_type(cls, dotted, where))
-        node = tree
+    whole: set[str] = set()
+    for dotted, given_value in given.items():
+        hint = field_type(cls, dotted, where)
+        value = parse_text(given_value, hint) if isinstance(given_value, str) else given_value
         *parents, leaf = dotted.split(".")
-        for part in parents:
-            node = node.setdefault(part, {})
-            if not isinstance(node, dict):
+        node = tree
+        for i, part in enumerate(parents):
+            if ".".join(parents[: i + 1]) in whole:
                 raise ConfigError(f"{where} option {dotted!r} is set as a whole and by field")
+            node = node.setdefault(part, {})
         if leaf in node:
             raise ConfigError(f"{where} option {dotted!r} is set as a whole and by field")
-        node[leaf] = value
+        node[leaf] = to_plain(value)
+        whole.add(dotted)
     return tree
 
 
 def build(
     cls: type,
-    overrides: Mapping[str, str] | None = None,
+    overrides: Mapping[str, Any] | None = None,
     *,
     base: Mapping[str, Any] | None = None,
     where: str,
 ) -> tuple[Any, list[str]]:
     """``cls`` from plain ``base`` values (e.g. a tuned default or a saved config) with the
-    user's text ``overrides`` on top, and the notes on settings that were forced.
+    user's ``overrides`` (texts or values, dotted keys for nested fields) on top, and the notes
+    on settings that were forced.
 
     A config class may define ``implied(values) -> {field: (value, reason)}``: the settings
     the merged values force. Each is applied (and noted) unless the user set that field to
@@ -330,8 +347,3 @@ def build(
             values[key] = to_plain(value)
             notes.append(f"{key}={to_plain(value)!r}: {reason}")
     return validate(cls, values, where), notes
-
-
-def replace_typed(config: Any, where: str, **changes: Any) -> Any:
-    """``dataclasses.replace`` that validates the new values like overrides."""
-    return validate(type(config), _merge(to_plain(config), to_plain(changes)), where)

@@ -19,8 +19,9 @@ from kerb.agents import common
 from kerb.agents.base import Agent
 from kerb.agents.ddac import DDACAgent, DDACConfig
 from kerb.agents.losses import actor_loss, critic_loss
-from kerb.agents.registry import ALGOS, make_agent, make_config, parse_overrides
+from kerb.agents.registry import ALGOS, make_agent, make_config
 from kerb.nets.mlp import mlp_actor
+from kerb.typed_config import split_pairs
 
 DDPG = {"twin_critics": False, "target_smoothing": False, "policy_delay": 1}
 
@@ -322,7 +323,7 @@ def test_make_agent_with_overrides() -> None:
     assert make_config("ddac", {"grad_clip": "5"}).grad_clip == 5.0
     assert make_config("dqn", {"replay": "false", "buffer_size": "1e5"}).buffer_size == 100_000
     assert set(ALGOS) >= {"dqn", "ddac"}
-    assert parse_overrides(["lr=1e-3", "hidden=64,64"]) == {"lr": "1e-3", "hidden": "64,64"}
+    assert split_pairs(["lr=1e-3", "hidden=64,64"]) == {"lr": "1e-3", "hidden": "64,64"}
 
 
 @pytest.mark.parametrize(
@@ -341,4 +342,4 @@ def test_make_config_errors_name_the_problem(algo: str, overrides: dict, match: 
     with pytest.raises(ValueError, match=match):
         make_config(algo, overrides)
     with pytest.raises(ValueError, match="key=value"):
-        parse_overrides(["lr"])
+        split_pairs(["lr"])

@@ -71,11 +71,17 @@ def test_kerb_train_without_algo_uses_the_recommended_one(tmp_path, capsys) -> N
     assert "speed_limit_kmh: 90.0" in saved and "new_track_every: 2000" in saved
 
 
-def test_a_forced_env_setting_is_chosen_and_said(capsys) -> None:
+def test_a_forced_env_setting_is_chosen_and_said(tmp_path, capsys) -> None:
     tuned = defaults.tuned("ddac", "kerb/LaneKeeping-v0")
     run = make_run_config("ddac", "kerb/LaneKeeping-v0", ["env.track=oval"], base=tuned.base)
     assert run.train.env_options["new_track_every"] == 0
-    assert "new_track_every=0: track='oval' is not redrawn" in capsys.readouterr().err
+    assert "new_track_every=0: track='oval' is not redrawn" in run.notes
+    argv = ["train", "--algo", "ddac", "--env", "kerb/LaneKeeping-v0", "--out",
+            str(tmp_path / "r"), "--steps", "50", "--no-progress", "env.track=oval",
+            "eval_every=0", "num_envs=1"]  # fmt: skip
+    assert main(argv) == 0
+    assert "kerb train: new_track_every=0: track='oval' is not redrawn" in capsys.readouterr().err
+    assert "new_track_every=0" in (tmp_path / "r" / "config.yaml").read_text().split("forced:")[1]
     with pytest.raises(ConfigError, match="new_track_every=2000 contradicts"):
         make_run_config(
             "ddac", "kerb/LaneKeeping-v0", ["env.track=oval", "env.new_track_every=2000"]

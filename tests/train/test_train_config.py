@@ -88,7 +88,7 @@ def test_unknown_agent_option_is_named_by_the_registry() -> None:
 
 def test_config_yaml_round_trip(tmp_path) -> None:
     cfg, overrides = small_run(extra=["env.reward_weights={speed_along: 2.0}", "env.max_laps=null"])
-    agent, _ = make_agent_config("dqn", overrides, seed=cfg.seed)
+    agent, _ = make_agent_config("dqn", overrides, train=cfg)
     write_run_config(tmp_path, RunConfig(cfg, agent))
     run = read_run_config(tmp_path)
     assert run.train == cfg
@@ -176,3 +176,14 @@ def test_env_options_are_checked_by_building_the_env() -> None:
         make_train_config("dqn", "kerb/LaneKeeping-v0", {}, {"reward_weights": (("x", 1.0),)})
     with pytest.raises(ConfigError, match="atlantis"):
         make_train_config("dqn", "kerb/LaneKeeping-v0", {}, {"track": "atlantis"})
+
+
+def test_an_old_config_gets_the_layout_its_weights_were_built_with(tmp_path) -> None:
+    """kerb 0.1.0 saved ``obs_keys: auto`` and guessed the layout from the vector's size: the
+    migration writes that guess out, so the saved weights are rebuilt with the same layout."""
+    (tmp_path / "config.yaml").write_text(
+        "kerb_version: 0.1.0\\ntrain:\\n  algo: darqn\\n  env_kwargs:\\n    track: oval\\n"
+        "agent:\\n  net: soft_attention\\n  obs_keys: auto\\n"
+    )
+    run = read_run_config(tmp_path)
+    assert run.agent.net == "soft_attention" and run.agent.obs_keys == "default"

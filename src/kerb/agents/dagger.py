@@ -84,6 +84,11 @@ class DAggerConfig:
             )
         if not isinstance(self.regression, BCConfig):
             raise ConfigError(f"regression must be a BCConfig, got {self.regression!r}")
+        if self.regression.seed != REGRESSION.seed:
+            raise ConfigError(
+                f"regression.seed={self.regression.seed} would be ignored: the refits use the "
+                f"agent's seed (set seed={self.regression.seed})"
+            )
         if self.schedule != "expert":
             self.mixing  # noqa: B018
 

@@ -13,7 +13,7 @@ parser of :mod:`kerb.typed_config` and applies it to the frozen default config, 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -27,7 +27,7 @@ from kerb.agents.irl import IRLConfig
 from kerb.agents.recurrent_ddac import ddac_agent
 from kerb.agents.tabular import QLearningAgent, QLearningConfig
 from kerb.errors import ConfigError
-from kerb.typed_config import build, field_types, split_pairs, to_plain
+from kerb.typed_config import build, field_types
 
 AgentFactory = Callable[..., Agent]
 """An agent class, or a function with its signature: (obs_space, action_space, config,
@@ -59,23 +59,28 @@ def register_algo(name: str, config_cls: type, agent_cls: AgentFactory) -> None:
     ALGOS[name] = (config_cls, agent_cls)
 
 
-def make_config(algo: str, overrides: Mapping[str, Any] | None = None) -> Any:
-    """The default config of ``algo`` with ``overrides`` (texts parsed by
-    :mod:`kerb.typed_config`, or values) applied; an unknown algorithm or key or an invalid
-    value raises ConfigError naming it. Settings the others force are applied."""
+def config_class(algo: str) -> type:
+    """The config class of ``algo`` (ConfigError naming the known algorithms)."""
     if algo not in ALGOS:
         raise ConfigError(f"unknown algorithm {algo!r}; choose one of {', '.join(sorted(ALGOS))}")
-    config_cls, _ = ALGOS[algo]
-    texts = {k: v for k, v in (overrides or {}).items() if isinstance(v, str)}
-    values = {k: v for k, v in (overrides or {}).items() if not isinstance(v, str)}
-    config, _ = build(config_cls, texts, base=to_plain(values), where=algo)
-    return config
+    return ALGOS[algo][0]
 
 
-def parse_overrides(items: Iterable[str]) -> dict[str, str]:
-    """``["lr=1e-3", "hidden=[64,64]"]`` -> ``{"lr": "1e-3", "hidden": "[64,64]"}`` (a key
-    given twice is an error)."""
-    return split_pairs(items)
+def make_config(
+    algo: str, overrides: Mapping[str, Any] | None = None, *, base: Mapping[str, Any] | None = None
+) -> Any:
+    """The default config of ``algo`` with plain ``base`` values and then ``overrides`` (texts
+    parsed by :mod:`kerb.typed_config`, or values; dotted keys for nested configs) applied;
+    an unknown algorithm or key or an invalid value raises ConfigError naming it. Settings
+    the others force are applied (:func:`build_config` also returns the notes on them)."""
+    return build_config(algo, overrides, base=base)[0]
+
+
+def build_config(
+    algo: str, overrides: Mapping[str, Any] | None = None, *, base: Mapping[str, Any] | None = None
+) -> tuple[Any, list[str]]:
+    """:func:`make_config` and the notes on the settings other ones forced."""
+    return build(config_class(algo), overrides, base=base, where=algo)
 
 
 _FLAT_REGRESSION = ("hidden", "lr", "batch_size", "epochs", "val_fraction", "patience",
@@ -83,9 +88,8 @@ _FLAT_REGRESSION = ("hidden", "lr", "batch_size", "epochs", "val_fraction", "pat
 """Fields that DAgger and BC configs of kerb 0.1.0 kept flat (now under ``regression``)."""
 
 
-def migrate_agent_config(algo: str, agent: dict[str, Any], version: str) -> dict[str, Any]:
-    """The plain agent config that kerb ``version`` (config format 1) saved, in today's
-    layout."""
+def migrate_agent_config(algo: str, agent: dict[str, Any]) -> dict[str, Any]:
+    """The plain agent config that kerb 0.1.0 (config format 1) saved, in today's layout."""
     out = dict(agent)
     if algo in ("dagger", "bc") and "regression" in field_types(ALGOS[algo][0]):
         nested = {k: out.pop(k) for k in _FLAT_REGRESSION if k in out}

@@ -159,37 +159,27 @@ def env_spec_kwargs(env_id: str) -> dict[str, Any]:
 
 def typed_env_kwargs(
     env_id: str, env: Mapping[str, Any], base: Mapping[str, Any] | None = None
-) -> dict[str, Any]:
-    """``env.KEY`` values (texts or values) over ``base`` values, typed as the env's fields
-    and checked together with the keywords ``env_id`` fixes; a setting they force
-    (:meth:`kerb.envs.core.TaskConfig.implied`) is applied unless ``env`` sets it. A one-env
-    vector env is built to check the track too."""
+) -> tuple[dict[str, Any], list[str]]:
+    """``env.KEY`` overrides (texts or values) over ``base`` ones, typed as the env's fields and
+    checked together with the keywords ``env_id`` fixes, and the notes on settings they forced
+    (:meth:`kerb.envs.core.TaskConfig.implied`: applied unless ``env`` sets them otherwise).
+    A one-env vector env is built to check the track too."""
     import kerb
     from kerb.sim.track import TrackError
 
     cls = _task_config_cls()
-    spec = env_spec_kwargs(env_id)
-    texts = {k: v for k, v in env.items() if isinstance(v, str)}
-    values = {k: v for k, v in env.items() if not isinstance(v, str)}
-    base_texts = {k: v for k, v in (base or {}).items() if isinstance(v, str)}
-    base_values = {k: v for k, v in (base or {}).items() if not isinstance(v, str)}
-    user = {**to_plain(values), **typed_overrides(cls, texts, "env")}
-    given = {**to_plain(base_values), **typed_overrides(cls, base_texts, "env"), **user}
-    where = f"env ({env_id})"
-    forced = cls.implied({**to_plain(cls()), **to_plain(spec), **given})
-    for key, (value, reason) in forced.items():
-        if key in user and to_plain(user[key]) != to_plain(value):
-            raise ConfigError(f"{where}: {key}={user[key]!r} contradicts {reason}")
-        if key not in user:
-            print(f"kerb: {key}={value!r}: {reason}", file=sys.stderr)
-        given[key] = value
-    task = validate(cls, {**to_plain(spec), **to_plain(given)}, where)
-    typed = {k: getattr(task, k) for k in given}
+    spec = to_plain(env_spec_kwargs(env_id))
+    base_values = typed_overrides(cls, base or {}, "env")
+    user = typed_overrides(cls, env, "env")
+    task, notes = build(cls, env, base={**spec, **base_values}, where=f"env ({env_id})")
+    forced = {note.split("=", 1)[0] for note in notes}
+    keys = set(base_values) | set(user) | forced
+    typed = {k: getattr(task, k) for k in sorted(keys)}
     try:
         kerb.make_vec(env_id, 1, **typed).close()
     except (TypeError, ValueError, TrackError) as err:
         raise ConfigError(f"env options of {env_id}: {err}") from None
-    return typed
+    return typed, notes
 
 
 # --- overrides ----------------------------------------------------------------------------
@@ -225,17 +215,29 @@ def make_train_config(
     env_base: Mapping[str, Any] | None = None,
 ) -> TrainConfig:
     """A checked :class:`TrainConfig` from train fields and env keywords (over ``env_base``
-    ones, see :func:`typed_env_kwargs`), each given as text (``"8"``) or as a value (``8``)."""
-    env_kwargs = typed_env_kwargs(env_id, env, env_base)
-    texts = {k: v for k, v in train.items() if isinstance(v, str)}
-    values = {k: v for k, v in train.items() if not isinstance(v, str)}
+    ones, see :func:`typed_env_kwargs`), each given as text (``"8"``) or as a value (``8``);
+    the settings they forced are said on stderr."""
+    cfg, notes = _train_config(algo, env_id, train, env, env_base)
+    for note in notes:
+        print(f"kerb: {note}", file=sys.stderr)
+    return cfg
+
+
+def _train_config(
+    algo: str,
+    env_id: str,
+    train: Mapping[str, Any],
+    env: Mapping[str, Any],
+    env_base: Mapping[str, Any] | None,
+) -> tuple[TrainConfig, list[str]]:
+    env_kwargs, notes = typed_env_kwargs(env_id, env, env_base)
     unknown = sorted(set(train) - TRAIN_KEYS)
     if unknown:
         raise ConfigError(
             f"unknown train option(s) {', '.join(unknown)}; "
             f"options: {', '.join(sorted(TRAIN_KEYS))}"
         )
-    plain = {**to_plain(values), **typed_overrides(TrainConfig, texts, "train")}
+    plain = typed_overrides(TrainConfig, train, "train")
     plain.update(
         algo=algo,
         env_id=env_id,
@@ -243,7 +245,7 @@ def make_train_config(
     )
     cfg = validate(TrainConfig, plain, "train")
     # The env values keep the types the env's fields gave them (tuples, not lists).
-    return replace(cfg, env_kwargs=tuple(sorted(env_kwargs.items())))
+    return replace(cfg, env_kwargs=tuple(sorted(env_kwargs.items()))), notes
 
 
 def with_steps(cfg: TrainConfig, steps: int) -> TrainConfig:
@@ -256,11 +258,9 @@ def with_steps(cfg: TrainConfig, steps: int) -> TrainConfig:
 
 def agent_config_class(algo: str) -> type:
     """The config class of ``algo`` (ConfigError naming the known algorithms)."""
-    from kerb.agents.registry import ALGOS
+    from kerb.agents.registry import config_class
 
-    if algo not in ALGOS:
-        raise ConfigError(f"unknown algorithm {algo!r}; choose one of {', '.join(sorted(ALGOS))}")
-    return ALGOS[algo][0]
+    return config_class(algo)
 
 
 def make_agent_config(
@@ -268,24 +268,24 @@ def make_agent_config(
     overrides: Mapping[str, Any] | None = None,
     *,
     base: Mapping[str, Any] | None = None,
-    seed: int | None = None,
+    train: TrainConfig | None = None,
 ) -> tuple[Any, list[str]]:
     """The agent config of ``algo``: its defaults, then ``base`` (plain values, e.g. a tuned
-    default), then ``overrides`` (texts or values, dotted keys for nested configs); a config
-    with a ``seed`` field takes ``seed`` unless one is given. Returns (config, notes on the
+    default), then ``overrides`` (texts or values, dotted keys for nested configs). With the
+    run's ``train`` config, a config with a ``seed`` field takes the run's seed and one with an
+    ``obs_keys`` field the env's observation layout, unless set. Returns (config, notes on the
     settings other ones forced)."""
+    from kerb.agents.registry import build_config
+
     cls = agent_config_class(algo)
-    texts = {k: v for k, v in (overrides or {}).items() if isinstance(v, str)}
-    values = to_plain({k: v for k, v in (overrides or {}).items() if not isinstance(v, str)})
-    merged_base = {**(base or {}), **values}
-    if (
-        seed is not None
-        and "seed" in field_types(cls)
-        and "seed" not in texts
-        and "seed" not in values
-    ):
-        merged_base["seed"] = seed
-    return build(cls, texts, base=merged_base, where=algo)
+    fields_ = field_types(cls)
+    given = {**(base or {}), **(overrides or {})}
+    base = dict(base or {})
+    if train is not None and "seed" in fields_ and "seed" not in given:
+        base["seed"] = train.seed
+    if train is not None and "obs_keys" in fields_ and "obs_keys" not in given:
+        base["obs_keys"] = to_plain(env_obs_keys(train))
+    return build_config(algo, overrides, base=base)
 
 
 @dataclass(frozen=True)
@@ -318,12 +318,9 @@ def make_run_config(
     train = {**dict(base.get("train") or {}), **train_t}
     if "steps" in base and "steps" not in train:
         train["steps"] = base["steps"]
-    cfg = make_train_config(algo, env_id, train, env_t, env_base=base.get("env"))
-    agent_base = dict(base.get("agent") or {})
-    if "obs_keys" in field_types(agent_config_class(algo)) and "obs_keys" not in agent_base:
-        agent_base["obs_keys"] = to_plain(env_obs_keys(cfg))
-    agent, notes = make_agent_config(algo, agent_t, base=agent_base, seed=cfg.seed)
-    return RunConfig(cfg, agent, tuple(notes))
+    cfg, env_notes = _train_config(algo, env_id, train, env_t, base.get("env"))
+    agent, notes = make_agent_config(algo, agent_t, base=base.get("agent"), train=cfg)
+    return RunConfig(cfg, agent, (*env_notes, *notes))
 
 
 def env_obs_keys(cfg: TrainConfig) -> str | tuple[str, ...]:
@@ -357,13 +354,23 @@ def write_run_config(run_dir: str | Path, run: RunConfig) -> Path:
     return atomic_write_text(Path(run_dir) / CONFIG_FILE, text)
 
 
-def _migrate_agent(algo: str, agent: dict[str, Any], version: str) -> dict[str, Any]:
-    """The agent section of a ``config.yaml`` written by an earlier kerb, in today's layout:
-    DAgger and BC kept their regression network's fields flat (now ``regression``), IRL once
-    saved ``warm_start`` as a boolean."""
+def _migrate_format_1(algo: str, agent: dict[str, Any], cfg: TrainConfig) -> dict[str, Any]:
+    """The agent section of a kerb 0.1.0 ``config.yaml`` in today's layout. That kerb saved
+    ``obs_keys: auto`` and guessed the layout from the observation's size (the first preset of
+    that size): the guess its weights were built with is written out here."""
     from kerb.agents.registry import migrate_agent_config
+    from kerb.envs.observations import PRESETS, ObservationSpec
+    from kerb.envs.vector_env import env_spaces
 
-    return migrate_agent_config(algo, agent, version)
+    agent = migrate_agent_config(algo, agent)
+    if agent.get("obs_keys") == "auto":
+        obs_space, _ = env_spaces(cfg.env_id, **cfg.env_options)
+        if len(obs_space.shape) == 1:
+            size = obs_space.shape[0]
+            guess = [p for p in PRESETS if ObservationSpec.from_keys(p).size == size]
+            if guess:
+                agent["obs_keys"] = guess[0]
+    return agent
 
 
 def read_run_config(run_dir: str | Path) -> RunConfig:
@@ -400,7 +407,7 @@ def read_run_config(run_dir: str | Path) -> RunConfig:
     try:
         cfg = make_train_config(algo, env_id, raw, env_raw)
         if layout < CONFIG_FORMAT:
-            agent_raw = _migrate_agent(algo, dict(agent_raw), version)
+            agent_raw = _migrate_format_1(algo, dict(agent_raw), cfg)
         agent = validate(agent_config_class(algo), agent_raw, algo)
     except ConfigError as err:
         written = f" (written by kerb {version})" if layout < CONFIG_FORMAT else ""
@@ -430,6 +437,11 @@ def build_agent(cfg: TrainConfig, agent_config: Any, obs_space: gym.Space,
 
     seed_everything(cfg.seed)
     _, factory = ALGOS[cfg.algo]
+    if factory is None:
+        raise ConfigError(
+            f"--algo {cfg.algo} trains many agents, not one: its run directory holds one run "
+            "per problem (kerb eval one of them)"
+        )
     agent = factory(obs_space, action_space, agent_config, num_envs)
     if not isinstance(agent, Agent):
         raise TypeError(f"{cfg.algo!r} built a {type(agent).__name__}, not a kerb Agent")

@@ -173,10 +173,16 @@ AgentInit = Callable[[Agent], None]
 run then loads its own checkpoint over them."""
 
 
-def _agent_config(algo: str, agent: Any, seed: int) -> tuple[Any, tuple[str, ...]]:
-    """A typed agent config from a config instance, overrides (texts or values) or None."""
+def _agent_config(cfg: TrainConfig, agent: Any, base: Any = None) -> tuple[Any, tuple[str, ...]]:
+    """A typed agent config from a config instance, overrides (texts or values) or None;
+    overrides apply over ``base`` (a saved config), else over the defaults with the run's seed
+    and the env's observation layout."""
+    algo = cfg.algo
     if agent is None or isinstance(agent, Mapping):
-        config, notes = make_agent_config(algo, agent or {}, seed=seed)
+        if base is not None:
+            config, notes = make_agent_config(algo, agent or {}, base=to_plain(base))
+        else:
+            config, notes = make_agent_config(algo, agent or {}, train=cfg)
         return config, tuple(notes)
     expected = agent_config_class(algo)
     if not isinstance(agent, expected):
@@ -189,6 +195,8 @@ def _resolve_config(
 ) -> tuple[RunConfig, bool]:
     """The run to train and whether it was read back from ``out``."""
     if isinstance(cfg, RunConfig):
+        if agent is not None:
+            raise ConfigError("train() takes the agent's config in the RunConfig or as agent=")
         cfg, agent, notes = cfg.train, cfg.agent, cfg.notes
     else:
         notes = ()
@@ -200,7 +208,7 @@ def _resolve_config(
                 f"{out} exists and is not empty; pick a new --out or resume it with "
                 f"kerb train --resume {out}"
             )
-        config, more = _agent_config(cfg.algo, agent, cfg.seed)
+        config, more = _agent_config(cfg, agent)
         return RunConfig(cfg, config, notes + more), False
     run = read_run_config(out)
     saved = run.train
@@ -214,7 +222,7 @@ def _resolve_config(
             raise ConfigError(f"resume of {out}: the config differs in {', '.join(diffs)}")
         saved = cfg
     if agent is not None:
-        given, _ = _agent_config(saved.algo, agent, saved.seed)
+        given, _ = _agent_config(saved, agent, base=run.agent)
         if given != run.agent:
             raise ConfigError(
                 f"resume of {out}: the agent config {to_plain(given)} differs from the saved "

@@ -30,6 +30,33 @@ LABEL_CHARS = 70
 """Legend labels (the config differences of a run) are shortened to this many characters."""
 
 
+def _flat(values: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in values.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[prefix + k] = v
+    return out
+
+
+def _changed(train: dict[str, Any], agent: dict[str, Any]) -> dict[str, Any]:
+    """The agent fields a run's config.yaml holds with other values than its class's defaults
+    (the run's seed and the env's observation layout left out: every run has its own)."""
+    from kerb.agents.registry import ALGOS
+    from kerb.typed_config import defaults_of
+
+    entry = ALGOS.get(str(train.get("algo")))
+    if entry is None:
+        return {}
+    defaults = _flat(defaults_of(entry[0]))
+    return {
+        k: v
+        for k, v in _flat(agent).items()
+        if k not in ("seed", "obs_keys") and defaults.get(k, object()) != v
+    }
+
+
 def _run_identity(run_dir: Path) -> tuple[str, str]:
     """(group key, label) of a run from its config.yaml (the directory name without one)."""
     path = run_dir / CONFIG_FILE
@@ -47,7 +74,7 @@ def _run_identity(run_dir: Path) -> tuple[str, str]:
     train.pop("steps", None)
     key = yaml.safe_dump({"train": train, "agent": agent}, sort_keys=True)
     env = str(train.get("env_id", "")).removeprefix("kerb/")
-    extras = [f"{k}={v}" for k, v in sorted(overrides.items())]
+    extras = [f"{k}={v}" for k, v in sorted((overrides or _changed(train, agent)).items())]
     extras += [f"env.{k}={v}" for k, v in sorted((train.get("env_kwargs") or {}).items())]
     label = " ".join([str(train.get("algo", run_dir.name)), env, *extras]).strip()
     return key, label

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -167,13 +168,14 @@ def _new_run(args: argparse.Namespace) -> Any:
     """The RunConfig of ``kerb train`` without ``--resume``: the tuned default of (algo, env)
     with the command line on top."""
     from kerb.apps import defaults
-    from kerb.train.config import ConfigError, env_spec_kwargs, make_run_config
+    from kerb.train.config import agent_config_class, env_spec_kwargs, make_run_config
 
     missing = [f"--{f}" for f in ("env", "out") if getattr(args, f) is None]
     if missing:
         raise ConfigError(f"kerb train needs {', '.join(missing)} (or --resume DIR)")
     env_spec_kwargs(args.env)  # an unknown env id is named before anything else
     algo = args.algo or defaults.recommended(args.env)
+    agent_config_class(algo)  # and an unknown algorithm before its budget
     overrides = _override_texts(args)
     tuned = defaults.tuned(algo, args.env)
     if tuned is None and "steps" not in overrides:
@@ -219,8 +221,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         from kerb.train.config import read_run_config
 
         run = read_run_config(args.resume)
-        cfg = with_steps(run.train, args.steps) if args.steps is not None else None
-        summary = train(cfg, None, args.resume, resume=True, progress=progress)
+        if args.steps is not None:
+            run = dataclasses.replace(run, train=with_steps(run.train, args.steps))
+        summary = train(run, None, args.resume, resume=True, progress=progress)
     else:
         summary = train(_new_run(args), None, args.out, progress=progress)
     if "iterations" in summary:
@@ -298,7 +301,9 @@ def cmd_demos_record(args: argparse.Namespace) -> int:
 
     if not args.expert:
         raise ConfigError("kerb demos record: only --expert (the P-controller) can drive for now")
-    env = typed_env_kwargs(args.env, split_pairs(args.env_options))
+    env, notes = typed_env_kwargs(args.env, split_pairs(args.env_options))
+    for note in notes:
+        print(f"kerb: {note}", file=sys.stderr)
     data = record_expert(
         args.env, args.episodes, args.seed, env_kwargs=env, max_steps=args.max_steps,
         speed_limit_kmh=args.speed_limit,
