@@ -182,8 +182,8 @@ def test_an_old_config_gets_the_layout_its_weights_were_built_with(tmp_path) -> 
     """kerb 0.1.0 saved ``obs_keys: auto`` and guessed the layout from the vector's size: the
     migration writes that guess out, so the saved weights are rebuilt with the same layout."""
     (tmp_path / "config.yaml").write_text(
-        "kerb_version: 0.1.0\\ntrain:\\n  algo: darqn\\n  env_kwargs:\\n    track: oval\\n"
-        "agent:\\n  net: soft_attention\\n  obs_keys: auto\\n"
+        "kerb_version: 0.1.0\ntrain:\n  algo: darqn\n  env_kwargs:\n    track: oval\n"
+        "agent:\n  net: soft_attention\n  obs_keys: auto\n"
     )
     run = read_run_config(tmp_path)
     assert run.agent.net == "soft_attention" and run.agent.obs_keys == "default"
