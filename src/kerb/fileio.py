@@ -36,3 +36,8 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
     with atomic_path(path) as tmp:
         tmp.write_text(text)
     return Path(path)
+
+
+def naming(err: OSError, path: str | Path) -> OSError:
+    """``err`` re-made to name ``path``: the file the user knows, not a temporary beside it."""
+    return type(err)(err.errno, err.strerror or str(err), str(path))

@@ -13,7 +13,8 @@
  *   KERB_SCR_TIMEOUT_MS (-1: wait for every answer; N >= 0: reuse the last actions after N ms),
  *   KERB_SCR_RACES (races in the race file, 1), KERB_SCR_IDLE_EXIT_S (0: never; N: quit TORCS
  *   after N s without a client datagram), KERB_SCR_STALL_WARN_S (5: say on stderr, at most once
- *   per N s, that a car has had no usable answer for N s; 0: never), KERB_SCR_VERBOSE (0).
+ *   per N s, that a car has had no usable answer for N s; 0: never), KERB_SCR_VERBOSE (0),
+ *   KERB_SCR_DIE_WITH_PARENT (0; 1: TORCS is killed when its launcher dies, see die_with_launcher).
  *
  * The module is linked with -z nodelete: TORCS unloads robot modules after every race, and
  * keeping this one resident keeps its sockets (and datagrams queued in them) across restarts.
@@ -28,7 +29,9 @@
 #include <poll.h>
 #include <stdio.h>
 #include <stdlib.h>
+#include <signal.h>
 #include <string.h>
+#include <sys/prctl.h>
 #include <sys/socket.h>
 #include <time.h>
 #include <unistd.h>
@@ -94,10 +97,33 @@ int g_race_no = 0;              /* races started since TORCS started */
 bool g_race_active = false;
 bool g_restart_requested = false;
 
+/* KERB_SCR_DIE_WITH_PARENT=1 (kerb's HeadlessRace sets it; TORCS launched by hand is left
+ * alone): SIGKILL this process when its parent (the launcher script, which itself dies with kerb)
+ * dies, whatever killed it, so that no TORCS outlives kerb. kerb starts the launcher as the
+ * leader of a new session and process group; the launcher forks torcs-bin into them. A
+ * launcher that died before this call (the window between its fork and this module's loading)
+ * has handed torcs-bin to init or a subreaper, outside that session: quit at once. A launcher
+ * that exec'd torcs-bin made it the leader, whose parent is kerb itself: the death signal the
+ * launcher asked for before its exec stays in force. */
+void die_with_launcher() {
+    if (prctl(PR_SET_PDEATHSIG, SIGKILL, 0, 0, 0) != 0) {
+        fprintf(stderr, "kerb_scr: prctl(PR_SET_PDEATHSIG): %s\n", strerror(errno));
+        return;
+    }
+    if (getpid() == getpgrp()) return; /* the launcher exec'd torcs-bin */
+    pid_t parent = getppid();
+    if (parent <= 1 || getsid(parent) != getsid(0)) {
+        fprintf(stderr, "kerb_scr: TORCS's launcher (and so kerb) died before the bridge loaded: quitting\n");
+        fflush(stderr);
+        _exit(1);
+    }
+}
+
 void load_config() {
     if (g_cfg_loaded) return;
     g_cfg_loaded = true;
     const char *v;
+    if ((v = getenv("KERB_SCR_DIE_WITH_PARENT")) && atoi(v) != 0) die_with_launcher();
     snprintf(g_cfg.host, sizeof g_cfg.host, "%s", (v = getenv("KERB_SCR_HOST")) && *v ? v : "127.0.0.1");
     g_cfg.port = (v = getenv("KERB_SCR_PORT")) && *v ? atoi(v) : 3001;
     v = getenv("KERB_SCR_ID");

@@ -40,12 +40,27 @@ the server stops instead). :meth:`SCRServer.stop` also sends ``***shutdown***``.
 Datagrams over 1000 bytes, datagrams without any valid action group and datagrams from an
 address other than the car's identified client are dropped and counted (:attr:`stats`), never
 used as a reply.
+
+Nothing queues up: every car's socket is read whenever it has datagrams (at most
+``_READ_BURST`` per socket and wait, so a flooded port cannot starve the others), whether or not
+the car waits for a reply, so garbage is dropped as it comes and does not fill the socket buffer
+in front of the client's next reply. One reply per sensors message is used. A reply that comes
+while its car already has its reply for the step (a late reply after a timeout, or a client that
+sends several replies per message) is held, one per car, and answers the car's next sensors
+message, as a late reply does in TORCS; a newer one replaces it (the older is counted as
+``superseded``), so a client that sends ten replies per message drives one step behind, never
+further. A ``meta 1`` reply restarts the car as soon as it comes, and is never superseded.
+Datagrams the kernel dropped because a socket's buffer was full are counted as
+``socket_drops`` (Linux: ``/proc/net/udp``; None elsewhere). The counters, the per-car state and
+the warnings on stderr (at most one per ``stall_warn_s``, and one per identification about other
+addresses) are all bounded, whatever the clients send.
 """
 
 from __future__ import annotations
 
 import contextlib
 import math
+import os
 import select
 import socket
 import sys
@@ -53,6 +68,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -74,6 +90,10 @@ COUNTDOWN_FIRST_S = -0.982
 GRID_M = 100.0
 """Distance of car 0's grid slot behind the start line in TORCS [m]."""
 _RECV_BYTES = 65536
+_READ_BURST = 64
+"""Most datagrams read from one socket per wait, so that a flooded port cannot starve the
+others (the rest wait in the socket buffer for the next wait)."""
+_PROC_NET_UDP = Path("/proc/net/udp")
 
 
 def _stderr(line: str) -> None:
@@ -161,14 +181,28 @@ class CarStats:
     """Handshakes answered with ``***identified***`` (duplicates excluded)."""
     restarts: int = 0
     """``meta 1`` replies answered with ``***restart***``."""
+    datagrams: int = 0
+    """Datagrams received on the car's port (from any address)."""
     replies: int = 0
-    """Action replies used for a step."""
+    """Action replies used for a step (``deferred`` ones included)."""
+    deferred: int = 0
+    """Replies that came while the car already had its reply for the step (late after a
+    timeout, or a second reply to one message) and answered its next sensors message."""
+    superseded: int = 0
+    """Held replies dropped unused: replaced by a newer reply before the car's next sensors
+    message (a client sending several replies per message), or dropped by a restart or the end
+    of the race."""
     timeouts: int = 0
     """Steps in which the client did not answer within ``timeout_ms`` (previous controls kept)."""
     rejected: int = 0
     """Datagrams of the car's client without any valid action group (dropped)."""
     ignored: int = 0
     """Datagrams from other addresses, or from a client that is not identified (dropped)."""
+    oversized: int = 0
+    """Datagrams over 1000 bytes (dropped)."""
+    socket_drops: int | None = None
+    """Datagrams the kernel dropped because the port's socket buffer was full (Linux's
+    ``/proc/net/udp``; None where the OS does not say)."""
     stall_warnings: int = 0
     """Times the server said on stderr that it waits for this car's client."""
 
@@ -185,6 +219,9 @@ class _Car:
     sent: bool = False
     deadline: float = math.inf
     pending: codec.Actions | None = None
+    held: codec.Actions | None = None
+    """A reply that came while the car had its reply for the step: it answers the car's next
+    sensors message (one slot: a newer reply replaces it)."""
     last: codec.Actions = field(default_factory=codec.Actions)
     replied: bool = False
     countdown: int = 0
@@ -199,6 +236,8 @@ class _Car:
     """Ignored datagrams (other addresses) since the last usable reply."""
     foreign_said: bool = False
     """The first datagram from another address since the identification was reported."""
+    inode: int = 0
+    """The socket's inode (its line in ``/proc/net/udp``)."""
 
 
 class SCRServer:
@@ -248,7 +287,9 @@ class SCRServer:
                     ) from err
                 sock.setblocking(False)
                 stats = CarStats(port=sock.getsockname()[1])
-                self._cars.append(_Car(k, sock, stats, angles_deg=self._default_angles))
+                car = _Car(k, sock, stats, angles_deg=self._default_angles)
+                car.inode = os.fstat(sock.fileno()).st_ino
+                self._cars.append(car)
         except OSError:
             self._close_sockets()
             raise
@@ -261,11 +302,13 @@ class SCRServer:
         self.races = 0
         """Races that ended (laps or steps done)."""
         names = ("datagrams", "oversized", "rejected", "ignored", "unknown_groups")
-        self.counters = dict.fromkeys((*names, "malformed_groups", "send_errors"), 0)
+        names += ("malformed_groups", "send_errors", "recv_errors", "deferred", "superseded")
+        self.counters = dict.fromkeys(names, 0)
         """Datagrams received, dropped as over 1000 bytes, dropped for lacking any valid action
         group, ignored (from an address other than the car's identified client, or not an init
-        while the car has none), and the unknown and malformed groups skipped inside used
-        replies, and failed sends."""
+        while the car has none), the unknown and malformed groups skipped inside replies,
+        failed sends and receives, replies deferred to the car's next sensors message and held
+        replies dropped unused (see :class:`CarStats`)."""
         self._partial_since = math.inf
         self._partial_warned_at = -math.inf
         self._stop = threading.Event()
@@ -350,8 +393,29 @@ class SCRServer:
             "restarts": sum(c.stats.restarts for c in self._cars),
             "stall_warnings": sum(c.stats.stall_warnings for c in self._cars),
             **self.counters,
+            "socket_drops": self._socket_drops(),
             "per_car": [asdict(c.stats) for c in self._cars],
         }
+
+    def _socket_drops(self) -> int | None:
+        """Datagrams the kernel dropped on the cars' sockets (full buffers) so far; None where
+        the OS does not say. Read live while the sockets are open, kept when they close."""
+        if not self._closed:
+            self._read_socket_drops()
+        drops = [c.stats.socket_drops for c in self._cars]
+        return None if any(d is None for d in drops) else sum(d for d in drops if d is not None)
+
+    def _read_socket_drops(self) -> None:
+        try:
+            lines = _PROC_NET_UDP.read_text().splitlines()[1:]
+        except OSError:
+            return
+        by_inode = {c.inode: c for c in self._cars}
+        for line in lines:
+            f = line.split()
+            if len(f) >= 13 and f[9].isdigit() and int(f[9]) in by_inode:
+                with contextlib.suppress(ValueError):
+                    by_inode[int(f[9])].stats.socket_drops = int(f[12])
 
     # --- the race ------------------------------------------------------------------------------
 
@@ -387,6 +451,7 @@ class SCRServer:
         self.world.focus_request_deg[car.index] = NO_FOCUS_DEG
         car.last = codec.Actions()
         car.pending = None
+        self._drop_held(car)
         car.sent = False
         car.replied = False
         car.countdown = 0
@@ -414,8 +479,15 @@ class SCRServer:
                 self._send(car, codec.SHUTDOWN + b"\x00")
             car.identified = False
             car.pending = None
+            self._drop_held(car)
             car.sent = False
             car.waiting_since = math.inf
+
+    def _drop_held(self, car: _Car) -> None:
+        if car.held is not None:
+            car.held = None
+            car.stats.superseded += 1
+            self.counters["superseded"] += 1
 
     def _step(self) -> None:
         """Use every car's reply: a car in its countdown stays on the grid (its controls are
@@ -491,7 +563,8 @@ class SCRServer:
         return row
 
     def _send_due(self) -> None:
-        """Send the current sensors to every identified client that has not had them."""
+        """Send the current sensors to every identified client that has not had them; a held
+        reply answers them at once."""
         now = time.monotonic()
         timeout = self.config.timeout_ms
         for car in self._cars:
@@ -499,31 +572,33 @@ class SCRServer:
                 self._send(car, codec.format_sensors(self.sensor_row(car.index)))
                 car.sent = True
                 car.deadline = math.inf if timeout is None else now + timeout / 1000.0
-
-    def _wants_input(self, car: _Car) -> bool:
-        return not car.identified or (car.sent and car.pending is None)
+                if car.held is not None:
+                    acts, car.held = car.held, None
+                    car.stats.deferred += 1
+                    self.counters["deferred"] += 1
+                    self._take(car, acts)
 
     def _wait_and_read(self) -> None:
+        """Wait for datagrams (at most until the nearest reply deadline or ``poll_s``) and read
+        every socket that has some, up to ``_READ_BURST`` each."""
         wait = self.config.poll_s
         now = time.monotonic()
         for car in self._cars:
             if car.identified and car.sent and car.pending is None:
                 wait = min(wait, car.deadline - now)
-        socks = [c.sock for c in self._cars if self._wants_input(c)]
-        if wait > 0 and socks:
-            try:
-                readable, _, _ = select.select(socks, [], [], wait)
-            except (OSError, ValueError):
-                readable = []
-            for sock in readable:
-                car = next(c for c in self._cars if c.sock is sock)
+        readable: list[socket.socket] = []
+        with contextlib.suppress(OSError, ValueError):
+            readable, _, _ = select.select([c.sock for c in self._cars], [], [], max(wait, 0.0))
+        for sock in readable:
+            car = next(c for c in self._cars if c.sock is sock)
+            for _ in range(_READ_BURST):
                 try:
                     data, addr = sock.recvfrom(_RECV_BYTES)
                 except (BlockingIOError, InterruptedError):
-                    continue
+                    break
                 except OSError:
-                    self.counters["send_errors"] += 1
-                    continue
+                    self.counters["recv_errors"] += 1
+                    break
                 self._handle(car, data, addr)
         self._expire(time.monotonic())
 
@@ -542,8 +617,10 @@ class SCRServer:
     def _handle(self, car: _Car, data: bytes, addr: tuple[str, int]) -> None:
         c = self.counters
         c["datagrams"] += 1
+        car.stats.datagrams += 1
         if len(data) > codec.MAX_DATAGRAM:
             c["oversized"] += 1
+            car.stats.oversized += 1
             return
         if car.identified and addr != car.addr:
             # As TORCS: identification happens before the race; another address can neither
@@ -578,11 +655,22 @@ class SCRServer:
         c["malformed_groups"] += report.malformed
         car.replied = True
         self._usable(car)
+        if acts.meta == 1 or (car.sent and car.pending is None):
+            self._take(car, acts)
+            return
+        # The car has its reply for this step (or its sensors are not out yet): the newest
+        # such reply answers its next sensors message.
+        self._drop_held(car)
+        car.held = acts
+
+    def _take(self, car: _Car, acts: codec.Actions) -> None:
+        """Use a reply: ``meta 1`` restarts the car, anything else is its reply for the step."""
         if acts.meta == 1:
             car.stats.restarts += 1
             car.identified = False
             car.sent = False
             car.pending = None
+            self._drop_held(car)
             car.waiting_since = math.inf
             self._send(car, codec.RESTART + b"\x00")
             return
@@ -655,6 +743,7 @@ class SCRServer:
             if self._closed:
                 return
             self._shutdown_clients()
+            self._read_socket_drops()
             self._close_sockets()
             self._closed = True
 

@@ -15,7 +15,8 @@ OpenGL, no keystrokes) and simulates as fast as the client answers.
   builds the module with ``make`` and installs it where TORCS looks for drivers.
 * :func:`write_race_xml` writes a race file from ``torcs/race.xml.in``.
 * :class:`HeadlessRace` starts TORCS with the bridge in its own process group and always kills
-  that group on exit: ``with HeadlessRace("g-track-1") as race: ... race.ports``.
+  that group on exit: ``with HeadlessRace("g-track-1") as race: ... race.ports``. TORCS also
+  dies with the process that started it, whatever killed that (SIGKILL included; Linux).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ import signal
 import socket
 import subprocess
 import tempfile
+import threading
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -34,6 +36,7 @@ from pathlib import Path
 from types import TracebackType
 
 from kerb.errors import KerbError
+from kerb.procs import die_with_parent
 from kerb.sim.torcs_xml import TORCS_ROOT_ENV
 
 MODULE = "kerb_scr"
@@ -351,6 +354,15 @@ class HeadlessRace:
     ``stop()`` (or leaving the block, also on errors and Ctrl-C) kills the whole process
     group: SIGTERM, then SIGKILL after ``stop_timeout_s``.
 
+    When the starting process dies without ``stop()`` (SIGKILL, a crash), TORCS dies with it
+    (Linux): the launcher asks for SIGKILL on its parent's death between fork and exec
+    (:func:`kerb.procs.die_with_parent`) and the bridge, told so by
+    ``KERB_SCR_DIE_WITH_PARENT=1``, asks the same for torcs-bin when TORCS loads it (and quits
+    at once if the launcher is already gone). Linux sends that signal when the *thread* that
+    started the child ends, so this holds for races started from the main thread (as kerb's
+    commands do); one started from another thread is not tied to its starter's life (it still
+    has ``stop()`` and ``idle_exit_s``).
+
     ``timeout_ms``: how long the bridge waits for each answer (None: for every answer, SCR's
     lockstep; a number: TORCS's behaviour, the previous actions stay in force).
     ``idle_exit_s``: TORCS quits by itself after that long without a client datagram (0: never),
@@ -471,9 +483,14 @@ class HeadlessRace:
                 "KERB_SCR_RACES": str(self.races),
                 "KERB_SCR_IDLE_EXIT_S": f"{self.idle_exit_s:g}",
                 "KERB_SCR_VERBOSE": "1" if self.verbose else "0",
+                "KERB_SCR_DIE_WITH_PARENT": "1",
             }
         )
         env.update(self._extra_env)
+        # Linux signals a child when the thread that forked it ends: only the main thread's
+        # children can be tied to the process's life without dying with a worker thread.
+        parent = os.getpid()
+        tie = threading.current_thread() is threading.main_thread()
         self._log = open(self.workdir / "torcs.log", "wb")  # noqa: SIM115 (closed in stop)
         self.proc = subprocess.Popen(
             [str(install.launcher), "-r", str(race_xml)],
@@ -483,6 +500,7 @@ class HeadlessRace:
             stderr=subprocess.STDOUT,
             env=env,
             start_new_session=True,
+            preexec_fn=(lambda: die_with_parent(parent)) if tie else None,
         )
         try:
             self._wait_ready()

@@ -18,6 +18,7 @@ arrays, JSON for the rest.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -25,6 +26,7 @@ import random
 import re
 import shutil
 import zipfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,7 +36,7 @@ import torch
 
 from kerb.agents.base import Agent
 from kerb.errors import KerbError
-from kerb.fileio import atomic_write_text
+from kerb.fileio import atomic_write_text, naming
 
 CHECKPOINTS_DIR = "checkpoints"
 LATEST_FILE = "latest"
@@ -67,11 +69,6 @@ def _fsync_dir(path: Path) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
-
-
-def _fsync_file(path: Path) -> None:
-    with open(path, "rb+") as fh:
-        os.fsync(fh.fileno())
 
 
 def _digest(path: Path) -> dict[str, Any]:
@@ -236,55 +233,77 @@ def save_checkpoint(
     keep: int = 3,
 ) -> Path:
     """Write the checkpoint at ``step`` (see the module docstring); its final path."""
-    root = checkpoints_dir(run_dir)
-    root.mkdir(parents=True, exist_ok=True)
+    root = _checkpoints_root(run_dir)
     final = root / checkpoint_name(step)
     if final.exists() and _read_latest_name(root) != final.name:
         # Left by a run killed between the rename and the pointer: not part of this history.
         shutil.rmtree(final)
     if not final.exists():
-        tmp = root / f"{_TMP_PREFIX}{final.name}-{os.getpid()}"
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        tmp.mkdir()
-        try:
-            _write_checkpoint_files(tmp, step, agent, train_state, env_arrays)
-            _fsync_dir(tmp)
-            os.replace(tmp, final)
-            _fsync_dir(root)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-    atomic_write_text(root / LATEST_FILE, final.name + "\n")
-    _fsync_dir(root)
+        write = functools.partial(
+            _write_checkpoint_files, step=step, agent=agent, train_state=train_state,
+            env_arrays=env_arrays,
+        )  # fmt: skip
+        _write_atomically(final, write)
+    _write_pointer(root, LATEST_FILE, final.name)
     prune_checkpoints(run_dir, keep)
     return final
+
+
+def _checkpoints_root(run_dir: str | Path) -> Path:
+    """``run_dir/checkpoints``, made if missing; the run directory itself must exist (one
+    deleted while the run writes is not silently made again)."""
+    root = checkpoints_dir(run_dir)
+    try:
+        root.mkdir(exist_ok=True)
+    except FileNotFoundError as err:
+        raise naming(err, run_dir) from None
+    return root
+
+
+def _write_atomically(final: Path, write: Callable[[Path], None]) -> None:
+    """Fill a hidden temporary directory with ``write(tmp)`` and rename it to ``final``; on any
+    error the temporary directory is removed and an OSError names ``final``."""
+    tmp = final.parent / f"{_TMP_PREFIX}{final.name}-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    try:
+        tmp.mkdir()
+        write(tmp)
+        _fsync_dir(tmp)
+        os.replace(tmp, final)
+        _fsync_dir(final.parent)
+    except OSError as err:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise naming(err, final) from err
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _write_pointer(root: Path, pointer: str, name: str) -> None:
+    """Replace the pointer file ``root/pointer`` by one naming ``name`` (atomically)."""
+    try:
+        atomic_write_text(root / pointer, name + "\n")
+        _fsync_dir(root)
+    except OSError as err:
+        raise naming(err, root / pointer) from err
 
 
 def save_best(run_dir: str | Path, step: int, agent: Agent, train_state: dict[str, Any]) -> Path:
     """Save the agent at ``step`` as the run's best (no replay memory or env state: it is for
     evaluation and export, not for resuming): a ``best-step_...`` directory, then the
     ``checkpoints/best`` pointer replaced atomically, then the previous best removed."""
-    root = checkpoints_dir(run_dir)
-    root.mkdir(parents=True, exist_ok=True)
+    root = _checkpoints_root(run_dir)
     final = root / f"{BEST_PREFIX}{checkpoint_name(step)}"
     previous = _read_pointer(root, BEST_NAME)
     if final.exists():
         shutil.rmtree(final)
-    tmp = root / f"{_TMP_PREFIX}{final.name}-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
-    try:
-        _write_checkpoint_files(tmp, step, agent, train_state, None, with_buffer=False)
-        _fsync_dir(tmp)
-        os.replace(tmp, final)
-        _fsync_dir(root)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    atomic_write_text(root / BEST_NAME, final.name + "\n")
-    _fsync_dir(root)
+    write = functools.partial(
+        _write_checkpoint_files, step=step, agent=agent, train_state=train_state,
+        env_arrays=None, with_buffer=False,
+    )  # fmt: skip
+    _write_atomically(final, write)
+    _write_pointer(root, BEST_NAME, final.name)
     if previous is not None and previous != final.name:
         shutil.rmtree(root / previous, ignore_errors=True)
     return final
@@ -299,7 +318,7 @@ def _write_checkpoint_files(
     *,
     with_buffer: bool = True,
 ) -> None:
-    from safetensors.torch import save_file
+    from safetensors.torch import save
 
     tensors = {}
     for key, value in agent.state_dict().items():
@@ -308,8 +327,13 @@ def _write_checkpoint_files(
                 f"{AGENT_FILE}: state_dict()[{key!r}] is a {type(value).__name__}, not a tensor"
             )
         tensors[key] = value.detach().cpu().contiguous().clone()
-    save_file(tensors, str(folder / AGENT_FILE), metadata={"algo": agent.algo, "step": str(step)})
-    _fsync_file(folder / AGENT_FILE)
+    # Serialised in memory and written by Python, so that a failed write is an OSError with
+    # its errno (safetensors' own writer raises its own exception type for a full disk).
+    blob = save(tensors, metadata={"algo": agent.algo, "step": str(step)})
+    with open(folder / AGENT_FILE, "wb") as fh:
+        fh.write(blob)
+        fh.flush()
+        os.fsync(fh.fileno())
     files = [AGENT_FILE]
     if with_buffer:
         save_arrays(folder / BUFFER_FILE, dict(agent.buffer_state()))

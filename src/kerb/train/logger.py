@@ -7,6 +7,7 @@ namespaced: ``charts/`` (episodes, throughput, schedules), ``losses/`` and ``eva
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -16,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from kerb.errors import ConfigError, RunDirError
-from kerb.fileio import atomic_write_text
+from kerb.fileio import atomic_write_text, naming
 
 METRICS_FILE = "metrics.jsonl"
 NAMESPACES = ("charts", "losses", "eval")
@@ -125,7 +126,10 @@ class Logger:
             return
         row: dict[str, Any] = {"step": step, "wall_time_s": round(self._pending_wall, 3)}
         row.update(self._pending)
-        self._file.write(json.dumps(row) + "\n")
+        try:
+            self._file.write(json.dumps(row) + "\n")
+        except OSError as err:
+            raise naming(err, self.path) from err
         if self._tb is not None:
             for key, value in self._pending.items():
                 if value is not None:
@@ -135,17 +139,26 @@ class Logger:
         self._pending = {}
         now = time.monotonic()
         if now - self._last_flush >= self._flush_every_s:
-            self._file.flush()
+            self._flush_file()
             self._last_flush = now
+
+    def _flush_file(self, *, fsync: bool = False) -> None:
+        try:
+            self._file.flush()
+            if fsync:
+                os.fsync(self._file.fileno())
+        except OSError as err:
+            raise naming(err, self.path) from err
 
     def flush(self, *, fsync: bool = False) -> None:
         """Write the pending step and flush the files (``fsync``: to the disk)."""
         self._write()
-        self._file.flush()
-        if fsync:
-            os.fsync(self._file.fileno())
+        self._flush_file(fsync=fsync)
         if self._tb is not None:
-            self._tb.flush()
+            try:
+                self._tb.flush()
+            except OSError as err:
+                raise naming(err, self.run_dir) from err
 
     def close(self) -> None:
         """Flush and close the files."""
@@ -155,6 +168,19 @@ class Logger:
         self._file.close()
         if self._tb is not None:
             self._tb.close()
+
+    def abandon(self) -> None:
+        """Close the files after a failed write, keeping what reached them (no more writes:
+        the disk may be full); never raises."""
+        with contextlib.suppress(OSError):
+            self._file.close()
+        if not self._file.closed:
+            # A failed flush leaves the buffer full: drop it with the descriptor.
+            with contextlib.suppress(OSError):
+                os.close(self._file.fileno())
+        if self._tb is not None:
+            with contextlib.suppress(Exception):
+                self._tb.close()
 
     def __enter__(self) -> Logger:
         return self

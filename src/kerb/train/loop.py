@@ -30,11 +30,13 @@ import torch
 
 from kerb.agents.base import Agent
 from kerb.agents.irl import IRLConfig
+from kerb.errors import KerbError
 from kerb.train.checkpoint import (
     STATE_FILE,
     CheckpointError,
     check_fits,
     load_checkpoint,
+    resolve_checkpoint,
     restore_agent,
     restore_env,
     save_best,
@@ -55,6 +57,7 @@ from kerb.train.config import (
 )
 from kerb.train.evaluate import METRIC_KEYS, evaluate, make_eval_env
 from kerb.train.logger import Logger
+from kerb.train.write_errors import concerns, dir_identity, run_dir_gone, write_failure
 
 LOCK_FILE = ".lock"
 RECENT_EPISODES = 100
@@ -252,13 +255,32 @@ def train(
     """
     out = Path(out_dir)
     run, resumed = _resolve_config(cfg, agent, out, resume)
-    if isinstance(run.agent, IRLConfig):
-        from kerb.train.irl_driver import irl_train
-
+    irl = isinstance(run.agent, IRLConfig)
+    identity = None
+    try:
         with _run_lock(out):
-            return irl_train(run.train, run.agent, out, progress=progress)
-    with _run_lock(out):
-        return _Trainer(run, resumed, out, progress, init_agent).run()
+            identity = dir_identity(out)
+            if irl:
+                from kerb.train.irl_driver import irl_train
+
+                return irl_train(run.train, run.agent, out, progress=progress)
+            return _Trainer(run, resumed, out, progress, init_agent, identity).run()
+    except KerbError:
+        raise
+    except OSError as err:
+        if not concerns(err, out, identity):
+            raise
+        raise write_failure(
+            err, out, last_checkpoint=_latest_or_none(out), identity=identity, resumable=not irl
+        ) from None
+
+
+def _latest_or_none(run_dir: Path) -> Path | None:
+    """The checkpoint ``latest`` names, if it is there."""
+    try:
+        return resolve_checkpoint(run_dir, "latest")
+    except CheckpointError:
+        return None
 
 
 class _Trainer:
@@ -271,6 +293,7 @@ class _Trainer:
         out: Path,
         progress: bool,
         init_agent: AgentInit | None,
+        identity: tuple[int, int] | None = None,
     ) -> None:
         import kerb
         from kerb.envs.actions import TiledVectorActions
@@ -278,6 +301,7 @@ class _Trainer:
         cfg = run.train
         self.cfg = cfg
         self.out = out
+        self.identity = identity
         self.resumed = resumed
         for note in run.notes if not resumed else ():
             print(f"kerb train: {note}", file=sys.stderr)
@@ -362,6 +386,7 @@ class _Trainer:
         wall0 = st.wall_time_s
         interrupted: str | None = None
         stop = _StopRequest()
+        failed = True
         try:
             with stop.installed():
                 if not self.resumed and self.last_checkpoint is None:
@@ -371,9 +396,13 @@ class _Trainer:
                 out_of_time = bool(cfg.time_limit_s) and wall0 >= cfg.time_limit_s
                 if st.step < cfg.steps and not out_of_time:
                     interrupted = self._loop(stop, t0, wall0)
+            failed = False
         finally:
             self.progress.close()
-            self.logger.close()
+            if failed:
+                self.logger.abandon()  # a failed write: flushing again would fail again
+            else:
+                self.logger.close()
             self.venv.close()
             if self.eval_env is not None:
                 self.eval_env.close()
@@ -472,6 +501,7 @@ class _Trainer:
                     **last_values,
                 }
                 row["charts/updates_per_s"] = (updates - window_updates) / dt
+                self._check_run_dir()
                 logger.log(step, row, wall0 + now - t0)
                 loss_sums.clear()
                 loss_counts.clear()
@@ -545,9 +575,16 @@ class _Trainer:
                         wall0 + now - t0)  # fmt: skip
         return now - start
 
+    def _check_run_dir(self) -> None:
+        """RunDirWriteError when the run directory was deleted or replaced meanwhile."""
+        gone = run_dir_gone(self.out, self.identity)
+        if gone is not None:
+            raise gone
+
     def _checkpoint(self, t0: float, wall0: float) -> float:
         """Flush the metrics and save a checkpoint of everything; seconds spent."""
         start = time.perf_counter()
+        self._check_run_dir()
         self.logger.flush(fsync=True)
         st = self.state
         st.wall_time_s = wall0 + start - t0

@@ -15,10 +15,21 @@ from kerb.scr.server import COUNTDOWN_STEPS, GRID_M
 
 
 def _summary_line(stats: dict[str, Any]) -> str:
+    parts = {
+        "oversized": stats["oversized"],
+        "without an action group": stats["rejected"],
+        "from other addresses": stats["ignored"],
+        "superseded replies": stats["superseded"],
+    }
+    dropped = sum(parts.values())
+    detail = ", ".join(f"{n} {what}" for what, n in parts.items() if n)
+    lost = stats.get("socket_drops")
     return (
         f"served {stats['total_steps']} step(s) in {stats['races']} finished race(s); "
         f"timeouts {stats['timeouts']}, restarts {stats['restarts']}, "
-        f"dropped datagrams {stats['oversized'] + stats['rejected'] + stats['ignored']}"
+        f"dropped datagrams {dropped}"
+        + (f" ({detail})" if detail else "")
+        + ("" if lost is None else f", lost in full socket buffers {lost}")
     )
 
 

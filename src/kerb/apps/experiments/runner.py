@@ -42,6 +42,7 @@ from kerb.apps.experiments.jobs import (
 from kerb.apps.experiments.paper_cells import Cell, cells_named, paper_jobs
 from kerb.errors import ConfigError
 from kerb.fileio import atomic_write_text
+from kerb.procs import die_with_parent
 
 PLAN_FILE = "plan.json"
 ERROR_FILE = "error.txt"
@@ -220,7 +221,14 @@ def _run_local(
     while queue:
         # A worker killed from outside (out of memory) breaks the pool: its units are
         # reported, and a new pool takes the rest of the queue.
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        # Workers end with this process, however it ends (SIGKILL included): none goes on
+        # training a unit that a resumed run trains again.
+        with ProcessPoolExecutor(
+            max_workers=workers,
+            mp_context=ctx,
+            initializer=die_with_parent,
+            initargs=(os.getpid(),),
+        ) as pool:
             running: dict[Future, Unit] = {}
             try:
                 while queue or running:

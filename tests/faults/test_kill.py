@@ -1,0 +1,116 @@
+"""SIGKILL at a random moment: no process of kerb's outlives it, and starting the same command
+again gives what an uninterrupted run gives."""
+
+from __future__ import annotations
+
+import json
+import random
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import torch
+from fault_helpers import descendants, kerb_cmd, kerb_env, survivors
+
+from kerb.apps.experiments.jobs import RESULT_FILE, read_result, run_unit
+from kerb.apps.experiments.paper_cells import paper_jobs
+from kerb.apps.experiments.runner import unit_dir
+from kerb.train.checkpoint import list_checkpoints, load_checkpoint
+from kerb.train.config import read_run_config, with_steps
+from kerb.train.logger import read_metrics
+from kerb.train.loop import train
+
+SEED = 18
+"""Seeds the moment of each kill."""
+SURVIVAL_S = 5.0
+
+
+def _kill_tree(proc: subprocess.Popen) -> set[int]:
+    """SIGKILL ``proc`` alone; the processes that were below it."""
+    below = descendants(proc.pid)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=10)
+    return below
+
+
+def test_killed_reproduce_leaves_no_worker_and_resumes_to_the_same_scores(
+    tmp_path: Path,
+) -> None:
+    out = tmp_path / "reproduce"
+    cmd = kerb_cmd("reproduce", "paper", "--quick", "--cells", "lane_keeping", "--seeds", "2",
+                   "--workers", "2", "--out", str(out))  # fmt: skip
+    proc = subprocess.Popen(cmd, env=kerb_env(), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)  # fmt: skip
+    jobs = paper_jobs("quick", ("test", "g-track-1"))
+    units = [(job, seed) for seed in (0, 1) for job in ("dqn", "ddac")]
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            assert proc.poll() is None, proc.stderr.read().decode()
+            started = [u for u in units if list_checkpoints(unit_dir(out, *u) / "run")]
+            if started:
+                break
+            time.sleep(0.05)
+        else:
+            raise AssertionError("no unit started within 120 s")
+        time.sleep(random.Random(SEED).uniform(0.0, 2.0))
+        workers = descendants(proc.pid)
+        assert len(workers) >= 2, "the workers were not running at the kill"
+        below = _kill_tree(proc)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert not survivors(below | workers, SURVIVAL_S), "workers outlived their parent"
+    interrupted = [u for u in units if read_result(unit_dir(out, *u)) is None]
+    assert interrupted, "every unit had finished before the kill"
+
+    again = subprocess.run(cmd, env=kerb_env(), capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stderr
+    for job, seed in interrupted:
+        reference = tmp_path / "reference" / f"{job}{seed}"
+        expected = run_unit(jobs[job], seed, reference)
+        got = json.loads((unit_dir(out, job, seed) / RESULT_FILE).read_text())
+        assert got["eval"] == expected["eval"], (job, seed)
+        assert got["train"]["steps"] == expected["train"]["steps"]
+
+
+def test_killed_train_leaves_nothing_running_and_resumes_to_the_same_tensors(
+    tmp_path: Path,
+) -> None:
+    pairs = ["hidden=32,32", "batch_size=32", "learning_starts=300", "buffer_size=5000",
+             "epsilon_decay_steps=2000", "num_envs=2", "log_every=500", "eval_every=0",
+             "checkpoint_every_s=0", "env.track=oval", "checkpoint_every=500"]  # fmt: skip
+    run = tmp_path / "killed"
+    cmd = kerb_cmd("train", "--algo", "dqn", "--env", "kerb/LaneKeeping-v0", "--steps",
+                   "1000000", "--out", str(run), "--no-progress", *pairs)  # fmt: skip
+    proc = subprocess.Popen(cmd, env=kerb_env(), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)  # fmt: skip
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and len(list_checkpoints(run)) < 2:
+            assert proc.poll() is None, proc.stderr.read().decode()
+            time.sleep(0.02)
+        time.sleep(random.Random(SEED + 1).uniform(0.0, 1.0))
+        below = _kill_tree(proc)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert not survivors(below, SURVIVAL_S)
+    ckpt = load_checkpoint(run)
+    target = ckpt.step + 1000
+    cfg = with_steps(read_run_config(run).train, target)
+    train(cfg, None, run, resume=True, progress=False)
+    reference = tmp_path / "reference"
+    train(cfg, read_run_config(run).agent, reference, progress=False)
+    resumed, uninterrupted = load_checkpoint(run), load_checkpoint(reference)
+    assert resumed.step == uninterrupted.step == target
+    assert resumed.agent_state.keys() == uninterrupted.agent_state.keys()
+    for key, value in uninterrupted.agent_state.items():
+        assert torch.equal(resumed.agent_state[key], value), key
+    timing = {"wall_time_s", "charts/steps_per_s", "charts/updates_per_s"}
+
+    def rows(path: Path) -> list[dict]:
+        return [{k: v for k, v in r.items() if k not in timing} for r in read_metrics(path)]
+
+    assert rows(run) == rows(reference)
