@@ -78,9 +78,11 @@ def test_killed_reproduce_leaves_no_worker_and_resumes_to_the_same_scores(
 def test_killed_train_leaves_nothing_running_and_resumes_to_the_same_tensors(
     tmp_path: Path,
 ) -> None:
-    pairs = ["hidden=32,32", "batch_size=32", "learning_starts=300", "buffer_size=5000",
+    # A large replay memory makes checkpoints slow, so the kill often lands inside one.
+    pairs = ["hidden=32,32", "batch_size=32", "learning_starts=300", "buffer_size=60000",
              "epsilon_decay_steps=2000", "num_envs=2", "log_every=500", "eval_every=0",
-             "checkpoint_every_s=0", "env.track=oval", "checkpoint_every=500"]  # fmt: skip
+             "checkpoint_every_s=0", "env.track=oval", "checkpoint_every=500",
+             "keep_checkpoints=2"]  # fmt: skip
     run = tmp_path / "killed"
     cmd = kerb_cmd("train", "--algo", "dqn", "--env", "kerb/LaneKeeping-v0", "--steps",
                    "1000000", "--out", str(run), "--no-progress", *pairs)  # fmt: skip
@@ -101,6 +103,7 @@ def test_killed_train_leaves_nothing_running_and_resumes_to_the_same_tensors(
     target = ckpt.step + 1000
     cfg = with_steps(read_run_config(run).train, target)
     train(cfg, None, run, resume=True, progress=False)
+    assert not [p for p in (run / "checkpoints").iterdir() if p.name.startswith(".tmp-")]
     reference = tmp_path / "reference"
     train(cfg, read_run_config(run).agent, reference, progress=False)
     resumed, uninterrupted = load_checkpoint(run), load_checkpoint(reference)

@@ -9,7 +9,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -128,55 +127,6 @@ def test_refuses_a_non_empty_out_and_a_changed_resume(tmp_path) -> None:
         fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
         with pytest.raises(ConfigError, match="another kerb train"):
             train(None, None, run, resume=True, progress=False)
-
-
-def _spawn_cli(out: Path, pairs: list[str]) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "kerb.apps.cli", "train", "--algo", "dqn", "--env",
-           "kerb/LaneKeeping-v0", "--steps", "1000000", "--out", str(out), "--no-progress",
-           *pairs]  # fmt: skip
-    env = {**os.environ, "PYTHONPATH": SRC}
-    return subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-
-
-def _wait_for_checkpoint(proc: subprocess.Popen, run: Path, min_step: int) -> int:
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise AssertionError(proc.stderr.read().decode())
-        try:
-            name = (run / "checkpoints" / "latest").read_text().strip()
-        except FileNotFoundError:
-            name = ""
-        if name and int(name.split("_")[1]) >= min_step:
-            return int(name.split("_")[1])
-        time.sleep(0.02)
-    raise AssertionError("no checkpoint appeared within 60 s")
-
-
-def test_sigkill_leaves_a_usable_checkpoint_and_resume_matches(tmp_path) -> None:
-    # A large replay memory makes checkpoints slow, so the kill often lands inside one.
-    pairs = small_pairs(extra=["checkpoint_every=500", "keep_checkpoints=2", "buffer_size=60000"])
-    run = tmp_path / "killed"
-    proc = _spawn_cli(run, pairs)
-    try:
-        _wait_for_checkpoint(proc, run, 1500)
-        time.sleep(0.05 + (os.getpid() % 7) * 0.03)
-    finally:
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
-    ckpt = load_checkpoint(run)
-    target = ckpt.step + 1000
-    cfg = with_steps(read_run_config(run).train, target)
-    summary = train(cfg, None, run, resume=True, progress=False)
-    assert summary["resumed_from"] == ckpt.step and summary["steps"] == target
-    assert not [p for p in (run / "checkpoints").iterdir() if p.name.startswith(".tmp-")]
-
-    reference = tmp_path / "reference"
-    train(dataclasses.replace(cfg, checkpoint_every=0), read_run_config(run).agent,
-          reference, progress=False)  # fmt: skip
-    rows = read_metrics(run)
-    assert _strictly_increasing(_steps(rows))
-    assert without_timing(rows) == without_timing(read_metrics(reference))
 
 
 KILL_IN_CHECKPOINT = """
