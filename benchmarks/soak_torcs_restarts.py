@@ -10,19 +10,21 @@ and ``kerb torcs run`` ends by itself. Per race it records:
 - ``steps_per_s``: the client's lockstep rate over the steps after the first ``--warmup`` (the
   countdown and the start), receive-parse-decide-reply;
 - ``torcs_cpu_us_per_step``: CPU time torcs-bin spent per step of the timed part
-  (``/proc/PID/schedstat``): what TORCS costs, less sensitive to other load than the rate;
+  (``/proc/PID/schedstat``): what TORCS itself costs (on a shared machine it too rises while
+  other processes share the cores);
 - ``restart_s``: from the ``(meta 1)`` that ended the previous race to ``***identified***`` in
   this one (TORCS ending the race and starting the next; race 0 has none);
 - ``torcs_rss_kib``: resident memory of TORCS's session (the launcher script and torcs-bin);
 - ``kerb_rss_kib``: resident memory of the ``kerb torcs run`` process.
 
-``start`` and ``end`` are the medians of the first and last ``--edge`` races (on a shared
-machine the rate follows the other load: compare it with ``torcs_cpu_us_per_step`` and the
-load averages of ``provenance``). The same torcs-bin
-(pid) serves every race; the script checks that, that kerb exits 0 after the last race and that
-no process of TORCS's session is left.
+``start`` and ``end`` are the medians of the first and last ``--edge`` races; on a shared
+machine the other load comes and goes (the rate and even torcs-bin's CPU time per step jump
+between two levels), so ``start_best`` and ``end_best`` (the fastest race of each edge) are
+the numbers to compare for the rate and the CPU time, with the load averages of
+``provenance``. The same torcs-bin (pid) serves every race; the script checks that, that kerb
+exits 0 after the last race and that no process of TORCS's session is left.
 
-Run (a few minutes)::
+Run (about 35 s on 2 busy cores)::
 
     .venv/bin/python benchmarks/soak_torcs_restarts.py [--restarts 100] [--steps 1000]
         [--port 3701] [--wait-quiet 600]
@@ -55,6 +57,8 @@ from scr_reference_client import Controller, ReferenceClient, action_message  # 
 
 TRACK = "g-track-1"
 SPEED_LIMIT_KMH = 90.0
+BEST = {"steps_per_s": max, "torcs_cpu_us_per_step": min}
+"""The least disturbed value of a few races, where other load only ever makes it worse."""
 
 
 def _stat(pid: int) -> list[str] | None:
@@ -237,6 +241,10 @@ def soak(restarts: int, steps: int, warmup: int, port: int, edge: int) -> dict[s
             "min": min(r[key] for r in rows),
             "max": max(r[key] for r in rows),
         }
+        best = BEST.get(key)
+        if best is not None:  # the least disturbed race of each edge
+            summary[key]["start_best"] = best(r[key] for r in head)
+            summary[key]["end_best"] = best(r[key] for r in last)
     return {
         "races": len(races),
         "restarts": len(races) - 1,
@@ -259,7 +267,7 @@ def main() -> None:
     parser.add_argument("--restarts", type=int, default=100)
     parser.add_argument("--steps", type=int, default=1000, help="lockstep steps per race")
     parser.add_argument("--warmup", type=int, default=100, help="untimed steps per race")
-    parser.add_argument("--edge", type=int, default=5, help="races in 'start' and 'end'")
+    parser.add_argument("--edge", type=int, default=10, help="races in 'start' and 'end'")
     parser.add_argument("--port", type=int, default=3701)
     parser.add_argument("--wait-quiet", type=float, default=0.0)
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")

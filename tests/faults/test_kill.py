@@ -4,14 +4,16 @@ again gives what an uninterrupted run gives."""
 from __future__ import annotations
 
 import json
+import os
 import random
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
 import torch
-from fault_helpers import descendants, kerb_cmd, kerb_env, survivors
+from fault_helpers import alive, descendants, kerb_cmd, kerb_env, survivors
 
 from kerb.apps.experiments.jobs import RESULT_FILE, read_result, run_unit
 from kerb.apps.experiments.paper_cells import paper_jobs
@@ -117,3 +119,43 @@ def test_killed_train_leaves_nothing_running_and_resumes_to_the_same_tensors(
         return [{k: v for k, v in r.items() if k not in timing} for r in read_metrics(path)]
 
     assert rows(run) == rows(reference)
+
+
+GUARDED = """
+import subprocess, sys, time
+from kerb.procs import descendants_guarded
+with descendants_guarded(poll_s=0.1):
+    # A child that does not die with its parent (a new session, no death signal): Ray's
+    # agents are such children.
+    child = subprocess.Popen(["sleep", "120"], start_new_session=True,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    print(child.pid, flush=True)
+    time.sleep(120)
+"""
+
+
+def test_the_guard_ends_children_that_outlive_their_parent() -> None:
+    proc = subprocess.Popen(
+        [sys.executable, "-c", GUARDED], env=kerb_env(), stdout=subprocess.PIPE, text=True
+    )
+    try:
+        child = int(proc.stdout.readline())
+        time.sleep(0.5)  # the guard has seen the child
+        below = _kill_tree(proc)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert child in below
+    assert not survivors(below, SURVIVAL_S)
+
+
+def test_the_guard_kills_nothing_on_a_normal_exit() -> None:
+    code = GUARDED.replace("time.sleep(120)", "time.sleep(0.5)")
+    proc = subprocess.run([sys.executable, "-c", code], env=kerb_env(), capture_output=True,
+                          text=True, timeout=60)  # fmt: skip
+    child = int(proc.stdout.split()[0])
+    try:
+        time.sleep(0.5)
+        assert alive({child}) == {child}
+    finally:
+        os.kill(child, signal.SIGKILL)

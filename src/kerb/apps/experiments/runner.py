@@ -42,7 +42,7 @@ from kerb.apps.experiments.jobs import (
 from kerb.apps.experiments.paper_cells import Cell, cells_named, paper_jobs
 from kerb.errors import ConfigError
 from kerb.fileio import atomic_write_text
-from kerb.procs import die_with_parent
+from kerb.procs import descendants_guarded, die_with_parent
 
 PLAN_FILE = "plan.json"
 ERROR_FILE = "error.txt"
@@ -271,13 +271,15 @@ def _run_ray(
             "--ray needs the ray package: pip install 'kerb[ray]' (or ray) on every node"
         ) from None
     started = not ray.is_initialized()
-    if started:
-        ray.init(address=address, log_to_driver=False)
-    try:
-        return _gather_ray(ray, jobs, pending, out, log)
-    finally:
+    # A local cluster's agents outlive a killed driver: the guard ends them too.
+    with descendants_guarded():
         if started:
-            ray.shutdown()
+            ray.init(address=address, log_to_driver=False)
+        try:
+            return _gather_ray(ray, jobs, pending, out, log)
+        finally:
+            if started:
+                ray.shutdown()
 
 
 def _gather_ray(
