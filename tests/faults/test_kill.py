@@ -159,3 +159,25 @@ def test_the_guard_kills_nothing_on_a_normal_exit() -> None:
         assert alive({child}) == {child}
     finally:
         os.kill(child, signal.SIGKILL)
+
+
+def test_torcs_work_folders_of_dead_kerb_processes_are_removed() -> None:
+    import tempfile
+
+    from kerb.torcs import bridge
+
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    tmp = Path(tempfile.gettempdir())
+    stale = Path(tempfile.mkdtemp(prefix=f"kerb-torcs-{dead.pid}-", dir=tmp))
+    (stale / "home").mkdir()
+    live = Path(tempfile.mkdtemp(prefix=f"kerb-torcs-{os.getpid()}-", dir=tmp))
+    try:
+        bridge._remove_stale_workdirs()
+        assert not stale.exists() and live.is_dir()
+    finally:
+        for path in (stale, live):
+            if path.exists():
+                for sub in sorted(path.rglob("*"), reverse=True):
+                    sub.rmdir()
+                path.rmdir()

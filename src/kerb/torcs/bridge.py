@@ -462,7 +462,8 @@ class HeadlessRace:
                 f"UDP port(s) {busy} on {self.host} are in use (another TORCS or server?)"
             )
         if self._workdir_arg is None:
-            self.workdir = Path(tempfile.mkdtemp(prefix="kerb-torcs-"))
+            _remove_stale_workdirs()
+            self.workdir = Path(tempfile.mkdtemp(prefix=f"{_WORKDIR_PREFIX}{os.getpid()}-"))
             self._own_workdir = True
         else:
             self.workdir = Path(self._workdir_arg)
@@ -592,6 +593,24 @@ class HeadlessRace:
         tb: TracebackType | None,
     ) -> None:
         self.stop()
+
+
+_WORKDIR_PREFIX = "kerb-torcs-"
+
+
+def _remove_stale_workdirs() -> None:
+    """Remove the work folders of kerb processes that died without removing theirs (SIGKILL):
+    ``kerb-torcs-<pid>-*`` in the temporary directory whose pid is not running."""
+    for path in Path(tempfile.gettempdir()).glob(f"{_WORKDIR_PREFIX}*-*"):
+        owner = path.name[len(_WORKDIR_PREFIX) :].split("-", 1)[0]
+        if not owner.isdigit() or not path.is_dir():
+            continue
+        try:
+            os.kill(int(owner), 0)
+        except ProcessLookupError:
+            shutil.rmtree(path, ignore_errors=True)
+        except PermissionError:
+            continue  # another user's live process
 
 
 def _kill(pid: int, sig: int) -> None:
