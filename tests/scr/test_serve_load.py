@@ -16,7 +16,7 @@ replies was used, that the counters account for every datagram the clients sent 
 client's timeouts, the garbage, the extra replies), and that the server's resident memory stays
 flat between the end of the warm-up and the end of the run (:data:`RSS_GROWTH_BOUND_KB`).
 
-:mod:`benchmarks.soak_serve` reuses :class:`ServeProcess` and :class:`LoadClient` for the
+``benchmarks/soak_serve.py`` reuses :class:`ServeProcess` and :class:`LoadClient` for the
 30-minute soak.
 """
 
@@ -65,11 +65,12 @@ FLOOD_OTHERS = 18
 """... and to the other ports (two each), from the same socket."""
 WARMUP_S = 3.0
 RUN_S = 14.0
-RSS_GROWTH_BOUND_KB = 2048
-"""How much the server's VmRSS may grow from the end of the warm-up to the end of the run.
-Measured here: 0 to 132 kB over 14 s (five runs, about 1000 rounds and 40000 garbage
-datagrams, 70000 datagrams in all); a server that kept 30 bytes per datagram it received would
-exceed it."""
+RSS_GROWTH_BOUND_KB = 1024
+"""How much the server's VmRSS may grow from the end of the warm-up to the end of the run [kB].
+Measured here (2 shared cores): 0 to 8 kB in seven runs of about 1800 rounds and 95000
+datagrams each (40000 of them garbage, 15000 superseded replies). A server that kept about
+16 bytes per datagram it got (a list of the datagrams' lengths, tried) grew 1268 kB in the same
+run; 1024 kB (one pymalloc arena) is far above the noise and catches that."""
 
 
 # --- the server as a subprocess ---------------------------------------------------------------
@@ -405,53 +406,67 @@ def test_serve_10_cars_with_a_stopped_a_flooding_and_a_fast_client() -> None:
     by_kind = {t.kind: t for t in tallies}
     per_car = stats["per_car"]
     rounds = stats["total_steps"] + COUNTDOWN_STEPS - 1  # the first 48 rounds count down
+    # Datagrams the kernel dropped because a socket buffer was full (the flooding client
+    # catching up on queued messages while the server is descheduled: 0 in most runs here, up
+    # to 194 of 100000): the exact counts below may be short by that many.
+    sent = sum(t.sent for t in tallies)
+    drops = stats["socket_drops"]
+    car_drops = [car["socket_drops"] for car in per_car]
+    assert drops is not None and drops == sum(car_drops) <= 0.01 * sent, car_drops
     print(
         f"\nkerb serve --cars {CARS}: {rounds} rounds in {WARMUP_S + RUN_S:.0f} s, "
-        f"{sum(t.sent for t in tallies)} datagrams; VmRSS {rss_start} kB at start, {rss_warm} kB "
+        f"{sent} datagrams; VmRSS {rss_start} kB at start, {rss_warm} kB "
         f"after warm-up, {rss_end} kB at the end (growth {rss_end - rss_warm} kB, samples "
         f"{min(samples)}..{max(samples)} kB); timeouts per car "
-        f"{[c['timeouts'] for c in per_car]}; fast client: {per_car[KINDS.index('fast')]}; "
+        f"{[c['timeouts'] for c in per_car]}; socket drops {car_drops}; "
+        f"fast client: {per_car[KINDS.index('fast')]}; "
         f"longest wait for an answer {max(t.max_answer_s for t in tallies):.3f} s"
     )
     assert all(t.error is None for t in tallies), [t.error for t in tallies]
     assert stats["races"] == 0 and stats["restarts"] == 0
     assert rounds > 300, "too few rounds to mean anything"
 
-    # Every good client was answered after every reply it sent, and every reply was used.
+    # Every good client was answered after every reply it sent, and every reply was used, or
+    # superseded: after timeouts a client that fell behind answers several queued messages at
+    # once, and only the newest of those replies counts (one per timeout at most).
     for k, (t, car) in enumerate(zip(tallies, per_car, strict=True)):
         if t.kind not in ("good", "flood"):
             continue
         assert t.unanswered == 0 and t.answered == t.replies - 1 and t.replies > 300, (k, t)
-        assert car["replies"] + car["superseded"] == t.replies, (k, car, t)
-        assert car["superseded"] <= 1, (k, car)  # at most one held at the end
+        assert 0 <= t.replies - (car["replies"] + car["superseded"]) <= car_drops[k], (k, car, t)
+        assert car["superseded"] <= car["timeouts"] + 1, (k, car)
     # Each car got one reply or one timeout per round (the last round may be in progress).
     for k, car in enumerate(per_car):
         assert rounds <= car["replies"] + car["timeouts"] <= rounds + 1, (k, car, rounds)
-        assert car["identifications"] == 1 and car["socket_drops"] == 0, (k, car)
+        assert car["identifications"] == 1, (k, car)
 
     # The stopped client: its car kept its controls, one timeout per round after it stopped.
     stopped = per_car[KINDS.index("stop")]
     assert by_kind["stop"].stopped_at == STOP_AFTER + 1
-    assert stopped["replies"] == by_kind["stop"].replies == STOP_AFTER
+    assert by_kind["stop"].replies == STOP_AFTER
+    stop_drops = car_drops[KINDS.index("stop")]
+    assert 0 <= STOP_AFTER - (stopped["replies"] + stopped["superseded"]) <= stop_drops
     assert stopped["timeouts"] >= rounds - STOP_AFTER
     assert stats["timeouts"] >= stopped["timeouts"]
 
     # The fast client: one reply per round used, the other nine superseded, none queued.
     fast, ft = per_car[KINDS.index("fast")], by_kind["fast"]
-    assert fast["replies"] + fast["superseded"] == ft.replies == FAST_X * ft.sensors
+    assert ft.replies == FAST_X * ft.sensors
+    fast_drops = car_drops[KINDS.index("fast")]
+    assert 0 <= ft.replies - (fast["replies"] + fast["superseded"]) <= fast_drops
     assert fast["replies"] <= ft.sensors + 2 and fast["deferred"] > 0
 
     # The garbage: every datagram any client sent is counted, in the right place.
     ports = list(stats["ports"])
-    assert stats["socket_drops"] == 0
-    assert stats["datagrams"] == sum(t.sent for t in tallies)
+    assert stats["datagrams"] + drops == sent
     for k, car in enumerate(per_car):
-        assert car["datagrams"] == sum(t.sent_to[ports[k]] for t in tallies), k
+        assert car["datagrams"] + car_drops[k] == sum(t.sent_to[ports[k]] for t in tallies), k
     fl = by_kind["flood"]
     assert min(fl.garbage_own, fl.garbage_others, fl.oversized) > 3000
-    assert stats["oversized"] == fl.oversized
-    assert stats["rejected"] == per_car[KINDS.index("flood")]["rejected"] == fl.garbage_own
-    assert stats["ignored"] == fl.garbage_others
+    assert 0 <= fl.oversized - stats["oversized"] <= drops
+    assert stats["rejected"] == per_car[KINDS.index("flood")]["rejected"]
+    assert 0 <= fl.garbage_own - stats["rejected"] <= drops
+    assert 0 <= fl.garbage_others - stats["ignored"] <= drops
     assert stats["superseded"] == sum(c["superseded"] for c in per_car)
 
     # Memory: flat after the warm-up.

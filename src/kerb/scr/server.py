@@ -41,19 +41,20 @@ Datagrams over 1000 bytes, datagrams without any valid action group and datagram
 address other than the car's identified client are dropped and counted (:attr:`stats`), never
 used as a reply.
 
-Nothing queues up: every car's socket is read whenever it has datagrams (at most
-``_READ_BURST`` per socket and wait, so a flooded port cannot starve the others), whether or not
-the car waits for a reply, so garbage is dropped as it comes and does not fill the socket buffer
-in front of the client's next reply. One reply per sensors message is used. A reply that comes
-while its car already has its reply for the step (a late reply after a timeout, or a client that
-sends several replies per message) is held, one per car, and answers the car's next sensors
-message, as a late reply does in TORCS; a newer one replaces it (the older is counted as
-``superseded``), so a client that sends ten replies per message drives one step behind, never
-further. A ``meta 1`` reply restarts the car as soon as it comes, and is never superseded.
-Datagrams the kernel dropped because a socket's buffer was full are counted as
-``socket_drops`` (Linux: ``/proc/net/udp``; None elsewhere). The counters, the per-car state and
-the warnings on stderr (at most one per ``stall_warn_s``, and one per identification about other
-addresses) are all bounded, whatever the clients send.
+Nothing queues up: every car's socket is read whenever it has datagrams (at most 64 per socket
+and wait, so a flooded port cannot starve the others), whether or not the car waits for a reply,
+so garbage is dropped as it comes and does not fill the socket buffer in front of the client's
+next reply. One reply per sensors message is used. A reply that comes while its car already has
+its reply for the step (a late reply after a timeout, or a client that sends several replies per
+message) is held, one per car, and answers the car's next sensors message, as a late reply does
+in TORCS; a newer one replaces it (the older is counted as ``superseded``), so a client that
+sends ten replies per message drives one step behind, never further, and a client that fell
+behind after timeouts (sensors messages queued at its end) catches up: of its replies to the
+stale messages only the newest counts. A ``meta 1`` reply restarts the car as soon as it comes,
+and is never superseded. Datagrams the kernel dropped because a socket's buffer was full are
+counted as ``socket_drops`` (Linux: ``/proc/net/udp``; None elsewhere). The counters, the
+per-car state and the warnings on stderr (at most one per ``stall_warn_s``, and one per
+identification about other addresses) are all bounded, whatever the clients send.
 """
 
 from __future__ import annotations
