@@ -24,6 +24,7 @@ from kerb.agents.ddac import DDACConfig
 from kerb.agents.dqn import DQNConfig
 from kerb.agents.drqn import DARQNConfig, DRQNAgent, DRQNConfig, dqn_agent
 from kerb.agents.irl import IRLConfig
+from kerb.agents.ppo import PPOConfig, ppo_agent
 from kerb.agents.recurrent_ddac import ddac_agent
 from kerb.agents.tabular import QLearningAgent, QLearningConfig
 from kerb.errors import ConfigError
@@ -38,6 +39,7 @@ ALGOS: dict[str, tuple[type, AgentFactory | None]] = {
     "qlearning": (QLearningConfig, QLearningAgent),
     "dqn": (DQNConfig, dqn_agent),
     "ddac": (DDACConfig, ddac_agent),
+    "ppo": (PPOConfig, ppo_agent),
     "drqn": (DRQNConfig, DRQNAgent),
     "darqn": (DARQNConfig, DRQNAgent),
     "bc": (CloningConfig, BCAgent),
