@@ -226,13 +226,17 @@ class DeterministicPolicy(nn.Module):
 
     def __init__(self, model: _Model, mode: str, center: np.ndarray, half: np.ndarray) -> None:
         super().__init__()
-        self.model = model
+        # The policy's parts only (not the value function): what profile and export count.
+        self.normalizer = model.normalizer
+        self.encoder = model.policy_encoder
+        self.head = model.policy_head
         self.mode = mode
         self.register_buffer("action_center", torch.as_tensor(center, dtype=torch.float32))
         self.register_buffer("action_half", torch.as_tensor(half, dtype=torch.float32))
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        out = self.model.head(self.model.normalize(obs))
+        z = self.normalizer(obs) if self.normalizer is not None else obs.float()
+        out = self.head(self.encoder(z))
         if self.mode == "tiles":
             return out
         u = torch.tanh(out) if self.mode == "squashed" else out.clamp(-1.0, 1.0)

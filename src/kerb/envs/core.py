@@ -378,7 +378,7 @@ class DrivingTask:
         if self.config.pixels:
             obs = self.render_ego()
         else:
-            obs = self.obs_spec.build(self.world.sensors[self.ego], self.obs_buffer).copy()
+            obs = self.obs_spec.build_rows(self.world.sensors, self.ego, self.obs_buffer).copy()
         if self.config.flicker_p > 0.0:
             blank = self.rng.random(self.num_envs) < self.config.flicker_p
             obs[blank] = 0
@@ -421,17 +421,18 @@ class DrivingTask:
                 "steps": int(self.steps[env]),
             }
         ego = self.ego
-        sensors = w.sensors[ego]
+        sensors = w.sensors
+        track_pos = sensors[ego, COL["trackPos"]]
         return {
             "laps": w.best_laps[ego],
             "lap_time_s": w.last_lap_time[ego],
             "cur_lap_time_s": w.cur_lap_time[ego],
             "dist_raced_m": w.dist_raced[ego],
             "dist_from_start_m": w.s[ego],
-            "track_pos": sensors[:, COL["trackPos"]],
-            "speed_kmh": sensors[:, COL["speedX"]],
-            "angle": sensors[:, COL["angle"]],
-            "off_track": np.abs(sensors[:, COL["trackPos"]]) > 1.0,
+            "track_pos": track_pos,
+            "speed_kmh": sensors[ego, COL["speedX"]],
+            "angle": sensors[ego, COL["angle"]],
+            "off_track": np.abs(track_pos) > 1.0,
             "collision": w.collided[ego],
             "collisions": self.collisions.copy(),
             "damage": w.damage[ego],

@@ -6,6 +6,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from kerb.sim.scr_fields import MAX_RANGE_M, SIZES, SLICES
 
@@ -130,3 +131,26 @@ class ObservationSpec:
         np.multiply(sensors[:, self.columns], self.scale, out=out, casting="unsafe")
         np.clip(out, self.low, self.high, out=out)
         return out
+
+    def build_rows(self, sensors: np.ndarray, rows: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """:meth:`build` of the sensor rows ``rows`` (G,) of ``sensors`` (N, 79), without
+        copying them out first (one compiled pass; the same values)."""
+        _gather_scaled(sensors, rows, self.columns, self.scale, self.low, self.high, out)
+        return out
+
+
+@njit(cache=True)
+def _gather_scaled(
+    sensors: np.ndarray,
+    rows: np.ndarray,
+    columns: np.ndarray,
+    scale: np.ndarray,
+    low: np.ndarray,
+    high: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    for g in range(rows.shape[0]):
+        row = rows[g]
+        for j in range(columns.shape[0]):
+            v = np.float32(sensors[row, columns[j]] * scale[j])
+            out[g, j] = min(max(v, low[j]), high[j])

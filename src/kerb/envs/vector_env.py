@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import gymnasium as gym
@@ -39,6 +40,9 @@ class DrivingVectorEnv(VectorEnv):
         self._all = np.arange(self.num_envs, dtype=np.int64)
         self.steps_on_track = 0
         """Vector steps since the current procedural track was drawn (``new_track_every``)."""
+        self.phase_s = {"sim": 0.0, "observation": 0.0}
+        """Seconds spent in ``step`` advancing the world and its rewards (``sim``) and building
+        observations and infos (``observation``: resets of ended episodes included)."""
 
     @property
     def world(self):  # noqa: ANN201
@@ -68,8 +72,10 @@ class DrivingVectorEnv(VectorEnv):
     def step(
         self, actions: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        t0 = time.perf_counter()
         a = self.task.check_actions(actions)
         res = self.task.step(a)
+        t1 = time.perf_counter()
         info = self.task.info()
         terminated = res.terminated.copy()
         truncated = res.truncated.copy()
@@ -95,6 +101,8 @@ class DrivingVectorEnv(VectorEnv):
             for k, v in fresh.items():
                 info[k] = np.where(done, v, info[k]) if k in info else v
         obs = self.task.observe()
+        self.phase_s["sim"] += t1 - t0
+        self.phase_s["observation"] += time.perf_counter() - t1
         return obs, reward, terminated, truncated, info
 
 

@@ -271,7 +271,7 @@ class World:
         off = np.abs(t) > half
         self.grip[idx] = np.where(off, self.config.offtrack_grip, 1.0)
         self.rolling[idx] = np.where(off, self.config.offtrack_rolling, 0.0)
-        self.compute_sensors()
+        self.compute_sensors(idx)
 
     # --- stepping -----------------------------------------------------------------------
 
@@ -319,39 +319,70 @@ class World:
         st[:, car_model.VX] = vx * c + vy * sn
         st[:, car_model.VY] = -vx * sn + vy * c
 
-    def compute_sensors(self) -> None:
-        """Fill :attr:`sensors` from the current state (called by :meth:`step`)."""
-        st = self.state
+    def compute_sensors(self, cars: np.ndarray | None = None) -> None:
+        """Fill :attr:`sensors` from the current state (called by :meth:`step`); with ``cars``
+        only the rows of the groups holding them (what :meth:`place` changed: a car's
+        opponents and race position are its group's), the others keep their readings."""
+        if cars is None:
+            self._sensors_of(None)
+            return
+        groups = np.unique(np.asarray(cars, dtype=np.int64) // self.cars_per_group)
+        if groups.size * 2 >= self.num_groups:
+            self._sensors_of(None)
+            return
+        rows = (groups[:, None] * self.cars_per_group + np.arange(self.cars_per_group)).ravel()
+        self._sensors_of(rows)
+
+    def _sensors_of(self, rows: np.ndarray | None) -> None:
+        """The sensors of every car (``rows`` None) or of the cars ``rows`` (whole groups,
+        in order), computed on copies of their state and written back."""
+        if rows is None:
+            n, pick = self.state.shape[0], slice(None)
+            group_start = self.group_start
+            track_out, opp_out, focus_out = self._track_out, self._opp_out, self._focus_out
+            sensors = self.sensors
+        else:
+            n, pick = rows.shape[0], rows
+            group_start = np.arange(0, n + 1, self.cars_per_group, dtype=np.int64)
+            track_out, opp_out = np.empty((n, 19)), np.empty((n, 36))
+            focus_out = np.empty((n, 5))
+            sensors = self.sensors[rows]
+        st = self.state[pick]
+        piece = self.piece[pick]
         x, y, yaw = st[:, car_model.X], st[:, car_model.Y], st[:, car_model.YAW]
         self._fill_scalars(
-            self.track.table, st, self.gear, self.piece, self.s, self.t, self.dist_raced,
-            self.cur_lap_time, self.last_lap_time, self.damage, self.group_start, self.laps,
-            self.config.ride_height_m, self.sensors,
+            self.track.table, st, self.gear[pick], piece, self.s[pick], self.t[pick],
+            self.dist_raced[pick], self.cur_lap_time[pick], self.last_lap_time[pick],
+            self.damage[pick], group_start, self.laps[pick], self.config.ride_height_m, sensors,
         )  # fmt: skip
-        track_pos = self.sensors[:, COL["trackPos"]]
+        track_pos = sensors[:, COL["trackPos"]]
         self._track_sensors(
-            self.sensor_table, self.piece, x, y, yaw, track_pos, self.track_angles_rad,
-            MAX_RANGE_M, self._track_out,
+            self.sensor_table, piece, x, y, yaw, track_pos, self.track_angles_rad,
+            MAX_RANGE_M, track_out,
         )  # fmt: skip
-        self.sensors[:, SLICES["track"]] = self._track_out
+        sensors[:, SLICES["track"]] = track_out
         if self.cars_per_group > 1:
-            self._opponent_sensors(x, y, yaw, self.group_start, MAX_RANGE_M, self._opp_out)
-            self.sensors[:, SLICES["opponents"]] = self._opp_out
+            self._opponent_sensors(x, y, yaw, group_start, MAX_RANGE_M, opp_out)
+            sensors[:, SLICES["opponents"]] = opp_out
         else:
-            self.sensors[:, SLICES["opponents"]] = MAX_RANGE_M
+            sensors[:, SLICES["opponents"]] = MAX_RANGE_M
+        next_time = self.focus_next_time[pick]
         self._focus_sensors(
-            self.sensor_table, self.piece, x, y, yaw, track_pos, self.focus_request_deg,
-            self.focus_next_time, self.time_s, MAX_RANGE_M, self._focus_out,
+            self.sensor_table, piece, x, y, yaw, track_pos, self.focus_request_deg[pick],
+            next_time, self.time_s, MAX_RANGE_M, focus_out,
         )  # fmt: skip
-        self.sensors[:, SLICES["focus"]] = self._focus_out
+        sensors[:, SLICES["focus"]] = focus_out
         if self.config.noisy:
             for name, sigma in (
                 ("track", scr_sensors.TRACK_NOISE),
                 ("opponents", scr_sensors.OPPONENT_NOISE),
                 ("focus", scr_sensors.FOCUS_NOISE),
             ):
-                view = self.sensors[:, SLICES[name]]
+                view = sensors[:, SLICES[name]]
                 view[...] = scr_sensors.add_noise(view, sigma, self.rng)
+        if rows is not None:
+            self.sensors[rows] = sensors
+            self.focus_next_time[rows] = next_time
 
     # --- reading ------------------------------------------------------------------------
 

@@ -339,6 +339,8 @@ class _Trainer:
             f"{cfg.algo} {cfg.env_id}",
         )
         self.eval_env = None
+        self.phases = [0.0, 0.0, 0.0, 0.0]
+        """Seconds of this session in the agent's act, the env's step, observe and update."""
 
     # --- resume ---------------------------------------------------------------------------
 
@@ -386,6 +388,7 @@ class _Trainer:
         wall0 = st.wall_time_s
         interrupted: str | None = None
         stop = _StopRequest()
+        env_phases_0 = dict(self._env_phases())
         failed = True
         try:
             with stop.installed():
@@ -407,6 +410,7 @@ class _Trainer:
             if self.eval_env is not None:
                 self.eval_env.close()
         session_s = time.perf_counter() - t0
+        phases_s = self._phase_seconds(session_s, env_phases_0)
         recent = st.recent_returns
         return {
             "run_dir": str(self.out),
@@ -423,7 +427,26 @@ class _Trainer:
             "resumed_from": start_step if self.resumed else None,
             "env_restored": self.env_restored if self.resumed else None,
             "interrupted": interrupted,
+            "phases_s": phases_s,
         }
+
+    def _env_phases(self) -> dict[str, float]:
+        """The env's own time split (``sim``, ``observation``) so far, where it keeps one."""
+        base = getattr(self.venv, "unwrapped", self.venv)
+        return dict(getattr(base, "phase_s", {}))
+
+    def _phase_seconds(self, session_s: float, env_0: dict[str, float]) -> dict[str, float]:
+        """This session's wall time by phase [s]: the env's ``sim`` and ``observation`` (where it
+        splits its step), the rest of the env step (``env_other``), the agent's ``inference``
+        (act), ``observe`` and ``update``, and everything else (``other``: logging,
+        evaluation, checkpoints)."""
+        inference, env, observe, update = self.phases
+        env_now = self._env_phases()
+        split = {k: env_now[k] - env_0.get(k, 0.0) for k in env_now}
+        out = {**split, "env_other": env - sum(split.values()), "inference": inference,
+               "observe": observe, "update": update}  # fmt: skip
+        out["other"] = session_s - sum(out.values())
+        return {k: round(v, 3) for k, v in out.items()}
 
     def _loop(self, stop: _StopRequest, t0: float, wall0: float) -> str | None:
         """Run vector steps until the budget is spent or a signal arrives; the signal's name."""
@@ -447,9 +470,14 @@ class _Trainer:
         logger = self.logger
         loss_sums, loss_counts, last_values = st.loss_sums, st.loss_counts, st.last_values
         tick = 0
+        clock = time.perf_counter
+        phases = self.phases
         while True:
+            c0 = clock()
             actions = act(obs, explore=True)
+            c1 = clock()
             next_obs, rewards, terminated, truncated, info = venv_step(actions)
+            c2 = clock()
             ended = info.get("_final_obs")
             if ended is None:
                 observe(obs, actions, rewards, next_obs, terminated, truncated)
@@ -457,7 +485,13 @@ class _Trainer:
                 true_next = next_obs.copy()
                 true_next[ended] = info["final_obs"][ended]
                 observe(obs, actions, rewards, true_next, terminated, truncated)
+            c3 = clock()
             metrics = update()
+            c4 = clock()
+            phases[0] += c1 - c0
+            phases[1] += c2 - c1
+            phases[2] += c3 - c2
+            phases[3] += c4 - c3
             if metrics:
                 st.update_calls += 1
                 for key, value in metrics.items():

@@ -242,6 +242,11 @@ def cmd_train(args: argparse.Namespace) -> int:
             f"{summary['wall_time_s']:.1f} s ({summary['steps_per_s']:,.0f} steps/s)"
         )
         print(f"mean return of the recent episodes: {_fmt(summary['mean_return_recent'])}")
+        phases = summary.get("phases_s") or {}
+        total = sum(phases.values())
+        if total > 0:
+            shares = ", ".join(f"{k} {v / total:.0%}" for k, v in phases.items())
+            print(f"time per phase: {shares}")
         ev = summary["final_eval"]
         if ev:
             print(
