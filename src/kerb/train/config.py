@@ -84,8 +84,13 @@ class TrainConfig:
     eval_max_laps: int = 3
     """Laps after which an evaluation episode ends."""
     keep_best: bool = False
-    """Keep ``checkpoints/best``: the agent of the best evaluation so far (most laps, then the
-    highest return). Evaluate on a validation track then, not on a held-out one."""
+    """Keep ``checkpoints/best``: the agent of the best evaluation so far (most laps, then
+    ``best_by``). Evaluate on a validation track then, not on a held-out one."""
+    best_by: str = "return"
+    """What ranks evaluations with the same laps: ``return`` (the highest mean return) or
+    ``speed`` (the fewest off-track episodes, then the highest mean speed, a speed over the
+    env's ``speed_limit_kmh`` counting as far below it as it is over). Over a fixed distance
+    the lane-keeping return hardly depends on speed, so ``return`` can keep a slow policy."""
     checkpoint_every: int = 0
     """Checkpoint every this many env steps (0: by wall time only)."""
     checkpoint_every_s: float = 60.0
@@ -119,6 +124,8 @@ class TrainConfig:
         if bad:
             values = ", ".join(f"{n}={getattr(self, n)!r}" for n in bad)
             raise ConfigError(f"out of range: {values}")
+        if self.best_by not in BEST_BY:
+            raise ConfigError(f"best_by must be one of {', '.join(BEST_BY)}, got {self.best_by!r}")
         if not self.algo:
             raise ConfigError("algo must be a non-empty algorithm name")
 
@@ -127,6 +134,9 @@ class TrainConfig:
         """``env_kwargs`` as a dict (the keywords of ``kerb.make_vec``)."""
         return dict(self.env_kwargs)
 
+
+BEST_BY = ("return", "speed")
+"""The rankings of evaluations ``best_by`` offers."""
 
 TRAIN_KEYS = frozenset(f.name for f in fields(TrainConfig)) - {"env_kwargs", "algo", "env_id"}
 """Override keys that go to :class:`TrainConfig`."""

@@ -600,7 +600,7 @@ class _Trainer:
         scalars = {k: float(result[k]) for k in METRIC_KEYS}
         self.state.last_eval = scalars
         self.state.last_eval_step = self.state.step
-        score = [scalars["laps_mean"], scalars["mean_return"]]
+        score = self._score(scalars)
         if cfg.keep_best and (self.state.best_score is None or score > self.state.best_score):
             self.state.best_score = score
             save_best(self.out, self.state.step, self.agent, {"eval": scalars})
@@ -608,6 +608,16 @@ class _Trainer:
         self.logger.log(self.state.step, {f"eval/{k}": v for k, v in scalars.items()},
                         wall0 + now - t0)  # fmt: skip
         return now - start
+
+    def _score(self, scalars: dict[str, float]) -> list[float]:
+        """The rank of an evaluation (higher is better): laps, then ``best_by``."""
+        if self.cfg.best_by == "return":
+            return [scalars["laps_mean"], scalars["mean_return"]]
+        speed = scalars["mean_speed_kmh"]
+        limit = self.cfg.env_options.get("speed_limit_kmh")
+        if limit:
+            speed = min(speed, 2.0 * float(limit) - speed)
+        return [scalars["laps_mean"], -scalars["off_track_rate"], speed]
 
     def _check_run_dir(self) -> None:
         """RunDirWriteError when the run directory was deleted or replaced meanwhile."""

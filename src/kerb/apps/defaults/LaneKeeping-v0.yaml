@@ -21,6 +21,29 @@ algos:
       reward_weights: {speed_limit: 3.0}
     agent: {}
     evidence: benchmarks/results/learning_ddac_450000steps_seeds0-4.json
+  ppo:
+    steps: 12000000
+    train:
+      num_envs: 4096
+      eval_every: 2000000
+      eval_track: training
+      eval_max_laps: 3
+      keep_best: true
+      best_by: speed
+    env:
+      track: random
+      new_track_every: 3000
+      pedal: true
+      speed_limit_kmh: 90.0
+      reward_weights: {speed_limit: 3.0}
+    agent:
+      hidden: [32, 32]
+      activation: relu
+      n_steps: 16
+      epochs: 2
+      minibatches: 8
+      lr: 0.001
+    evidence: benchmarks/results/ppo_time_to_drive_LaneKeeping-v0_seeds0-4.json
   dqn:
     steps: 1560000
     train: *protocol

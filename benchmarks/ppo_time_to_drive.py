@@ -1,0 +1,112 @@
+"""PPO on the embedded simulator: training throughput (env steps/s as ``kerb train`` prints it,
+with its time per phase) and time to drive, with the tuned defaults and nothing else.
+
+For each seed: ``kerb train --algo ppo --env ENV --out DIR --seed S --json`` (the tuned
+default of (ppo, ENV): its budget, num_envs, network and schedules), then ``kerb eval DIR
+--track T --json`` on every held-out track (3 laps at most, one deterministic episode from the
+start line, the checkpoint ``auto`` picks: the best validation one). A seed drives when every
+held-out track is lapped 3 times without leaving the road. Writes
+``benchmarks/results/ppo_time_to_drive_<env>_seeds<a>-<b>.json`` with the provenance of the
+run.
+
+Run: ``.venv/bin/python benchmarks/ppo_time_to_drive.py [--env kerb/LaneKeeping-v0]
+[--seeds 5] [--wait-quiet 1.0]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from kerb.apps.protocol import held_out_tracks
+from kerb.apps.provenance import Timer, finish, provenance, wait_for_quiet
+from kerb.fileio import atomic_write_text
+
+RESULTS = Path(__file__).resolve().parent / "results"
+SRC = str(Path(__file__).resolve().parents[1] / "src")
+
+
+def _kerb(*args: str) -> dict[str, Any]:
+    cmd = [sys.executable, "-m", "kerb.apps.cli", *args]
+    proc = subprocess.run(
+        cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": SRC}
+    )
+    if proc.returncode != 0:
+        raise SystemExit(f"{' '.join(args)} failed ({proc.returncode}):\n{proc.stderr}")
+    return json.loads(proc.stdout)
+
+
+def one_seed(env_id: str, seed: int, root: Path) -> dict[str, Any]:
+    out = root / f"seed{seed}"
+    with Timer() as wall:
+        summary = _kerb("train", "--algo", "ppo", "--env", env_id, "--out", str(out),
+                        "--seed", str(seed), "--no-progress", "--json")  # fmt: skip
+    evals = {}
+    for track in held_out_tracks():
+        ev = _kerb("eval", str(out), "--track", track, "--json")
+        evals[track] = {k: ev[k] for k in ("laps_mean", "off_track_rate", "mean_speed_kmh",
+                                          "max_speed_kmh", "checkpoint_step")}  # fmt: skip
+    drives = all(e["laps_mean"] >= 3 and e["off_track_rate"] == 0 for e in evals.values())
+    fast = all(e["mean_speed_kmh"] >= 80.0 for e in evals.values())
+    return {
+        "seed": seed,
+        "command": f"kerb train --algo ppo --env {env_id} --out DIR --seed {seed}",
+        "wall_time_s": wall.wall_time_s,
+        "train_wall_time_s": summary["wall_time_s"],
+        "steps": summary["steps"],
+        "steps_per_s": summary["steps_per_s"],
+        "phases_s": summary["phases_s"],
+        "final_eval": summary["final_eval"],
+        "eval": evals,
+        "drives_3_laps_both": drives,
+        "mean_speed_at_least_80": fast,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--env", default="kerb/LaneKeeping-v0")
+    parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--wait-quiet", type=float, default=None, metavar="LOAD")
+    args = parser.parse_args()
+    quiet = wait_for_quiet(args.wait_quiet) if args.wait_quiet else None
+    prov = provenance()
+    runs = []
+    with tempfile.TemporaryDirectory(prefix="kerb-ppo-") as tmp:
+        for seed in range(args.seeds):
+            runs.append(one_seed(args.env, seed, Path(tmp)))
+            r = runs[-1]
+            print(f"seed {seed}: {r['steps']:,} steps in {r['train_wall_time_s']:.0f} s "
+                  f"({r['steps_per_s']:,.0f} steps/s); " + "; ".join(
+                      f"{t} {e['laps_mean']:.0f} laps, off {e['off_track_rate']:.2f}, "
+                      f"{e['mean_speed_kmh']:.1f} km/h" for t, e in r["eval"].items()),
+                  flush=True)  # fmt: skip
+    result = {
+        "benchmark": "ppo_time_to_drive",
+        "env_id": args.env,
+        "tracks": list(held_out_tracks()),
+        "target": "3 laps of every held-out track, never off the road, mean >= 80 km/h, "
+        "<= 180 s of training wall time, every seed",
+        "seeds_driving": sum(r["drives_3_laps_both"] for r in runs),
+        "seeds_driving_at_80": sum(
+            r["drives_3_laps_both"] and r["mean_speed_at_least_80"] for r in runs
+        ),  # fmt: skip
+        "max_train_wall_time_s": max(r["train_wall_time_s"] for r in runs),
+        "steps_per_s": [r["steps_per_s"] for r in runs],
+        "runs": runs,
+        "quiet": quiet,
+        "provenance": finish(prov),
+    }
+    name = f"ppo_time_to_drive_{args.env.split('/')[-1]}_seeds0-{args.seeds - 1}.json"
+    atomic_write_text(RESULTS / name, json.dumps(result, indent=2))
+    print(f"wrote {RESULTS / name}")
+
+
+if __name__ == "__main__":
+    main()
