@@ -25,14 +25,14 @@ algos:
     steps: 12000000
     train:
       num_envs: 4096
-      eval_every: 2000000
+      eval_every: 4000000
       eval_track: training
       eval_max_laps: 3
       keep_best: true
       best_by: speed
     env:
       track: random
-      new_track_every: 3000
+      new_track_every: 1000
       pedal: true
       speed_limit_kmh: 90.0
       reward_weights: {speed_limit: 3.0}
