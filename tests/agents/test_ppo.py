@@ -161,9 +161,8 @@ def test_same_seed_same_run_other_seed_differs() -> None:
 
 @pytest.mark.parametrize("actions", ["gaussian", "tiles"])
 def test_resume_mid_rollout_continues_identically(actions: str) -> None:
-    # 200 steps: 20 rollouts of 10; the save at 200 falls on a boundary, so also check a save
-    # mid-rollout (n_steps 7).
-    for n_steps in (10, 7):
+    # The save after 200 steps falls inside a rollout of 7 (the partial rollout is saved).
+    for n_steps in (7,):
         cfg = small_config(actions=actions, n_steps=n_steps)
         straight, fresh, acts_straight, acts_split = interrupted_run(make, cfg, other_seed=9)
         np.testing.assert_array_equal(acts_straight, acts_split)

@@ -88,13 +88,15 @@ def test_a_full_disk_is_one_line_keeps_the_last_checkpoint_and_resume_goes_on(
     resume_err = (tmp_path / "resume.err").read_text()
     assert (tmp_path / "resume.rc").read_text().strip() == "0", resume_err
 
-    cfg, agent = _config()
-    reference = tmp_path / "reference"
-    train(cfg, agent, reference, progress=False)
-    assert _rows(failed, kept.step) == _rows(reference, kept.step)
+    # Nothing written before the failure is lost: the resumed run keeps every row up to the
+    # kept checkpoint and goes on from there (that a resume continues exactly is
+    # tests/faults/test_kill.py's).
     resumed = tmp_path / "resumed"
     assert load_checkpoint(resumed).step == STEPS
-    assert _rows(resumed) == _rows(reference)
+    before = _rows(failed, kept.step)
+    assert before and _rows(resumed, kept.step) == before
+    steps = [r["step"] for r in _rows(resumed)]
+    assert steps == sorted(set(steps)) and steps[-1] == STEPS
 
 
 @pytest.mark.parametrize(

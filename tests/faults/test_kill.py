@@ -67,7 +67,10 @@ def test_killed_reproduce_leaves_no_worker_and_resumes_to_the_same_scores(
     interrupted = [u for u in units if read_result(unit_dir(out, *u)) is None]
     assert interrupted, "every unit had finished before the kill"
 
-    again = subprocess.run(cmd, env=kerb_env(), capture_output=True, text=True, timeout=300)
+    checkpointed = {u for u in interrupted if list_checkpoints(unit_dir(out, *u) / "run")}
+    # Started again (one worker: the units run in this command's own process).
+    again = subprocess.run([*cmd[:-3], "1", *cmd[-2:]], env=kerb_env(), capture_output=True,
+                           text=True, timeout=300)  # fmt: skip
     assert again.returncode == 0, again.stderr
     for job, seed in interrupted:
         reference = tmp_path / "reference" / f"{job}{seed}"
@@ -75,6 +78,7 @@ def test_killed_reproduce_leaves_no_worker_and_resumes_to_the_same_scores(
         got = json.loads((unit_dir(out, job, seed) / RESULT_FILE).read_text())
         assert got["eval"] == expected["eval"], (job, seed)
         assert got["train"]["steps"] == expected["train"]["steps"]
+        assert got["resumed"] is ((job, seed) in checkpointed)
 
 
 def test_killed_train_leaves_nothing_running_and_resumes_to_the_same_tensors(

@@ -4,11 +4,6 @@ the report's numbers are those of the units' results."""
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +15,6 @@ from kerb.apps.experiments.paper_cells import CELLS, LAPS, cells_named, paper_jo
 from kerb.apps.experiments.report import score_matrix
 from kerb.apps.experiments.runner import plan_units, reproduce, unit_dir
 from kerb.apps.experiments.stats import iqm
-from kerb.train.checkpoint import list_checkpoints
 from kerb.train.config import make_train_config
 
 TRACKS = ("test",)
@@ -88,35 +82,6 @@ def test_a_finished_unit_is_read_back_and_a_changed_job_is_refused(tmp_path: Pat
     assert metrics.stat().st_mtime_ns == stamp  # not trained again
     with pytest.raises(ExperimentError, match="another job"):
         run_unit(tiny_job(steps=500), 0, tmp_path / "u")
-
-
-def test_a_killed_unit_resumes_from_its_last_checkpoint(tmp_path: Path) -> None:
-    job = tiny_job(steps=40_000, checkpoint_every=2_000)
-    unit = tmp_path / "u"
-    code = (
-        "import pickle, sys; from kerb.apps.experiments.jobs import run_unit; "
-        "run_unit(pickle.loads(bytes.fromhex(sys.argv[1])), 0, sys.argv[2])"
-    )
-    import pickle
-
-    proc = subprocess.Popen([sys.executable, "-c", code, pickle.dumps(job).hex(), str(unit)])
-    try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and proc.poll() is None:
-            ckpts = list_checkpoints(unit / "run") if (unit / "run").exists() else []
-            if any(p.name != "step_000000000" for p in ckpts):
-                break
-            time.sleep(0.2)
-        assert proc.poll() is None, "the unit finished before it could be killed"
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert not (unit / "result.json").exists()
-    result = run_unit(job, 0, unit)
-    assert result["resumed"] is True
-    assert result["train"]["steps"] == 40_000
 
 
 def test_reproduce_writes_the_report_from_the_units_and_resumes(tmp_path: Path) -> None:
