@@ -20,9 +20,12 @@ import os
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch
 from torch import nn
+
+from kerb.errors import ConfigError
 
 # --- target networks ------------------------------------------------------------------------
 
@@ -395,3 +398,15 @@ def seeded_init(seed: int) -> Iterator[None]:
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(int(seed))
         yield
+
+
+def bounded_box(action_space: Any, algo: str) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) float32 of a bounded 1-d Box action space; ConfigError naming ``algo`` for
+    any other space."""
+    if not isinstance(action_space, gym.spaces.Box) or len(action_space.shape) != 1:
+        raise ConfigError(f"{algo} needs a 1-d Box action space, got {action_space}")
+    low = np.asarray(action_space.low, dtype=np.float32)
+    high = np.asarray(action_space.high, dtype=np.float32)
+    if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
+        raise ConfigError(f"{algo} needs a bounded action box, got {action_space}")
+    return low, high

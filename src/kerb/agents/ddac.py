@@ -141,12 +141,7 @@ class DDACAgent(OffPolicyAgent):
     ) -> None:
         super().__init__(obs_space, config or DDACConfig(), num_envs)
         cfg: DDACConfig = self.config
-        if not isinstance(action_space, gym.spaces.Box) or len(action_space.shape) != 1:
-            raise ConfigError(f"{self.algo} needs a 1-d Box action space, got {action_space}")
-        low = np.asarray(action_space.low, dtype=np.float32)
-        high = np.asarray(action_space.high, dtype=np.float32)
-        if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
-            raise ConfigError(f"{self.algo} needs a bounded action box, got {action_space}")
+        low, high = common.bounded_box(action_space, self.algo)
         self.action_dim = a_dim = int(action_space.shape[0])
         if cfg.initial_action and len(cfg.initial_action) != a_dim:
             raise ConfigError(

@@ -273,12 +273,7 @@ class PPOAgent:
             )
         if not isinstance(obs_space, gym.spaces.Box):
             raise ConfigError(f"ppo needs a Box observation space, got {obs_space}")
-        if not isinstance(action_space, gym.spaces.Box) or len(action_space.shape) != 1:
-            raise ConfigError(f"ppo needs the env's 1-d Box action space, got {action_space}")
-        low = np.asarray(action_space.low, dtype=np.float32)
-        high = np.asarray(action_space.high, dtype=np.float32)
-        if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
-            raise ConfigError(f"ppo needs a bounded action box, got {action_space}")
+        low, high = common.bounded_box(action_space, cfg.algo)
         self.num_envs = b = int(num_envs)
         self.obs_shape = tuple(obs_space.shape)
         self.center, self.half = (high + low) / 2.0, (high - low) / 2.0
