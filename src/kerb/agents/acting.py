@@ -8,6 +8,9 @@ the network (``state_in``, what stored-state sequence replay stores); ``state`` 
 after the step. A batch of another size (evaluation acts on batches of one) starts afresh.
 A glimpse core's state ends with the location it chose, so stored states replay where the actor
 looked (:func:`chosen_locations`).
+
+``state`` lives on the network's device (``initial_state`` puts it there); ``state_in`` and
+``starts`` are host arrays, and :meth:`RecurrentActing.state_dict` holds CPU tensors.
 """
 
 from __future__ import annotations
@@ -75,13 +78,13 @@ class RecurrentActing:
             self.reset(batch)
         with torch.no_grad():
             state_in = reset_where(self.state, torch.from_numpy(self.starts.copy()))
-        self.state_in = state_in.numpy()
+        self.state_in = state_in.cpu().numpy()
         self.starts[:] = False
         return state_in
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         return {
-            "acting/state": self.state.clone(),
+            "acting/state": self.state.detach().to("cpu", copy=True),
             "acting/state_in": torch.from_numpy(self.state_in.copy()),
             "acting/starts": torch.from_numpy(self.starts.copy()),
         }
@@ -101,6 +104,6 @@ class RecurrentActing:
     def load_state_dict(self, state: Mapping[str, torch.Tensor]) -> None:
         """Restore :meth:`state_dict` (checked first by :meth:`check_state_dict`)."""
         self.check_state_dict(state)
-        self.state = state["acting/state"].clone().float()
+        self.state = state["acting/state"].float().to(self.state.device, copy=True)
         self.state_in = state["acting/state_in"].numpy().astype(np.float32)
         self.starts = state["acting/starts"].numpy().astype(np.bool_)

@@ -1,5 +1,16 @@
 """Leaves shared by the agents: target-network updates, schedules, exploration noise, seeding,
-random-generator and optimiser state as flat tensors, and the torch thread count.
+random-generator and optimiser state as flat tensors, the torch thread count, and devices.
+
+Devices: every agent's config has ``device`` (``auto``: CUDA when
+``torch.cuda.is_available()``, else the CPU; ``cpu``; ``cuda`` or ``cuda:N``), checked by
+:func:`check_device` and resolved by :func:`resolve_device` when the agent is built. Networks
+and optimisers live on it; replay memories stay on the host (numpy), and a sampled batch goes
+over with :func:`batch_to_device` (from pinned memory, asynchronously, on CUDA; unchanged on
+the CPU). Random generators that drive sampling and exploration stay on the CPU (numpy, or a
+CPU ``torch.Generator``) and their draws are moved to the device, so a seed gives the same
+draws on every device and a checkpoint's generator states fit any machine. State dicts hold
+CPU tensors (:func:`module_state`, :func:`flatten_state`), and loading copies them onto the
+agent's device.
 
 Threads: the default networks are small (two hidden layers of 128), so a gradient update is a
 few milliseconds of dense matrix work plus per-op dispatch. Measured on the 2-core development
@@ -26,6 +37,98 @@ import torch
 from torch import nn
 
 from kerb.errors import ConfigError
+
+# --- devices --------------------------------------------------------------------------------
+
+DEVICE_CHOICES = ("auto", "cpu", "cuda", "cuda:N")
+"""What a config's ``device`` accepts (N: a CUDA device index)."""
+DEVICE_DOC = "auto: CUDA when torch.cuda.is_available(), else the CPU; cpu; cuda or cuda:N"
+
+
+def check_device(name: str) -> None:
+    """ConfigError naming the accepted values unless ``name`` is one of
+    :data:`DEVICE_CHOICES` (whether CUDA is there is :func:`resolve_device`'s question)."""
+    if isinstance(name, str):
+        if name in ("auto", "cpu", "cuda"):
+            return
+        index = name.removeprefix("cuda:")
+        if name.startswith("cuda:") and index.isdigit() and index.isascii():
+            return
+    raise ConfigError(
+        f"device must be one of {', '.join(DEVICE_CHOICES)} ({DEVICE_DOC}), got {name!r}"
+    )
+
+
+def _no_cuda_reason() -> str:
+    built = torch.version.cuda
+    why = "built without CUDA" if built is None else f"built with CUDA {built}, no GPU found"
+    return f"torch {torch.__version__}, {why}"
+
+
+def resolve_device(name: str) -> torch.device:
+    """The torch device of a config's ``device``: ``auto`` is CUDA when
+    ``torch.cuda.is_available()``, else the CPU; ``cuda`` / ``cuda:N`` without CUDA (or
+    without device N) and any other value are a ConfigError saying what to use instead."""
+    check_device(name)
+    if name == "cpu":
+        return torch.device("cpu")
+    available = torch.cuda.is_available()
+    if name == "auto":
+        return torch.device("cuda" if available else "cpu")
+    if not available:
+        raise ConfigError(
+            f"device={name} was asked for, but torch.cuda.is_available() is False "
+            f"({_no_cuda_reason()}); use device=cpu or device=auto"
+        )
+    device = torch.device(name)
+    count = torch.cuda.device_count()
+    if device.index is not None and device.index >= count:
+        raise ConfigError(
+            f"device={name} was asked for, but torch sees {count} CUDA device(s) "
+            f"(cuda:0..cuda:{count - 1}); use one of them, device=cuda or device=auto"
+        )
+    return device
+
+
+def to_device(x: np.ndarray | torch.Tensor, device: torch.device) -> torch.Tensor:
+    """A host array or tensor on ``device``: on the CPU ``torch.as_tensor(x)`` (no copy of a
+    numpy array); on CUDA copied from pinned memory without blocking (the copy runs on the
+    stream while the host goes on; the pinned block is kept until it is done)."""
+    t = torch.as_tensor(x)
+    if device.type != "cuda":
+        return t.to(device)
+    if t.device.type == "cpu":
+        if not t.is_pinned():
+            t = t.pin_memory()
+        return t.to(device, non_blocking=True)
+    return t.to(device)
+
+
+def batch_to_device(
+    batch: Mapping[str, np.ndarray | torch.Tensor], device: torch.device
+) -> dict[str, torch.Tensor]:
+    """A batch sampled on the host (arrays or CPU tensors by key) on ``device``
+    (:func:`to_device`)."""
+    return {k: to_device(v, device) for k, v in batch.items()}
+
+
+def module_device(module: nn.Module) -> torch.device:
+    """The device of a module's first parameter or buffer (the CPU for an empty module)."""
+    for tensor in module.parameters():
+        return tensor.device
+    for tensor in module.buffers():
+        return tensor.device
+    return torch.device("cpu")
+
+
+def cpu_module(module: nn.Module) -> nn.Module:
+    """``module`` itself when all its parameters and buffers are on the CPU, else a deep copy
+    moved there (for export and profiling, which run on the CPU)."""
+    tensors = [*module.parameters(), *module.buffers()]
+    if all(t.device.type == "cpu" for t in tensors):
+        return module
+    return copy.deepcopy(module).cpu()
+
 
 # --- target networks ------------------------------------------------------------------------
 
@@ -239,7 +342,7 @@ def flatten_state(obj: Any, prefix: str) -> dict[str, torch.Tensor]:
 
     def walk(x: Any, path: str) -> None:
         if isinstance(x, torch.Tensor):
-            out[f"{path}@tensor"] = x.detach().clone()
+            out[f"{path}@tensor"] = x.detach().to("cpu", copy=True)
         elif isinstance(x, Mapping):
             out[f"{path}@dict"] = torch.zeros(0)
             for k, v in x.items():
@@ -367,8 +470,10 @@ def check_module_state(
 
 
 def module_state(module: nn.Module, prefix: str) -> dict[str, torch.Tensor]:
-    """``module.state_dict()`` under ``prefix + "."``, detached copies."""
-    return {f"{prefix}.{k}": v.detach().clone() for k, v in module.state_dict().items()}
+    """``module.state_dict()`` under ``prefix + "."``, detached copies on the CPU (a checkpoint
+    written on a GPU loads anywhere; ``load_state_dict`` copies them onto the module's device)."""
+    state = module.state_dict()
+    return {f"{prefix}.{k}": v.detach().to("cpu", copy=True) for k, v in state.items()}
 
 
 def load_module_state(module: nn.Module, state: Mapping[str, torch.Tensor], prefix: str) -> None:

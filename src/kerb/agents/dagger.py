@@ -56,6 +56,9 @@ class DAggerConfig:
 
     seed: int = 0
     """Seed of the mixing draws, the validation split and the network's weights."""
+    device: str = "auto"
+    """Where the regression network acts and is refit: ``auto`` (CUDA when available, else the
+    CPU), ``cpu``, ``cuda`` or ``cuda:N``; the labels stay on the host."""
     expert: str = "pcontroller"
     """The demonstrator (``--expert``)."""
     rounds: int = 8
@@ -72,6 +75,7 @@ class DAggerConfig:
     its ``seed`` is replaced by ``seed``."""
 
     def __post_init__(self) -> None:
+        common.check_device(self.device)
         if self.expert not in EXPERTS:
             raise ConfigError(f"unknown expert {self.expert!r}; choose one of {', '.join(EXPERTS)}")
         if self.schedule not in SCHEDULES:
@@ -158,6 +162,8 @@ class DAggerAgent:
                 f"{self.algo} needs Box observations and actions, got {obs_space} and "
                 f"{action_space}"
             )
+        self.device = common.resolve_device(cfg.device)
+        """Where the network acts and is refit (the config's ``device`` resolved)."""
         self.num_envs = int(num_envs)
         self.obs_shape = tuple(obs_space.shape)
         self.low = np.asarray(action_space.low, dtype=np.float32)
@@ -165,6 +171,7 @@ class DAggerAgent:
         self.rng, _ = rng.make_generators(cfg.seed)
         with common.seeded_init(cfg.seed):
             self.model = mlp_actor(self.obs_shape, self.low, self.high, cfg.regression.hidden)
+        self.model.to(self.device)
         self.labels = DAggerAggregate(self.obs_shape, int(self.low.shape[0]))
         self._expert: Callable[[], np.ndarray] | None = None
         self.env_steps = 0
@@ -223,7 +230,9 @@ class DAggerAgent:
         if self.round >= cfg.rounds or self._round_steps < cfg.round_steps:
             return {}
         obs, labels = self.labels.as_arrays()
-        model, history = train_regression(obs, labels, cfg.bc, self.low, self.high)
+        model, history = train_regression(
+            obs, labels, cfg.bc, self.low, self.high, device=self.device
+        )
         self.model.load_state_dict(model.state_dict())
         metrics = {
             "charts/epsilon": self.epsilon,

@@ -149,7 +149,9 @@ class DDACAgent(OffPolicyAgent):
             )
         self.low, self.high = low, high
         self.half_range = (high - low) / 2.0
-        self.low_t, self.high_t = torch.from_numpy(low), torch.from_numpy(high)
+        dev = self.device
+        self.low_t, self.high_t = torch.from_numpy(low).to(dev), torch.from_numpy(high).to(dev)
+        self._half_range_t = torch.from_numpy(self.half_range).to(dev)
         n_critics = 2 if cfg.twin_critics else 1
         with common.seeded_init(cfg.seed):
             self.actor = build_actor(cfg.actor_spec, self.obs_shape, low, high)
@@ -158,6 +160,8 @@ class DDACAgent(OffPolicyAgent):
             ]
         if cfg.initial_action:
             self._set_initial_action(np.asarray(cfg.initial_action, dtype=np.float32))
+        for net in (self.actor, *self.critics):
+            net.to(dev)
         self.target_actor = common.frozen_copy(self.actor)
         self.target_critics = [common.frozen_copy(c) for c in self.critics]
         self.critic_params = [p for c in self.critics for p in c.parameters()]
@@ -205,7 +209,7 @@ class DDACAgent(OffPolicyAgent):
     def _actions(self, obs: np.ndarray, explore: bool) -> np.ndarray:
         """The actor's actions (B, A) of observations (B, ...)."""
         with torch.no_grad():
-            return self.actor(torch.as_tensor(obs)).numpy()
+            return self.actor(torch.as_tensor(obs, device=self.device)).cpu().numpy()
 
     def act(self, obs: np.ndarray, *, explore: bool) -> np.ndarray:
         """Actions (B, A) float32 in the box: the actor's, plus clipped noise when ``explore``
@@ -244,14 +248,14 @@ class DDACAgent(OffPolicyAgent):
     # --- learning -------------------------------------------------------------------------
 
     def _smoothing_noise(self, n: int) -> torch.Tensor | None:
-        """TD3's clipped target noise (N, A) in action units, from the agent's torch generator
-        (None when ``target_smoothing`` is off)."""
+        """TD3's clipped target noise (N, A) in action units on the agent's device, drawn on the
+        CPU from the agent's torch generator (None when ``target_smoothing`` is off)."""
         cfg = self.config
         if not cfg.target_smoothing:
             return None
-        eps = torch.randn((n, self.action_dim), generator=self.torch_rng) * cfg.target_noise
-        eps = eps.clamp(-cfg.target_noise_clip, cfg.target_noise_clip)
-        return eps * torch.from_numpy(self.half_range)
+        eps = torch.randn((n, self.action_dim), generator=self.torch_rng).to(self.device)
+        eps = (eps * cfg.target_noise).clamp(-cfg.target_noise_clip, cfg.target_noise_clip)
+        return eps * self._half_range_t
 
     def critic_loss(
         self, b: dict[str, torch.Tensor]

@@ -150,6 +150,7 @@ class DQNAgent(OffPolicyAgent):
             )
         with common.seeded_init(cfg.seed):
             self.q_net = build_q_network(cfg.net_spec, self.obs_shape, self.num_actions)
+        self.q_net.to(self.device)
         self.target_net = common.frozen_copy(self.q_net)
         self._params = list(self.q_net.parameters())
         self._target_params = list(self.target_net.parameters())
@@ -170,7 +171,8 @@ class DQNAgent(OffPolicyAgent):
     def _greedy(self, obs: np.ndarray, explore: bool) -> np.ndarray:
         """The greedy tiles (B,) int64 of observations (B, ...)."""
         with torch.no_grad():
-            return self.q_net(torch.as_tensor(obs)).argmax(dim=1).numpy().astype(np.int64)
+            q = self.q_net(torch.as_tensor(obs, device=self.device))
+            return q.argmax(dim=1).cpu().numpy().astype(np.int64)
 
     def act(self, obs: np.ndarray, *, explore: bool) -> np.ndarray:
         """Tile indices (B,) int64: greedy, or epsilon-greedy when ``explore``."""
@@ -196,7 +198,7 @@ class DQNAgent(OffPolicyAgent):
         """A replayed batch, or without replay the latest transitions."""
         if self.config.replay:
             return super()._sample()
-        return self.buffer.recent(self.buffer.capacity)
+        return common.batch_to_device(self.buffer.recent(self.buffer.capacity), self.device)
 
     def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """The TD loss of a batch of transitions (:func:`losses.dqn_loss`)."""

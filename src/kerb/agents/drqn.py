@@ -111,7 +111,7 @@ class DRQNAgent(DQNAgent):
         if self.glimpse:
             self.q_net.core.stochastic = explore
         q = self._recurrent_step(self.q_net, obs)
-        return q.argmax(dim=1).numpy().astype(np.int64)
+        return q.argmax(dim=1).cpu().numpy().astype(np.int64)
 
     def policy(self) -> torch.nn.Module:
         """One decision: (observations (B, ...), state (B, S)) -> (Q-values (B, n), state)."""
@@ -124,7 +124,7 @@ class DRQNAgent(DQNAgent):
     def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """The masked TD loss of a batch of windows (plus REINFORCE for glimpses)."""
         cfg = self.config
-        b = {k: torch.as_tensor(v) for k, v in batch.items()}
+        b = {k: torch.as_tensor(v, device=self.device) for k, v in batch.items()}
         obs, next_obs, starts, init = b["obs"], b["next_obs"], b["starts"], b["init_state"]
         steps, n = obs.shape[:2]
         kwargs: dict[str, torch.Tensor] = {}

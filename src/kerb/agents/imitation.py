@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from kerb.agents.common import seeded_init
+from kerb.agents.common import module_device, seeded_init
 from kerb.errors import ConfigError
 from kerb.nets.mlp import Actor, mlp_actor
 from kerb.rng import make_generators
@@ -154,6 +154,7 @@ def train_regression(
     action_high: np.ndarray,
     *,
     episode_starts: np.ndarray | None = None,
+    device: torch.device | str = "cpu",
 ) -> tuple[Actor, BCHistory]:
     """Fit the regression network observations (N, *obs_shape) -> actions (N, A) by MSE.
 
@@ -162,6 +163,8 @@ def train_regression(
     seeded split (:func:`split_indices`, by episode when ``episode_starts`` is given) holds
     out a validation set; training stops when the validation loss has not improved for
     ``patience`` epochs, and the returned model (in eval mode) holds the best epoch's weights.
+    The model and the data live on ``device``; the minibatch order is drawn on the CPU, so a
+    seed gives the same order on every device.
     """
     obs_a = np.asarray(obs)
     act_a = np.asarray(actions, dtype=np.float32)
@@ -179,11 +182,13 @@ def train_regression(
         raise ValueError(f"actions must lie in the box [{low.tolist()}, {high.tolist()}]")
     train_idx, val_idx = split_indices(n, config.val_fraction, config.seed, episode_starts)
     _, gen = make_generators(config.seed)
+    dev = torch.device(device)
     with seeded_init(config.seed):
         model = mlp_actor(obs_a.shape[1:], low, high, config.hidden)
-    obs_t = torch.as_tensor(obs_a)
-    act_t = torch.as_tensor(act_a)
-    tr, va = torch.as_tensor(train_idx), torch.as_tensor(val_idx)
+    model.to(dev)
+    obs_t = torch.as_tensor(obs_a, device=dev)
+    act_t = torch.as_tensor(act_a, device=dev)
+    tr, va = torch.as_tensor(train_idx, device=dev), torch.as_tensor(val_idx, device=dev)
     x_train, y_train = obs_t[tr], act_t[tr]
     x_val, y_val = obs_t[va], act_t[va]
     opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
@@ -194,7 +199,7 @@ def train_regression(
     n_train = x_train.shape[0]
     for epoch in range(config.epochs):
         model.train()
-        order = torch.randperm(n_train, generator=gen)
+        order = torch.randperm(n_train, generator=gen).to(dev)
         total = 0.0
         for i in range(0, n_train, config.batch_size):
             idx = order[i : i + config.batch_size]
@@ -223,9 +228,12 @@ def train_regression(
 
 
 def predict_actions(model: nn.Module, obs: np.ndarray) -> np.ndarray:
-    """The network's actions (B, A) float32 for observations (B, *obs_shape), no gradients."""
+    """The network's actions (B, A) float32 for observations (B, *obs_shape), no gradients (the
+    observations go to the model's device, the actions come back to the host)."""
+    device = module_device(model)
     with torch.no_grad():
-        return model(torch.as_tensor(np.asarray(obs))).numpy().astype(np.float32)
+        out = model(torch.as_tensor(np.asarray(obs), device=device))
+        return out.cpu().numpy().astype(np.float32)
 
 
 # --- who acts: the supervision schedule -----------------------------------------------------

@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from kerb.agents.common import check_device
 from kerb.agents.mdp import FiniteMDP
 from kerb.sim.scr_fields import COL, N_SENSORS
 
@@ -308,6 +309,9 @@ class IRLConfig:
 
     seed: int = 0
     """Seed of the initial random weights (the DDAC runs use the run's seed)."""
+    device: str = "auto"
+    """The ``device`` of every DDAC run and of the DAgger clone: ``auto`` (CUDA when
+    available, else the CPU), ``cpu``, ``cuda`` or ``cuda:N``."""
     expert: str = "pcontroller"
     """The demonstrator whose feature expectations the learnt reward must reproduce."""
     iterations: int = 6
@@ -343,6 +347,7 @@ class IRLConfig:
     """Env transitions per DAgger round of the ``clone`` warm start."""
 
     def __post_init__(self) -> None:
+        check_device(self.device)
         if self.expert != "pcontroller":
             raise ValueError(f"unknown expert {self.expert!r}; choose pcontroller")
         if self.iterations < 1 or self.iteration_steps < 1 or self.rollout_steps < 1:

@@ -104,7 +104,7 @@ def critic_loss(
             next_q = torch.minimum(next_q, tc(batch["next_obs"], next_action))
         target = td_target(batch["reward"], batch["terminated"], next_q, gamma)
     qs = [c(batch["obs"], batch["action"]) for c in critics]
-    loss = sum((F.mse_loss(q, target) for q in qs), torch.zeros(()))
+    loss = sum((F.mse_loss(q, target) for q in qs), torch.zeros((), device=target.device))
     metrics = {
         "losses/critic": loss.detach(),
         "charts/q_mean": qs[0].detach().mean(),

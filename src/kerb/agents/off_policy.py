@@ -8,7 +8,8 @@ recurrent state per sub-environment.
 
 :class:`OffPolicyAgent` does what the agents do alike, and nothing of the algorithm:
 
-- checks the observation space, draws the numpy and torch generators from ``seed``;
+- checks the observation space, resolves ``device`` (networks and batches live there; see
+  :mod:`kerb.agents.common`), draws the numpy and torch generators (on the CPU) from ``seed``;
 - makes the replay memory: uniform replay (:class:`~kerb.buffers.replay.ReplayBuffer`) for a
   feed-forward net; for a recurrent one sequence replay
   (:class:`~kerb.buffers.sequence.SequenceReplay`) and the acting state
@@ -57,6 +58,9 @@ class OffPolicyConfig:
     seed: int = 0
     """Seed of every random draw: weights, exploration, replay sampling, target and glimpse
     noise."""
+    device: str = "auto"
+    """Where the networks learn: ``auto`` (CUDA when available, else the CPU), ``cpu``,
+    ``cuda`` or ``cuda:N``; replay stays on the host."""
     net: str = "mlp"
     """Network composition (``kerb.nets.compose``): feed-forward ``mlp``, ``fusion``, ``cnn``;
     recurrent ``lstm``, ``gru``, ``soft_attention``, ``glimpse`` (sequence replay)."""
@@ -113,6 +117,7 @@ class OffPolicyConfig:
         return out
 
     def __post_init__(self) -> None:
+        common.check_device(self.device)
         for name in ("batch_size", "buffer_size", "train_every", "gradient_steps", "seq_len"):
             if not getattr(self, name) >= 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -181,6 +186,8 @@ class OffPolicyAgent:
             )
         if not isinstance(obs_space, gym.spaces.Box):
             raise ConfigError(f"{self.algo} needs a Box observation space, got {obs_space}")
+        self.device = common.resolve_device(config.device)
+        """Where the networks and batches live (the config's ``device`` resolved)."""
         self.num_envs = int(num_envs)
         self.obs_shape = tuple(obs_space.shape)
         self.obs_dtype = obs_space.dtype
@@ -259,11 +266,12 @@ class OffPolicyAgent:
         assert self.acting is not None
         b = obs.shape[0]
         state_in = self.acting.begin_step(b)
+        x = torch.as_tensor(obs, device=self.device).unsqueeze(0)
         with torch.no_grad():
             out, self.acting.state, info = net(
-                torch.as_tensor(obs).unsqueeze(0), state_in, torch.zeros(1, b, dtype=torch.bool)
+                x, state_in, torch.zeros(1, b, dtype=torch.bool, device=self.device)
             )
-        self.last_attention = {k: info[k][0].numpy() for k in ATTENTION_KEYS if k in info}
+        self.last_attention = {k: info[k][0].cpu().numpy() for k in ATTENTION_KEYS if k in info}
         return out[0]
 
     def observe(
@@ -293,9 +301,10 @@ class OffPolicyAgent:
     # --- learning -------------------------------------------------------------------------
 
     def _sample(self) -> dict[str, torch.Tensor]:
-        """A batch of ``batch_size`` transitions (recurrent nets: windows), as tensors."""
+        """A batch of ``batch_size`` transitions (recurrent nets: windows), sampled on the host,
+        as tensors on the agent's device."""
         batch = self.buffer.sample(self.config.batch_size)
-        return {k: torch.as_tensor(v) for k, v in batch.items()}
+        return common.batch_to_device(batch, self.device)
 
     def _gradient_step(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """One gradient step (the ``updates``-th) on ``batch``; its metrics as 0-d tensors."""
@@ -345,7 +354,7 @@ class OffPolicyAgent:
     def state_dict(self) -> dict[str, torch.Tensor]:
         """Networks, targets, optimisers, counters, generator states (and the agent's noise
         and acting states), as flat tensors."""
-        state: dict[str, torch.Tensor] = {}
+        state: dict[str, torch.Tensor] = {}  # every entry on the CPU
         for name, module in self._modules().items():
             state.update(common.module_state(module, name))
         for name, optimizer in self._optimizers().items():

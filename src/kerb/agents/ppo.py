@@ -21,6 +21,11 @@ Python loop runs over cars.
 
 A partial rollout is part of :meth:`PPOAgent.buffer_state`, so a run killed mid-rollout resumes
 exactly.
+
+Device (``device``): the networks, the observation statistics and the rollout live on it; the
+reward statistics stay on the host with the rewards, and action sampling and minibatch order
+are drawn on the CPU (the agent's torch generator) and moved over, so a seed draws the same on
+every device.
 """
 
 from __future__ import annotations
@@ -62,6 +67,9 @@ class PPOConfig:
 
     seed: int = 0
     """Seed of every random draw: weights, action sampling, minibatch order."""
+    device: str = "auto"
+    """Where the networks and the rollout live: ``auto`` (CUDA when available, else the CPU),
+    ``cpu``, ``cuda`` or ``cuda:N``."""
     net: str = "mlp"
     """Feed-forward network composition (``mlp``, ``fusion``, ``cnn``) of both networks."""
     obs_keys: str | tuple[str, ...] = "auto"
@@ -124,6 +132,7 @@ class PPOConfig:
     """Action (env units) the untrained policy's mean gives; empty: the centre of the box."""
 
     def __post_init__(self) -> None:
+        common.check_device(self.device)
         if self.net not in FEEDFORWARD_NETS:
             raise ConfigError(
                 f"--algo ppo takes a feed-forward net ({', '.join(FEEDFORWARD_NETS)}), got "
@@ -274,11 +283,14 @@ class PPOAgent:
         if not isinstance(obs_space, gym.spaces.Box):
             raise ConfigError(f"ppo needs a Box observation space, got {obs_space}")
         low, high = common.bounded_box(action_space, cfg.algo)
+        self.device = dev = common.resolve_device(cfg.device)
+        """Where the networks and the rollout live (the config's ``device`` resolved)."""
         self.num_envs = b = int(num_envs)
         self.obs_shape = tuple(obs_space.shape)
         self.center, self.half = (high + low) / 2.0, (high - low) / 2.0
-        self.low_t, self.high_t = torch.from_numpy(low), torch.from_numpy(high)
-        self.center_t, self.half_t = torch.from_numpy(self.center), torch.from_numpy(self.half)
+        self.low_t, self.high_t = torch.from_numpy(low).to(dev), torch.from_numpy(high).to(dev)
+        self.center_t = torch.from_numpy(self.center).to(dev)
+        self.half_t = torch.from_numpy(self.half).to(dev)
         self.tiles = cfg.tiling.table if cfg.tiling is not None else None
         outputs = len(self.tiles) if self.tiles is not None else int(action_space.shape[0])
         self.rng, self.torch_rng = rng.make_generators(cfg.seed)
@@ -286,27 +298,29 @@ class PPOAgent:
             self.model = _Model(cfg.net_spec, self.obs_shape, outputs, cfg)
         if cfg.initial_action:
             self._set_initial_action(np.asarray(cfg.initial_action, dtype=np.float32), low, high)
+        self.model.to(dev)
         self.params = [p for p in self.model.parameters() if p.requires_grad]
         if self.discrete:
             self.params = [p for p in self.params if p is not self.model.log_std]
         self.optimizer = torch.optim.Adam(self.params, lr=cfg.lr, eps=1e-5)
         self.reward_stats = RunningMeanStd(())
+        """Running statistics of the discounted return (on the host, with the rewards)."""
         self.discounted = torch.zeros(b, dtype=torch.float64)
-        """Running discounted return per sub-environment (for ``norm_reward``)."""
+        """Running discounted return per sub-environment (for ``norm_reward``; on the host)."""
         self.env_steps = 0
         self.updates = 0
         z_shape = (cfg.n_steps, b)
         self.rollout = {
-            "obs": torch.zeros((*z_shape, *self.obs_shape), dtype=torch.float32),
-            "u": torch.zeros(z_shape if self.discrete else (*z_shape, outputs)),
-            "logp": torch.zeros(z_shape),
-            "values": torch.zeros(z_shape),
-            "rewards": torch.zeros(z_shape),
-            "terminated": torch.zeros(z_shape, dtype=torch.bool),
-            "truncated": torch.zeros(z_shape, dtype=torch.bool),
-            "bootstrap": torch.zeros(z_shape),
+            "obs": torch.zeros((*z_shape, *self.obs_shape), dtype=torch.float32, device=dev),
+            "u": torch.zeros(z_shape if self.discrete else (*z_shape, outputs), device=dev),
+            "logp": torch.zeros(z_shape, device=dev),
+            "values": torch.zeros(z_shape, device=dev),
+            "rewards": torch.zeros(z_shape, device=dev),
+            "terminated": torch.zeros(z_shape, dtype=torch.bool, device=dev),
+            "truncated": torch.zeros(z_shape, dtype=torch.bool, device=dev),
+            "bootstrap": torch.zeros(z_shape, device=dev),
         }
-        self.last_values = torch.zeros(b)
+        self.last_values = torch.zeros(b, device=dev)
         self.t = 0
         """Steps of the current rollout collected so far (``n_steps``: ready to learn)."""
 
@@ -359,20 +373,22 @@ class PPOAgent:
     def act(self, obs: np.ndarray, *, explore: bool) -> np.ndarray:
         """Actions (B, A) in env units or tile indices (B,); with ``explore`` they are sampled
         and recorded for the rollout (and the observation statistics updated)."""
-        x = torch.as_tensor(obs)
+        x = torch.as_tensor(obs, device=self.device)
         model = self.model
         if not explore:
             head = model.head(model.normalize(x))
             out = head.argmax(-1) if self.discrete else head
-            return self._to_env(out).numpy()
+            return self._to_env(out).cpu().numpy()
         if model.normalizer is not None:
             model.normalizer.stats.update(x)
         z = model.normalize(x)
         head = model.head(z)
+        # Drawn on the CPU from the agent's generator (the same draws on every device).
         if self.discrete:
-            u = torch.multinomial(torch.softmax(head, -1), 1, generator=self.torch_rng).squeeze(-1)
+            probs = torch.softmax(head, -1).cpu()
+            u = torch.multinomial(probs, 1, generator=self.torch_rng).squeeze(-1).to(self.device)
         else:
-            noise = torch.randn(head.shape, generator=self.torch_rng)
+            noise = torch.randn(head.shape, generator=self.torch_rng).to(self.device)
             u = head + model.log_std.exp() * noise
         logp, _ = self._log_prob(head, u)
         r, t = self.rollout, self.t
@@ -380,7 +396,7 @@ class PPOAgent:
         r["u"][t] = u.float()
         r["logp"][t] = logp
         r["values"][t] = model.value(z)
-        return self._to_env(u).numpy()
+        return self._to_env(u).cpu().numpy()
 
     # --- observing ------------------------------------------------------------------------
 
@@ -407,19 +423,19 @@ class PPOAgent:
             scale = torch.sqrt(self.reward_stats.var + 1e-8)
             r_t = (r_t / scale).clamp(-cfg.reward_clip, cfg.reward_clip)
             self.discounted[term | trunc] = 0.0
-        r, t = self.rollout, self.t
-        r["rewards"][t] = r_t.float()
-        r["terminated"][t] = term
-        r["truncated"][t] = trunc
+        r, t, dev = self.rollout, self.t, self.device
+        r["rewards"][t] = r_t.float().to(dev)
+        r["terminated"][t] = term.to(dev)
+        r["truncated"][t] = trunc.to(dev)
         r["bootstrap"][t] = 0.0
         if bool(trunc.any()):
             idx = trunc.nonzero().squeeze(-1)
-            nxt = torch.as_tensor(next_obs)[idx]
-            r["bootstrap"][t, idx] = self.model.value(self.model.normalize(nxt))
+            nxt = torch.as_tensor(next_obs)[idx].to(dev)
+            r["bootstrap"][t, idx.to(dev)] = self.model.value(self.model.normalize(nxt))
         self.t += 1
         self.env_steps += self.num_envs
         if self.t == cfg.n_steps:
-            x = torch.as_tensor(next_obs)
+            x = torch.as_tensor(next_obs, device=dev)
             self.last_values = self.model.value(self.model.normalize(x))
 
     # --- learning -------------------------------------------------------------------------
@@ -453,7 +469,7 @@ class PPOAgent:
         steps = 0
         stop = False
         for _ in range(cfg.epochs):
-            order = torch.randperm(n, generator=self.torch_rng)
+            order = torch.randperm(n, generator=self.torch_rng).to(self.device)
             for start in range(0, n - size + 1, size):
                 idx = order[start : start + size]
                 z = obs[idx]
@@ -501,13 +517,16 @@ class PPOAgent:
     # --- evaluation, export ---------------------------------------------------------------
 
     def policy(self) -> nn.Module:
-        """The deterministic policy: observations -> env actions (tiles: logits)."""
-        return DeterministicPolicy(self.model, self.config.actions, self.center, self.half)
+        """The deterministic policy: observations -> env actions (tiles: logits), on the agent's
+        device."""
+        policy = DeterministicPolicy(self.model, self.config.actions, self.center, self.half)
+        return policy.to(self.device)
 
     # --- state ----------------------------------------------------------------------------
 
     def state_dict(self) -> dict[str, torch.Tensor]:
-        """Networks, observation and reward statistics, optimiser, counters, generators."""
+        """Networks, observation and reward statistics, optimiser, counters, generators (CPU
+        tensors)."""
         state = common.module_state(self.model, "model")
         state.update(common.module_state(self.reward_stats, "reward_stats"))
         state.update(common.optimizer_state(self.optimizer, "optimizer"))
@@ -535,9 +554,9 @@ class PPOAgent:
 
     def buffer_state(self) -> dict[str, np.ndarray]:
         """The rollout collected so far (its first ``t`` steps) and the last values."""
-        out = {k: v[: self.t].numpy().copy() for k, v in self.rollout.items()}
+        out = {k: v[: self.t].cpu().numpy().copy() for k, v in self.rollout.items()}
         out["t"] = np.asarray(self.t, dtype=np.int64)
-        out["last_values"] = self.last_values.numpy().copy()
+        out["last_values"] = self.last_values.cpu().numpy().copy()
         return out
 
     def load_buffer_state(self, state: dict[str, np.ndarray]) -> None:
@@ -554,9 +573,10 @@ class PPOAgent:
                 raise ValueError(
                     f"rollout {key!r} has shape {tuple(saved.shape)}, need {(t, *value.shape[1:])}"
                 )
-            value[:t] = saved.to(value.dtype)
+            value[:t] = saved.to(device=value.device, dtype=value.dtype)
         self.t = t
-        self.last_values = torch.from_numpy(np.asarray(state["last_values"], np.float32)).clone()
+        last = torch.from_numpy(np.asarray(state["last_values"], np.float32))
+        self.last_values = last.to(self.device, copy=True)
 
     def __repr__(self) -> str:
         n_params = sum(p.numel() for p in self.params)

@@ -100,7 +100,7 @@ class RecurrentDDACAgent(DDACAgent):
         locations are sampled only when exploring)."""
         if self.glimpse:
             self.actor.core.stochastic = explore
-        return self._recurrent_step(self.actor, obs).numpy()
+        return self._recurrent_step(self.actor, obs).cpu().numpy()
 
     def policy(self) -> torch.nn.Module:
         """One decision: (observations (B, ...), actor state (B, S)) -> (actions (B, A) in the
@@ -155,7 +155,8 @@ class RecurrentDDACAgent(DDACAgent):
             ).reshape(steps, n)
         mask = b["mask"]
         qs = [c(obs, b["action"], zero, starts, **kwargs)[0] for c in self.critics]
-        loss = sum((masked_td_loss(q, target, mask, huber=False) for q in qs), torch.zeros(()))
+        zero_loss = torch.zeros((), device=target.device)
+        loss = sum((masked_td_loss(q, target, mask, huber=False) for q in qs), zero_loss)
         metrics = {
             "losses/critic": loss.detach(),
             "charts/q_mean": _masked_mean(qs[0].detach(), mask),

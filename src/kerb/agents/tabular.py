@@ -15,6 +15,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from kerb.agents.common import check_device, resolve_device
 from kerb.agents.mdp import EpsilonSchedule, check_alpha
 from kerb.envs.actions import ActionTiling
 from kerb.envs.observations import ObservationSpec
@@ -59,8 +60,12 @@ class QLearningConfig:
     """Observation preset or sensor names of the env (must include angle, trackPos, speedX)."""
     seed: int = 0
     """Seed of the exploration generator (``kerb train --seed`` sets it)."""
+    device: str = "auto"
+    """Checked as every agent's is (``auto``, ``cpu``, ``cuda``, ``cuda:N``), but the table
+    is a numpy array on the host whatever it says."""
 
     def __post_init__(self) -> None:
+        check_device(self.device)
         if not 0.0 <= self.gamma < 1.0:
             raise ValueError(f"gamma must be in [0, 1), got {self.gamma}")
         check_alpha(self.alpha, self.alpha_decay)
@@ -202,6 +207,7 @@ class QLearningAgent:
         num_envs: int = 1,
     ) -> None:
         self.config = config or QLearningConfig()
+        resolve_device(self.config.device)  # the errors of every agent; the table stays on the host
         self.num_envs = int(num_envs)
         self.tiling = self.config.tiling
         self.bins = ObservationBins.from_config(self.config)

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from kerb.agents.common import cpu_module
 from kerb.nets.compose import RecurrentPolicy
 from kerb.nets.macs import count_macs, count_params, latency_ms
 
@@ -62,9 +63,9 @@ def profile_run(run_dir: str | Path, checkpoint: str | int = "latest") -> dict[s
     from kerb.envs.vector_env import env_spaces
     from kerb.train.evaluate import load_agent
 
-    agent, cfg = load_agent(run_dir, checkpoint)
+    agent, cfg = load_agent(run_dir, checkpoint, device="cpu")
     space, _ = env_spaces(cfg.env_id, **cfg.env_options)
-    policy = agent.policy()
+    policy = cpu_module(agent.policy())  # the latencies are the CPU's
     result = profile_policy(policy, tuple(space.shape), space.dtype)
     result.update(profile_onnx(policy, tuple(space.shape), space.dtype, agent.discrete))
     net = getattr(agent.config, "net", "mlp")

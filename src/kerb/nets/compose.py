@@ -244,7 +244,7 @@ class RecurrentQNetwork(_RecurrentStack):
     def step_from(self, obs: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
         """Q-values (N, num_actions) of single observations (N, ...) each read from its own
         state (N, state_size), with no episode start in between."""
-        starts = torch.zeros(1, obs.shape[0], dtype=torch.bool)
+        starts = torch.zeros(1, obs.shape[0], dtype=torch.bool, device=obs.device)
         q, _, _ = self.forward(obs.unsqueeze(0), states, starts)
         return q[0]
 
@@ -282,7 +282,7 @@ class RecurrentActor(_RecurrentStack):
     def step_from(self, obs: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
         """Actions (N, A) of single observations (N, ...) each read from its own state (N, S),
         with no episode start in between."""
-        starts = torch.zeros(1, obs.shape[0], dtype=torch.bool)
+        starts = torch.zeros(1, obs.shape[0], dtype=torch.bool, device=obs.device)
         actions, _, _ = self.forward(obs.unsqueeze(0), states, starts)
         return actions[0]
 
@@ -317,7 +317,7 @@ class RecurrentCritic(_RecurrentStack):
     ) -> torch.Tensor:
         """Q (N,) of single observations (N, ...) and actions (N, A), each observation read
         from its own state (N, S) with no episode start in between."""
-        starts = torch.zeros(1, obs.shape[0], dtype=torch.bool)
+        starts = torch.zeros(1, obs.shape[0], dtype=torch.bool, device=obs.device)
         q, _, _ = self.forward(obs.unsqueeze(0), actions.unsqueeze(0), states, starts)
         return q[0]
 
@@ -377,6 +377,6 @@ class RecurrentPolicy(nn.Module):
         self.net = net
 
     def forward(self, obs: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        starts = torch.zeros(1, obs.shape[0], dtype=torch.bool)
+        starts = torch.zeros(1, obs.shape[0], dtype=torch.bool, device=obs.device)
         out, state, _ = self.net(obs.unsqueeze(0), state, starts)
         return out[0], state

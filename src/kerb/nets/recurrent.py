@@ -25,7 +25,7 @@ from torch import nn
 def reset_where(state: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:
     """``state`` (B, S) with the rows where ``starts`` (B,) is true set to zero (the initial
     state of a new episode); differentiable through the rows kept."""
-    keep = (~starts.bool()).to(state.dtype).unsqueeze(-1)
+    keep = (~starts.bool()).to(device=state.device, dtype=state.dtype).unsqueeze(-1)
     return state * keep
 
 

@@ -482,7 +482,9 @@ def load_checkpoint(
     files = state["files"]
     agent_path = _check_file(folder, AGENT_FILE, files.get(AGENT_FILE))
     try:
-        agent_state = load_file(str(agent_path))
+        # Onto the CPU whatever device wrote it (the map_location); load_state_dict copies
+        # the tensors onto the agent's device.
+        agent_state = load_file(str(agent_path), device="cpu")
     except Exception as err:  # noqa: BLE001  (any failure of the reader means a bad file)
         raise CheckpointError(
             f"{agent_path} is corrupt or truncated ({type(err).__name__}: {err})"

@@ -284,7 +284,10 @@ def make_agent_config(
     default), then ``overrides`` (texts or values, dotted keys for nested configs). With the
     run's ``train`` config, a config with a ``seed`` field takes the run's seed and one with an
     ``obs_keys`` field the env's observation layout, unless set. Returns (config, notes on the
-    settings other ones forced)."""
+    settings other ones forced). A ``device`` this machine lacks (``cuda`` without CUDA) is a
+    ConfigError here, before a run directory is made; ``config.yaml`` read back is not checked
+    for it (a run trained on a GPU evaluates anywhere)."""
+    from kerb.agents.common import resolve_device
     from kerb.agents.registry import build_config
 
     cls = agent_config_class(algo)
@@ -295,7 +298,10 @@ def make_agent_config(
         base["seed"] = train.seed
     if train is not None and "obs_keys" in fields_ and "obs_keys" not in given:
         base["obs_keys"] = to_plain(env_obs_keys(train))
-    return build_config(algo, overrides, base=base)
+    config, notes = build_config(algo, overrides, base=base)
+    if isinstance(getattr(config, "device", None), str):
+        resolve_device(config.device)
+    return config, notes
 
 
 @dataclass(frozen=True)

@@ -7,6 +7,7 @@ the env's step limit). The metrics are those of ``kerb eval`` (docs/design.md).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -41,12 +42,16 @@ METRIC_KEYS = (
 progress."""
 
 
-def _load(run_dir: str | Path, checkpoint: str | int) -> tuple[Agent, TrainConfig, int]:
-
+def _load(
+    run_dir: str | Path, checkpoint: str | int, device: str = "cpu"
+) -> tuple[Agent, TrainConfig, int]:
     run = read_run_config(run_dir)
     cfg = run.train
     obs_space, action_space = env_spaces(cfg.env_id, **cfg.env_options)
-    agent = build_agent(cfg, run.agent, obs_space, action_space, cfg.num_envs)
+    agent_config = run.agent
+    if isinstance(getattr(agent_config, "device", None), str):
+        agent_config = dataclasses.replace(agent_config, device=device)
+    agent = build_agent(cfg, agent_config, obs_space, action_space, cfg.num_envs)
     ckpt = load_checkpoint(run_dir, checkpoint, with_buffer=False)
     restore_agent(agent, ckpt, with_buffer=False)
     return agent, cfg, ckpt.step
@@ -55,11 +60,15 @@ def _load(run_dir: str | Path, checkpoint: str | int) -> tuple[Agent, TrainConfi
 def load_agent(
     run_dir: str | Path,
     checkpoint: str | int = "latest",
+    *,
+    device: str = "cpu",
 ) -> tuple[Agent, TrainConfig]:
     """The agent of a run's checkpoint (built as in training, for ``num_envs`` sub-environments,
     without its replay memory) and the run's :class:`TrainConfig`. Evaluation calls
-    ``act(obs, explore=False)`` on batches of one."""
-    agent, cfg, _ = _load(run_dir, checkpoint)
+    ``act(obs, explore=False)`` on batches of one. The agent is built on ``device`` (default
+    the CPU, whatever the run trained on: checkpoints hold CPU tensors, and ``kerb eval``,
+    ``render``, ``profile`` and ``export`` then give the same numbers on every machine)."""
+    agent, cfg, _ = _load(run_dir, checkpoint, device)
     return agent, cfg
 
 

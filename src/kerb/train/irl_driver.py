@@ -134,6 +134,7 @@ def _train_clone(cfg: TrainConfig, irl: IRLConfig, root: Path, progress: bool) -
         "rounds": irl.clone_rounds,
         "round_steps": irl.clone_round_steps,
         "regression": {"hidden": list(DDACConfig().actor_hidden)},
+        "device": irl.device,
     }
     train_to_end(dataclasses.replace(cfg, algo="dagger", steps=steps), options, run_dir, progress)
     return run_dir
@@ -194,10 +195,10 @@ def irl_train(
         sub = dataclasses.replace(
             cfg, algo="ddac", steps=irl.iteration_steps, env_kwargs=tuple(sorted(env_i.items()))
         )
-        init, overrides = None, {}
+        init, overrides = None, {"device": irl.device}
         if source is not None:
             init = warm_actor_init(source, "model" if source == clone else "actor")
-            overrides = {"actor_warmup": irl.actor_warmup}
+            overrides["actor_warmup"] = irl.actor_warmup
         train_to_end(sub, overrides, run_dir, progress, init)
         warm = None if source is None else str(source)
         entry = {"weights": w.tolist(), "run_dir": str(run_dir), "warm_start_from": warm}

@@ -21,7 +21,7 @@ import time
 import warnings
 from collections import deque
 from collections.abc import Callable, Iterator, Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -224,14 +224,18 @@ def _resolve_config(
         if diffs:
             raise ConfigError(f"resume of {out}: the config differs in {', '.join(diffs)}")
         saved = cfg
+    saved_agent = run.agent
     if agent is not None:
         given, _ = _agent_config(saved, agent, base=run.agent)
-        if given != run.agent:
+        # The device may change (a run trained on a GPU resumes on a CPU): nothing else.
+        if isinstance(getattr(given, "device", None), str):
+            saved_agent = replace(run.agent, device=given.device)
+        if given != saved_agent:
             raise ConfigError(
                 f"resume of {out}: the agent config {to_plain(given)} differs from the saved "
                 f"{to_plain(run.agent)}"
             )
-    return RunConfig(saved, run.agent, run.notes), True
+    return RunConfig(saved, saved_agent, run.notes), True
 
 
 def train(

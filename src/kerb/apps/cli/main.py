@@ -203,19 +203,33 @@ def _override_texts(args: argparse.Namespace) -> dict[str, str]:
     return texts
 
 
+def _with_device(run: Any, device: str) -> Any:
+    """``run`` with its agent's ``device`` replaced (a run trained on a GPU resumes on a CPU,
+    and the other way round); ConfigError for an agent without one or a device not here."""
+    from kerb.agents.common import resolve_device
+
+    if not hasattr(run.agent, "device"):
+        raise ConfigError(f"--algo {run.train.algo} has no device key")
+    resolve_device(device)
+    return dataclasses.replace(run, agent=dataclasses.replace(run.agent, device=device))
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from kerb.train.config import with_steps
     from kerb.train.loop import train
 
     progress = not args.no_progress
     if args.resume is not None:
+        from kerb.typed_config import split_pairs
+
         given = [
             f for f in ("algo", "env", "out", "seed", "expert") if getattr(args, f) is not None
         ]
-        if given or args.overrides:
+        device = split_pairs(args.overrides) if not given else {}
+        if given or set(device) - {"device"}:
             extra = [f"--{f}" for f in given] + list(args.overrides)
             raise ConfigError(
-                f"kerb train --resume takes only --steps (got {' '.join(extra)}); "
+                f"kerb train --resume takes only --steps and device= (got {' '.join(extra)}); "
                 "the run's config.yaml holds the rest"
             )
         from kerb.train.config import read_run_config
@@ -223,6 +237,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         run = read_run_config(args.resume)
         if args.steps is not None:
             run = dataclasses.replace(run, train=with_steps(run.train, args.steps))
+        if "device" in device:
+            run = _with_device(run, device["device"])
         summary = train(run, None, args.resume, resume=True, progress=progress)
     else:
         summary = train(_new_run(args), None, args.out, progress=progress)

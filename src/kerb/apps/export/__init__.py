@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 from torch import nn
 
+from kerb.agents.common import cpu_module
 from kerb.apps.export.graph import (
     FORMAT,
     OPSET,
@@ -124,12 +125,13 @@ def export_run(
     # Resolve "latest" once: a run still training may write a newer checkpoint meanwhile.
     folder = resolve_checkpoint(run_dir, checkpoint)
     step = int(read_train_state(folder)["step"])
-    agent, cfg = load_agent(run_dir, str(folder))
+    agent, cfg = load_agent(run_dir, str(folder), device="cpu")
     net = str(getattr(agent.config, "net", "mlp"))
     what = f"--algo {cfg.algo} net={net}"
     policy = agent.policy()
     if not isinstance(policy, nn.Module):
         raise ExportError(f"{what}: the policy is a {type(policy).__name__}, not a torch module")
+    policy = cpu_module(policy)  # exported and checked on the CPU
     policy.eval()
     obs_space, action_space = env_spaces(cfg.env_id, **cfg.env_options)
     sig = policy_signature(policy, obs_space.shape, obs_space.dtype, agent.discrete)
