@@ -192,3 +192,27 @@ def test_normalisation_statistics_are_in_the_state_and_the_policy() -> None:
         bad = dict(state)
         bad["discounted"] = torch.zeros(3, dtype=torch.float64)
         other.load_state_dict(bad)
+
+
+def test_pixel_rollout_is_stored_as_uint8_and_learns_the_same_as_float() -> None:
+    """Image observations (no normaliser) are kept in the rollout as the env's uint8, 4x less
+    memory than float32, and the update sees the same values as from a float32 copy."""
+    import gymnasium as gym
+
+    box = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    images = gym.spaces.Box(0, 255, (36, 36, 3), np.uint8)
+    floats = gym.spaces.Box(0.0, 255.0, (36, 36, 3), np.float32)
+    cfg = PPOConfig(net="cnn", n_steps=2, minibatches=1, epochs=1, hidden=(16,))
+    raw = PPOAgent(images, box, cfg, num_envs=4)
+    ref = PPOAgent(floats, box, replace(cfg, norm_obs=False), num_envs=4)
+    assert raw.rollout["obs"].dtype == torch.uint8
+    rng = np.random.default_rng(0)
+    for _ in range(2):
+        obs = rng.integers(0, 256, (4, 36, 36, 3), dtype=np.uint8)
+        for agent, o in ((raw, obs), (ref, obs.astype(np.float32))):
+            a = agent.act(o, explore=True)
+            agent.observe(o, a, np.ones(4, np.float32), o, np.zeros(4, bool), np.zeros(4, bool))
+    m_raw, m_ref = raw.update(), ref.update()
+    assert m_raw and m_raw == pytest.approx(m_ref)
+    for key, value in raw.model.state_dict().items():
+        torch.testing.assert_close(value, ref.model.state_dict()[key])

@@ -310,8 +310,16 @@ class PPOAgent:
         self.env_steps = 0
         self.updates = 0
         z_shape = (cfg.n_steps, b)
+        # Normalised observations are stored as float32; without a normaliser (images) the
+        # observations are stored as the env gives them (uint8 pixels: 4x less memory).
+        self.store_raw = self.model.normalizer is None
+        obs_dtype = (
+            torch.from_numpy(np.zeros(0, dtype=obs_space.dtype)).dtype
+            if self.store_raw
+            else torch.float32
+        )
         self.rollout = {
-            "obs": torch.zeros((*z_shape, *self.obs_shape), dtype=torch.float32, device=dev),
+            "obs": torch.zeros((*z_shape, *self.obs_shape), dtype=obs_dtype, device=dev),
             "u": torch.zeros(z_shape if self.discrete else (*z_shape, outputs), device=dev),
             "logp": torch.zeros(z_shape, device=dev),
             "values": torch.zeros(z_shape, device=dev),
@@ -392,7 +400,7 @@ class PPOAgent:
             u = head + model.log_std.exp() * noise
         logp, _ = self._log_prob(head, u)
         r, t = self.rollout, self.t
-        r["obs"][t] = z
+        r["obs"][t] = x if self.store_raw else z
         r["u"][t] = u.float()
         r["logp"][t] = logp
         r["values"][t] = model.value(z)
@@ -461,6 +469,7 @@ class PPOAgent:
         u = r["u"].reshape(n, *r["u"].shape[2:])
         old_logp, old_values = r["logp"].reshape(n), r["values"].reshape(n)
         adv, ret = advantages.reshape(n), returns.reshape(n)
+        take = torch.index_select  # rows of a minibatch (several times faster than x[idx])
         lr, ent_coef = self._schedules()
         for group in self.optimizer.param_groups:
             group["lr"] = lr
@@ -472,14 +481,19 @@ class PPOAgent:
             order = torch.randperm(n, generator=self.torch_rng).to(self.device)
             for start in range(0, n - size + 1, size):
                 idx = order[start : start + size]
-                z = obs[idx]
+                z = take(obs, 0, idx)
+                if self.store_raw:
+                    z = self.model.normalize(z)
                 head = self.model.head(z)
-                logp, entropy = self._log_prob(head, u[idx])
-                a = adv[idx]
+                logp, entropy = self._log_prob(head, take(u, 0, idx))
+                a = take(adv, 0, idx)
                 if cfg.norm_adv and a.numel() > 1:
                     a = (a - a.mean()) / (a.std() + 1e-8)
-                pg, clip_frac, kl = clipped_policy_loss(logp, old_logp[idx], a, cfg.clip)
-                vl = value_loss(self.model.value(z), old_values[idx], ret[idx], cfg.clip_value)
+                pg, clip_frac, kl = clipped_policy_loss(logp, take(old_logp, 0, idx), a, cfg.clip)
+                vl = value_loss(
+                    self.model.value(z), take(old_values, 0, idx), take(ret, 0, idx),
+                    cfg.clip_value,
+                )  # fmt: skip
                 ent = entropy.mean()
                 loss = pg + cfg.vf_coef * vl - ent_coef * ent
                 self.optimizer.zero_grad(set_to_none=True)
