@@ -288,7 +288,8 @@ class DrivingTask:
         self.progress_mark[envs] = 0.0
         self.prev_steer[envs] = 0.0
         self.collisions[envs] = 0
-        self.world.compute_sensors()
+        if cfg.num_opponents:  # the groups' readings with their opponents placed
+            self.world.compute_sensors(ego)
 
     def _spawn_opponents(self, envs: np.ndarray, ego_s: np.ndarray) -> None:
         cpg = self.cars_per_group

@@ -366,11 +366,14 @@ class World:
             sensors[:, SLICES["opponents"]] = opp_out
         else:
             sensors[:, SLICES["opponents"]] = MAX_RANGE_M
-        next_time = self.focus_next_time[pick]
-        self._focus_sensors(
-            self.sensor_table, piece, x, y, yaw, track_pos, self.focus_request_deg[pick],
-            next_time, self.time_s, MAX_RANGE_M, focus_out,
-        )  # fmt: skip
+        requests, next_time = self.focus_request_deg[pick], self.focus_next_time[pick]
+        if np.any(np.abs(requests) <= scr_sensors.FOCUS_LIMIT_DEG):
+            self._focus_sensors(
+                self.sensor_table, piece, x, y, yaw, track_pos, requests,
+                next_time, self.time_s, MAX_RANGE_M, focus_out,
+            )  # fmt: skip
+        else:  # nobody asks for a focus (the default): every row is "no reading"
+            focus_out.fill(scr_sensors.MISSING)
         sensors[:, SLICES["focus"]] = focus_out
         if self.config.noisy:
             for name, sigma in (
