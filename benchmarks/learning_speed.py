@@ -29,19 +29,19 @@ import math
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 import yaml
+from sb3_adapter import SB3Policy, activation, kerb_throughput, sb3_vec_env, short_eval
 
 import kerb  # noqa: F401  (registers the env ids)
 from kerb.apps.protocol import TRAINING_ENV, VALIDATION_TRACK, held_out_tracks
 from kerb.apps.provenance import finish, provenance
-from kerb.envs.actions import ActionTiling, TiledVectorActions
+from kerb.envs.actions import TiledVectorActions
 from kerb.fileio import atomic_write_text
 from kerb.train.config import make_train_config
 from kerb.train.evaluate import evaluate, load_agent
-from kerb.train.logger import read_metrics
 from kerb.train.loop import train
 
 ENV_ID = "kerb/LaneKeeping-v0"
@@ -72,26 +72,6 @@ def _key_values(items: list[str], convert: bool) -> dict[str, Any]:
     return out
 
 
-class SB3Policy:
-    """The deterministic policy of a Stable-Baselines3 model, as kerb's evaluation expects."""
-
-    algo: ClassVar[str] = "sb3"
-
-    def __init__(self, model: Any, discrete: bool, tiling: ActionTiling | None) -> None:
-        self.model = model
-        self.discrete = discrete
-
-        class _Config:
-            pass
-
-        self.config = _Config()
-        self.config.tiling = tiling
-
-    def act(self, obs: np.ndarray, *, explore: bool) -> np.ndarray:
-        action, _ = self.model.predict(obs, deterministic=not explore)
-        return np.asarray(action)
-
-
 def kerb_run(
     algo: str, seed: int, minutes: float, out: Path, steps: int | None = None
 ) -> dict[str, Any]:
@@ -118,84 +98,9 @@ def kerb_run(
     return {
         "train": summary,
         "throughput": kerb_throughput(out),
-        "eval": {t: _short(e) for t, e in evals.items()},
-        "eval_final_policy": {t: _short(e) for t, e in final.items()},
+        "eval": {t: short_eval(e) for t, e in evals.items()},
+        "eval_final_policy": {t: short_eval(e) for t, e in final.items()},
     }
-
-
-def kerb_throughput(run_dir: Path) -> dict[str, Any]:
-    """Env steps/s of kerb's training loop over its logged windows (``charts/steps_per_s``, each
-    window's time without the evaluations and checkpoints in it), and the updates/s."""
-    steps = seconds = updates = 0.0
-    prev = 0
-    total_updates = None
-    for row in read_metrics(run_dir):
-        total_updates = row.get("charts/updates", total_updates)
-        rate = row.get("charts/steps_per_s")
-        if rate is None:
-            continue
-        d = row["step"] - prev
-        prev = row["step"]
-        if d > 0 and rate > 0:
-            steps += d
-            seconds += d / rate
-            updates += d / rate * row.get("charts/updates_per_s", 0.0)
-    if not seconds:
-        raise SystemExit(f"no charts/steps_per_s logged in {run_dir}")
-    return {
-        "steps": int(steps),
-        "seconds": seconds,
-        "steps_per_s": steps / seconds,
-        "updates": None if total_updates is None else int(total_updates),
-        "updates_per_s": updates / seconds,
-    }
-
-
-def _sb3_vec_env(venv: Any) -> Any:
-    """kerb's native vector env (the batched world kerb's own loop steps, with its track
-    schedule) behind Stable-Baselines3's VecEnv API: same-step autoreset, the episode's last
-    observation in ``info["terminal_observation"]`` and ``info["TimeLimit.truncated"]`` on a
-    truncation (so SB3 bootstraps it, as kerb does)."""
-    from stable_baselines3.common.vec_env.base_vec_env import VecEnv
-
-    class _Adapter(VecEnv):
-        def __init__(self) -> None:
-            super().__init__(venv.num_envs, venv.single_observation_space, venv.single_action_space)
-            self._actions: np.ndarray | None = None
-
-        def reset(self) -> np.ndarray:
-            obs, _ = venv.reset(seed=self._seeds[0])
-            self._reset_seeds()
-            return obs
-
-        def step_async(self, actions: np.ndarray) -> None:
-            self._actions = actions
-
-        def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
-            obs, rewards, terminated, truncated, info = venv.step(self._actions)
-            dones = terminated | truncated
-            infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
-            for i in np.flatnonzero(dones):
-                infos[i]["terminal_observation"] = info["final_obs"][i]
-                infos[i]["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
-            return obs, rewards.astype(np.float32), dones, infos
-
-        def close(self) -> None:
-            venv.close()
-
-        def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
-            return [getattr(venv, attr_name)] * len(self._get_indices(indices))
-
-        def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
-            raise NotImplementedError("kerb's vector env has no per-env attributes to set")
-
-        def env_method(self, method_name: str, *args: Any, indices: Any = None, **kw: Any) -> list:
-            raise NotImplementedError("kerb's vector env has no per-env methods")
-
-        def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
-            return [False] * len(self._get_indices(indices))
-
-    return _Adapter()
 
 
 def _decaying_gaussian_noise(num_envs: int, dim: int, cfg: Any, seed: int) -> Any:
@@ -223,15 +128,6 @@ def _decaying_gaussian_noise(num_envs: int, dim: int, cfg: Any, seed: int) -> An
             pass
 
     return _Noise()
-
-
-def _activation(name: str) -> Any:
-    import torch
-
-    table = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh, "elu": torch.nn.ELU}
-    if name not in table:
-        raise SystemExit(f"no SB3 counterpart of kerb's activation {name!r}")
-    return table[name]
 
 
 def _updates_per_vector_step(cfg: Any, num_envs: int) -> int:
@@ -277,7 +173,7 @@ def sb3_model(algo: str, kerb_cfg: Any, venv: Any, seed: int, steps: int) -> tup
             **common,
             "policy_kwargs": {
                 "net_arch": list(kerb_cfg.hidden),
-                "activation_fn": _activation(kerb_cfg.activation),
+                "activation_fn": activation(kerb_cfg.activation),
             },
             "learning_rate": kerb_cfg.lr,
             "tau": tau,
@@ -308,7 +204,7 @@ def sb3_model(algo: str, kerb_cfg: Any, venv: Any, seed: int, steps: int) -> tup
             **common,
             "policy_kwargs": {
                 "net_arch": {"pi": list(kerb_cfg.actor_hidden), "qf": list(kerb_cfg.critic_hidden)},
-                "activation_fn": _activation(kerb_cfg.activation),
+                "activation_fn": activation(kerb_cfg.activation),
                 "n_critics": 2 if kerb_cfg.twin_critics else 1,
             },
             "learning_rate": kerb_cfg.critic_lr,
@@ -371,7 +267,7 @@ def sb3_run(algo: str, seed: int, steps: int, kerb_run_dir: Path) -> dict[str, A
     if algo == "dqn":
         tiling = kerb_cfg.tiling
         venv = TiledVectorActions(venv, tiling)
-    env = _sb3_vec_env(venv)
+    env = sb3_vec_env(venv)
     env.seed(cfg.seed)
     model, record = sb3_model(algo, kerb_cfg, env, seed, steps)
     t0 = time.perf_counter()
@@ -391,13 +287,8 @@ def sb3_run(algo: str, seed: int, steps: int, kerb_run_dir: Path) -> dict[str, A
         "updates": int(model._n_updates),
         "updates_per_s": model._n_updates / wall,
         **record,
-        "eval": {t: _short(e) for t, e in evals.items()},
+        "eval": {t: short_eval(e) for t, e in evals.items()},
     }
-
-
-def _short(ev: dict[str, Any]) -> dict[str, Any]:
-    keys = ("laps_mean", "off_track_rate", "mean_speed_kmh", "mean_abs_track_pos", "steer_jerk")
-    return {k: ev[k] for k in keys}
 
 
 def main() -> None:

@@ -50,8 +50,16 @@ def one_seed(env_id: str, seed: int, root: Path) -> dict[str, Any]:
     evals = {}
     for track in held_out_tracks():
         ev = _kerb("eval", str(out), "--track", track, "--json")
-        evals[track] = {k: ev[k] for k in ("laps_mean", "off_track_rate", "mean_speed_kmh",
-                                          "max_speed_kmh", "checkpoint_step")}  # fmt: skip
+        keys = (
+            "laps_mean",
+            "off_track_rate",
+            "mean_speed_kmh",
+            "max_speed_kmh",
+            "checkpoint_step",
+            "collision_events",
+            "collision_events_per_km",
+        )
+        evals[track] = {k: ev[k] for k in keys}
     drives = all(e["laps_mean"] >= 3 and e["off_track_rate"] == 0 for e in evals.values())
     fast = all(e["mean_speed_kmh"] >= 80.0 for e in evals.values())
     return {
@@ -85,7 +93,8 @@ def main() -> None:
             print(f"seed {seed}: {r['steps']:,} steps in {r['train_wall_time_s']:.0f} s "
                   f"({r['steps_per_s']:,.0f} steps/s); " + "; ".join(
                       f"{t} {e['laps_mean']:.0f} laps, off {e['off_track_rate']:.2f}, "
-                      f"{e['mean_speed_kmh']:.1f} km/h" for t, e in r["eval"].items()),
+                      f"{e['mean_speed_kmh']:.1f} km/h, {e['collision_events']} contacts"
+                      for t, e in r["eval"].items()),
                   flush=True)  # fmt: skip
     result = {
         "benchmark": "ppo_time_to_drive",
