@@ -158,6 +158,25 @@ def test_env_snapshot_restores_the_episode_exactly() -> None:
     assert any("[3] in the snapshot" in p for p in restore_env(other, arrays, plain))
 
 
+def test_env_snapshot_restores_several_tracks_at_once_across_their_redraws() -> None:
+    kw = {"track": "random", "pedal": True, "new_track_every": 40, "tracks_at_once": 3}
+    a = kerb.make_vec("kerb/LaneKeeping-v0", 7, **kw)
+    b = kerb.make_vec("kerb/LaneKeeping-v0", 7, **kw)
+    act = np.tile(np.array([0.0, 0.5], np.float32), (7, 1))
+    a.reset(seed=1)
+    for _ in range(55):  # past task 0's and task 1's first redraws, before task 2's
+        a.step(act)
+    arrays, plain = snapshot_env(a)
+    b.reset(seed=8)
+    assert restore_env(b, arrays, json.loads(json.dumps(plain))) == []
+    assert [t.track_seed for t in b.tasks] == [t.track_seed for t in a.tasks]
+    for _ in range(100):
+        oa, ra, *_ = a.step(act)
+        ob, rb, *_ = b.step(act)
+    np.testing.assert_array_equal(oa, ob)
+    np.testing.assert_array_equal(ra, rb)
+
+
 def test_an_orphan_checkpoint_of_a_killed_run_is_replaced(tmp_path) -> None:
     agent = _trained_agent()
     _save(tmp_path, 10, agent)

@@ -72,6 +72,10 @@ class TaskConfig:
     new_track_every: int = 0
     """With ``track="random"`` in a vector env: draw a new procedural track every this many
     vector steps, ending the running episodes as truncated (0: one track per seeded reset)."""
+    tracks_at_once: int = 1
+    """With ``track="random"`` in a vector env: this many procedural tracks driven at once,
+    each by an equal share of the sub-environments (with ``new_track_every`` their redraws
+    are staggered), so a wide batch sees several tracks per update."""
     render_view: str = "chase"
     """``render()`` frames: ``"chase"`` (a camera following the ego car) or ``"scene"`` (the
     whole track from above with every car and the ego's trail)."""
@@ -82,9 +86,12 @@ class TaskConfig:
     def implied(cls, values: Mapping[str, Any]) -> dict[str, tuple[Any, str]]:
         """Settings the others force (see :func:`kerb.typed_config.build`): a fixed track is
         never redrawn."""
+        forced: dict[str, tuple[Any, str]] = {}
         if values.get("track") != "random" and values.get("new_track_every"):
-            return {"new_track_every": (0, f"track={values.get('track')!r} is not redrawn")}
-        return {}
+            forced["new_track_every"] = (0, f"track={values.get('track')!r} is not redrawn")
+        if values.get("track") != "random" and (values.get("tracks_at_once") or 1) > 1:
+            forced["tracks_at_once"] = (1, f"track={values.get('track')!r} is one track")
+        return forced
 
     def __post_init__(self) -> None:
         if self.gear not in ("auto", "manual"):
@@ -99,6 +106,10 @@ class TaskConfig:
             raise ValueError(f"new_track_every must be >= 0, got {self.new_track_every}")
         if self.new_track_every and self.track != "random":
             raise ValueError("new_track_every needs track='random' (procedural tracks)")
+        if self.tracks_at_once < 1:
+            raise ValueError(f"tracks_at_once must be >= 1, got {self.tracks_at_once}")
+        if self.tracks_at_once > 1 and self.track != "random":
+            raise ValueError("tracks_at_once > 1 needs track='random' (procedural tracks)")
         if self.no_progress_steps < 1:
             raise ValueError(f"no_progress_steps must be >= 1, got {self.no_progress_steps}")
         if not self.min_progress_m >= 0:

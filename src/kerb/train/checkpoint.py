@@ -131,12 +131,18 @@ def _restore_rng_state(state: dict[str, Any]) -> None:
 
 
 def _env_parts(venv: Any) -> dict[str, Any] | None:
+    """The env, its task and world (``task``, ``world``), or with several tracks at once every
+    task and world (``task0``, ``world0``, ``task1``, ...)."""
     base = getattr(venv, "unwrapped", venv)
-    task = getattr(base, "task", None)
-    world = getattr(task, "world", None)
-    if task is None or world is None:
+    tasks = getattr(base, "tasks", None) or [getattr(base, "task", None)]
+    if any(t is None or getattr(t, "world", None) is None for t in tasks):
         return None
-    return {"env": base, "task": task, "world": world}
+    if len(tasks) == 1:
+        return {"env": base, "task": tasks[0], "world": tasks[0].world}
+    parts: dict[str, Any] = {"env": base}
+    for i, task in enumerate(tasks):
+        parts[f"task{i}"], parts[f"world{i}"] = task, task.world
+    return parts
 
 
 def snapshot_env(venv: Any) -> tuple[dict[str, np.ndarray], dict[str, Any]] | None:
@@ -169,13 +175,15 @@ def restore_env(venv: Any, arrays: dict[str, np.ndarray], plain: dict[str, Any])
     if parts is None:
         return ["the env is not a kerb vector env"]
     problems: list[str] = []
-    track_seed = plain.get("scalars", {}).get("task.track_seed")
-    task = parts["task"]
-    if track_seed is not None and track_seed >= 0 and track_seed != task.track_seed:
-        # The run had moved on to another procedural track: rebuild the world on it first.
-        task.use_procedural_track(int(track_seed))
-        parts = _env_parts(venv)
-        assert parts is not None
+    for part, task in list(parts.items()):
+        if not part.startswith("task"):
+            continue
+        track_seed = plain.get("scalars", {}).get(f"{part}.track_seed")
+        if track_seed is not None and track_seed >= 0 and track_seed != task.track_seed:
+            # The run had moved on to another procedural track: rebuild the world on it first.
+            task.use_procedural_track(int(track_seed))
+    parts = _env_parts(venv)
+    assert parts is not None
     current = snapshot_env(venv)
     assert current is not None
     now_arrays, now_plain = current

@@ -93,7 +93,7 @@ def make_eval_env(
 
     # Laps, not a clock, end an evaluation: allow 3 minutes of simulated time per lap.
     # Training-only options: a held-out track is fixed and never rotated.
-    train_only = {"new_track_every"}
+    train_only = {"new_track_every", "tracks_at_once"}
     kwargs = {
         **{k: v for k, v in (env_kwargs or {}).items() if k not in train_only},
         "track": track,

@@ -1,0 +1,69 @@
+"""Several procedural tracks driven at once in one vector env: each share of the
+sub-environments is its own task on its own track, the redraws are staggered, and the batch
+is the tasks' batches in order."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import kerb
+
+KW = {"track": "random", "pedal": True}
+
+
+def test_the_shares_are_the_tasks_of_one_track_each() -> None:
+    venv = kerb.make_vec("kerb/LaneKeeping-v0", 10, tracks_at_once=3, **KW)
+    obs, info = venv.reset(seed=0)
+    assert [t.num_envs for t in venv.tasks] == [4, 3, 3]
+    seeds = [t.track_seed for t in venv.tasks]
+    assert len(set(seeds)) == 3
+    np.testing.assert_array_equal(obs[4:7], venv.tasks[1].observe())
+    np.testing.assert_array_equal(info["track_pos"][7:], venv.tasks[2].info()["track_pos"])
+    np.testing.assert_array_equal(
+        venv.scr_sensors()[:4], venv.tasks[0].world.sensors[venv.tasks[0].ego]
+    )
+
+
+def test_redraws_are_staggered_and_end_only_their_share() -> None:
+    every, k = 30, 3
+    venv = kerb.make_vec("kerb/LaneKeeping-v0", 6, tracks_at_once=k, new_track_every=every, **KW)
+    venv.reset(seed=1)
+    act = np.tile(np.array([0.0, 0.3], np.float32), (6, 1))
+    redraws: dict[int, list[int]] = {}
+    for step in range(1, 2 * every + 1):
+        before = [t.track_seed for t in venv.tasks]
+        _, _, term, trunc, _ = venv.step(act)
+        changed = [i for i, t in enumerate(venv.tasks) if t.track_seed != before[i]]
+        for i in changed:
+            redraws.setdefault(i, []).append(step)
+            share = slice(2 * i, 2 * i + 2)
+            assert np.all(term[share] | trunc[share])
+    # task i redraws every 30 steps, i * 10 steps after task 0.
+    assert redraws == {0: [30, 60], 1: [40], 2: [50]}
+
+
+def test_one_track_at_once_is_the_plain_env() -> None:
+    a = kerb.make_vec("kerb/LaneKeeping-v0", 4, new_track_every=20, **KW)
+    b = kerb.make_vec("kerb/LaneKeeping-v0", 4, new_track_every=20, tracks_at_once=1, **KW)
+    act = np.tile(np.array([0.05, 0.5], np.float32), (4, 1))
+    oa, _ = a.reset(seed=3)
+    ob, _ = b.reset(seed=3)
+    for _ in range(50):
+        oa, ra, *_ = a.step(act)
+        ob, rb, *_ = b.step(act)
+    np.testing.assert_array_equal(oa, ob)
+    np.testing.assert_array_equal(ra, rb)
+
+
+def test_bad_settings_are_named() -> None:
+    with pytest.raises(ValueError, match="tracks_at_once must be >= 1"):
+        kerb.make_vec("kerb/LaneKeeping-v0", 4, tracks_at_once=0, **KW)
+    with pytest.raises(ValueError, match="needs at least as many envs"):
+        kerb.make_vec("kerb/LaneKeeping-v0", 2, tracks_at_once=3, **KW)
+    with pytest.raises(ValueError, match="needs track='random'"):
+        kerb.make_vec("kerb/LaneKeeping-v0", 4, track="oval", tracks_at_once=2)
+    with pytest.raises(ValueError, match="actions must have 4 rows"):
+        venv = kerb.make_vec("kerb/LaneKeeping-v0", 4, tracks_at_once=2, **KW)
+        venv.reset(seed=0)
+        venv.step(np.zeros((3, 2), np.float32))
