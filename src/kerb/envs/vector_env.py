@@ -177,7 +177,8 @@ def make_vec(env_id: str, num_envs: int = 1, **kwargs: Any) -> DrivingVectorEnv:
 def env_spaces(env_id: str, **kwargs: Any) -> tuple[gym.Space, gym.Space]:
     """The (observation, action) spaces of one sub-environment of ``env_id`` with ``kwargs``:
     what an agent for that env is built for."""
-    probe = make_vec(env_id, 1, **kwargs)
+    # One sub-environment is enough to know the spaces (on one track, however many at once).
+    probe = make_vec(env_id, 1, **{**kwargs, "tracks_at_once": 1})
     try:
         return probe.single_observation_space, probe.single_action_space
     finally:

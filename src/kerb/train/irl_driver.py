@@ -58,7 +58,11 @@ def rollout_features(
 ) -> np.ndarray:
     """Discounted sums (k,) of the IRL features over one deterministic rollout of ``act(obs,
     base_env)`` from the start line of ``track``."""
-    kwargs = {k: v for k, v in env_kwargs.items() if k not in ("new_track_every", "reward_weights")}
+    kwargs = {
+        k: v
+        for k, v in env_kwargs.items()
+        if k not in ("new_track_every", "tracks_at_once", "reward_weights")
+    }
     kwargs.update(track=track, start="start_line", max_steps=steps)
     env = gym.make(env_id, disable_env_checker=True, **kwargs)
     try:

@@ -58,7 +58,8 @@ def rollout_observations(
     import kerb
 
     rng = np.random.default_rng(seed)
-    env = kerb.make_vec(env_id, batch, **env_options)
+    # Observations of one track (a batch of a few needs no tracks driven at once).
+    env = kerb.make_vec(env_id, batch, **{**env_options, "tracks_at_once": 1})
     try:
         space = env.single_action_space
         low = np.asarray(space.low, dtype=np.float32)
