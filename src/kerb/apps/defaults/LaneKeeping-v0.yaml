@@ -43,6 +43,7 @@ algos:
       epochs: 2
       minibatches: 8
       lr: 0.001
+      gamma: 0.995
     evidence: benchmarks/results/ppo_time_to_drive_LaneKeeping-v0_seeds0-4.json
   dqn:
     steps: 1560000
