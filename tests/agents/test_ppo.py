@@ -216,3 +216,22 @@ def test_pixel_rollout_is_stored_as_uint8_and_learns_the_same_as_float() -> None
     assert m_raw and m_raw == pytest.approx(m_ref)
     for key, value in raw.model.state_dict().items():
         torch.testing.assert_close(value, ref.model.state_dict()[key])
+
+
+def test_deterministic_actions_of_one_car_in_numpy_equal_torch_and_follow_new_weights() -> None:
+    import kerb.agents.ppo as ppo_module
+
+    for actions in ("gaussian", "squashed", "tiles"):
+        agent, env = make(small_config(actions=actions), num_envs=16)
+        run(agent, env, 80)
+        obs = np.random.default_rng(2).standard_normal((3, *agent.obs_shape)).astype(np.float32)
+        fast = agent.act(obs, explore=False)
+        assert agent._fast is not None
+        limit, ppo_module.FAST_BATCH = ppo_module.FAST_BATCH, 0
+        try:
+            np.testing.assert_allclose(agent.act(obs, explore=False), fast, atol=1e-5)
+            run(agent, env, 40)  # more updates: the numpy copy must follow them
+            slow = agent.act(obs, explore=False)
+        finally:
+            ppo_module.FAST_BATCH = limit
+        np.testing.assert_allclose(agent.act(obs, explore=False), slow, atol=1e-5)

@@ -31,6 +31,7 @@ every device.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -55,8 +56,12 @@ from kerb.envs.actions import ActionTiling
 from kerb.errors import ConfigError
 from kerb.nets.compose import FEEDFORWARD_NETS, NetSpec, build_encoder, is_image
 from kerb.nets.mlp import ACTIVATIONS
+from kerb.nets.numpy_mlp import numpy_forward
 
 ACTION_MODES = ("gaussian", "squashed", "tiles")
+FAST_BATCH = 16
+"""Deterministic actions of at most this many observations are computed in numpy (a plain
+MLP policy): evaluation's single car is bound by torch's per-call overhead otherwise."""
 
 
 @dataclass(frozen=True)
@@ -329,6 +334,8 @@ class PPOAgent:
             "bootstrap": torch.zeros(z_shape, device=dev),
         }
         self.last_values = torch.zeros(b, device=dev)
+        self._fast: Callable[[np.ndarray], np.ndarray] | None = None
+        """The numpy policy of :meth:`_fast_policy` (None: build it at the next use)."""
         self.t = 0
         """Steps of the current rollout collected so far (``n_steps``: ready to learn)."""
 
@@ -381,8 +388,13 @@ class PPOAgent:
     def act(self, obs: np.ndarray, *, explore: bool) -> np.ndarray:
         """Actions (B, A) in env units or tile indices (B,); with ``explore`` they are sampled
         and recorded for the rollout (and the observation statistics updated)."""
+        if not explore and len(obs) <= FAST_BATCH:
+            fast = self._fast_policy()
+            if fast is not None:
+                return fast(np.asarray(obs))
         x = torch.as_tensor(obs, device=self.device)
         model = self.model
+        self._fast = None  # the statistics (and soon the weights) change
         if not explore:
             head = model.head(model.normalize(x))
             out = head.argmax(-1) if self.discrete else head
@@ -405,6 +417,36 @@ class PPOAgent:
         r["logp"][t] = logp
         r["values"][t] = model.value(z)
         return self._to_env(u).cpu().numpy()
+
+    def _fast_policy(self) -> Callable[[np.ndarray], np.ndarray] | None:
+        """The deterministic policy in numpy for small batches (evaluation drives one car),
+        built from the current weights and statistics; None where the net is not a plain MLP
+        (then torch acts)."""
+        if self._fast is not None:
+            return self._fast
+        model = self.model
+        encoder, head = numpy_forward(model.policy_encoder), numpy_forward(model.policy_head)
+        if encoder is None or head is None or is_image(self.obs_shape):
+            return None
+        norm = model.normalizer
+        if norm is not None:
+            mean = norm.stats.mean.cpu().numpy().astype(np.float32)
+            std = np.sqrt(norm.stats.var.cpu().numpy().astype(np.float32) + np.float32(norm.eps))
+            clip = np.float32(norm.clip)
+        mode, center, half = self.config.actions, self.center, self.half
+
+        def act(obs: np.ndarray) -> np.ndarray:
+            z = obs.astype(np.float32, copy=False)
+            if norm is not None:
+                z = np.clip((z - mean) / std, -clip, clip)
+            out = head(encoder(z))
+            if mode == "tiles":
+                return out.argmax(-1)
+            u = np.tanh(out) if mode == "squashed" else np.clip(out, -1.0, 1.0)
+            return (center + half * u).astype(np.float32)
+
+        self._fast = act
+        return act
 
     # --- observing ------------------------------------------------------------------------
 
@@ -459,6 +501,7 @@ class PPOAgent:
         cfg = self.config
         if self.t < cfg.n_steps:
             return {}
+        self._fast = None
         r = self.rollout
         advantages, returns = gae(
             r["rewards"], r["values"], r["terminated"], r["truncated"], r["bootstrap"],
@@ -560,6 +603,7 @@ class PPOAgent:
         common.require_keys(state, ["torch_rng"])
         common.load_optimizer_state(self.optimizer, state, "optimizer")
         self.model.load_state_dict(model)
+        self._fast = None
         self.reward_stats.load_state_dict(stats)
         self.discounted = state["discounted"].to(torch.float64).clone()
         self.env_steps, self.updates = (int(v) for v in state["counters"])

@@ -37,6 +37,30 @@ algos:
       speed_limit_kmh: 90.0
       reward_weights: {speed_limit: 3.0}
     agent: {net: cnn, buffer_size: 50000}
+  ppo:
+    # The CNN from pixels with PPO over 64 cars (rendering every car's image is the cost):
+    # a measurement of pixel throughput and time to drive for the pixel issue.
+    steps: 600000
+    train:
+      num_envs: 64
+      eval_every: 200000
+      eval_track: training
+      eval_max_laps: 3
+      keep_best: true
+      best_by: speed
+    env:
+      track: random
+      new_track_every: 1000
+      pedal: true
+      speed_limit_kmh: 90.0
+      reward_weights: {speed_limit: 3.0}
+    agent:
+      net: cnn
+      n_steps: 32
+      epochs: 2
+      minibatches: 4
+      lr: 0.0003
+      gamma: 0.995
   dagger:
     steps: 160000
     train: {num_envs: 8, eval_every: 0, keep_best: false}

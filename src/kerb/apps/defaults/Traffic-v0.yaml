@@ -18,6 +18,31 @@ algos:
       speed_limit_kmh: 90.0
       reward_weights: {speed_limit: 3.0}
     agent: {}
+  ppo:
+    # LaneKeeping's PPO default among 5 opponents (not tuned for traffic: a measurement of
+    # throughput and time to drive for the traffic issue, not a traffic driver).
+    steps: 12000000
+    train:
+      num_envs: 4096
+      eval_every: 4000000
+      eval_track: training
+      eval_max_laps: 3
+      keep_best: true
+      best_by: speed
+    env:
+      track: random
+      new_track_every: 1000
+      pedal: true
+      speed_limit_kmh: 90.0
+      reward_weights: {speed_limit: 3.0}
+    agent:
+      hidden: [32, 32]
+      activation: relu
+      n_steps: 16
+      epochs: 2
+      minibatches: 8
+      lr: 0.001
+      gamma: 0.995
   dqn:
     steps: 1560000
     train: *protocol
