@@ -20,7 +20,7 @@ def test_every_simulator_env_has_tuned_defaults_and_a_recommended_algorithm() ->
 
     for env_id in ENV_IDS:
         assert defaults.recommended(env_id) in defaults.algos_for(env_id)
-    assert defaults.recommended("kerb/LaneKeeping-v0") == "ddac"
+    assert defaults.recommended("kerb/LaneKeeping-v0") == "ppo"
     assert defaults.recommended("kerb/LaneKeepingFlicker-v0") == "drqn"
 
 
@@ -53,22 +53,25 @@ def test_the_demo_and_the_protocol_read_the_table() -> None:
     from kerb.apps.demo import demo_run_config
 
     run = demo_run_config()
-    tuned = defaults.tuned("ddac", "kerb/LaneKeeping-v0")
-    assert run.train.steps == tuned.steps == 450_000
-    assert tuned.env == TRAINING_ENV
+    tuned = defaults.tuned("ppo", "kerb/LaneKeeping-v0")
+    assert run.train.algo == "ppo"
+    assert run.train.steps == tuned.steps == 12_000_000
+    assert run.train.time_limit_s == pytest.approx(540.0 / 3)  # 3 seeds share 9 minutes
+    assert defaults.tuned("ddac", "kerb/LaneKeeping-v0").env == TRAINING_ENV
 
 
 def test_kerb_train_without_algo_uses_the_recommended_one(tmp_path, capsys) -> None:
     out = tmp_path / "run"
     argv = ["train", "--env", "kerb/LaneKeeping-v0", "--out", str(out), "--steps", "200",
-            "--json", "--no-progress", "num_envs=2", "eval_every=0", "learning_starts=100",
-            "checkpoint_every_s=0"]  # fmt: skip
+            "--json", "--no-progress", "num_envs=4", "eval_every=0", "n_steps=5",
+            "minibatches=1", "epochs=1", "checkpoint_every_s=0"]  # fmt: skip
     assert main(argv) == 0
     captured = capsys.readouterr()
-    assert json.loads(captured.out)["algo"] == "ddac"
-    assert "--algo ddac on kerb/LaneKeeping-v0 (its tuned default)" in captured.err
+    assert json.loads(captured.out)["algo"] == "ppo"
+    assert "--algo ppo on kerb/LaneKeeping-v0 (its tuned default)" in captured.err
     saved = (out / "config.yaml").read_text()
-    assert "speed_limit_kmh: 90.0" in saved and "new_track_every: 2000" in saved
+    assert "speed_limit_kmh: 90.0" in saved and "new_track_every: 1000" in saved
+    assert "gamma: 0.995" in saved
 
 
 def test_a_forced_env_setting_is_chosen_and_said(tmp_path, capsys) -> None:

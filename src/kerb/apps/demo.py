@@ -1,8 +1,11 @@
-"""The main job of ``make demo``: train DDAC on lane keeping, evaluate it on held-out tracks, and
-write a short report (metrics, learning curve, a GIF of the drive).
+"""The main job of ``make demo``: train the recommended algorithm of lane keeping (PPO over a
+batch of 4,096 cars) for several seeds, evaluate each on held-out tracks, and write a short
+report (metrics per seed, learning curves, a GIF of the drive).
 
-Everything in the report is measured by the run that writes it. A killed demo resumes from its
-last checkpoint when started again with the same output directory.
+PPO trains in about 2 minutes, so the demo's 9 minutes of training buy :data:`SEEDS` seeds
+instead of one: the report shows how many of them drive, not one lucky run. Everything in the
+report is measured by the run that writes it. A killed demo resumes from its last checkpoints
+when started again with the same output directory.
 """
 
 from __future__ import annotations
@@ -18,71 +21,124 @@ from kerb.apps.provenance import finish, provenance
 from kerb.fileio import atomic_write_text
 
 ENV_ID = "kerb/LaneKeeping-v0"
-ALGO = "ddac"
 DEMO_TIME_LIMIT_S = 540.0
-"""Training stops after 9 minutes of wall time even if the step budget is not spent."""
+"""Training stops after 9 minutes of wall time in all (split evenly between the seeds) even if
+the step budget is not spent."""
+SEEDS = {"ppo": 3}
+"""Seeds the demo trains per algorithm (1 for one not listed: DDAC needs 8-10 minutes)."""
+
+
+def demo_algo() -> str:
+    """The algorithm the demo trains: the one ``kerb train --env kerb/LaneKeeping-v0`` picks."""
+    from kerb.apps import defaults
+
+    return defaults.recommended(ENV_ID)
+
+
+def demo_seeds(first: int = 0) -> list[int]:
+    """The seeds the demo trains, from ``first``."""
+    return [first + i for i in range(SEEDS.get(demo_algo(), 1))]
 
 
 def demo_run_config(steps: int | None = None, seed: int = 0) -> Any:
-    """The demo's run: ``kerb train --algo ddac --env kerb/LaneKeeping-v0`` with its tuned
-    defaults (:mod:`kerb.apps.defaults`), capped at :data:`DEMO_TIME_LIMIT_S`."""
+    """One of the demo's runs: ``kerb train --algo A --env kerb/LaneKeeping-v0`` with A's tuned
+    defaults (:mod:`kerb.apps.defaults`), capped at its share of :data:`DEMO_TIME_LIMIT_S`."""
     from kerb.apps import defaults
     from kerb.train.config import make_run_config
 
-    tuned = defaults.tuned(ALGO, ENV_ID)
+    algo = demo_algo()
+    tuned = defaults.tuned(algo, ENV_ID)
     assert tuned is not None, "the tuned defaults hold the demo's pair"
-    overrides = [f"seed={seed}", f"time_limit_s={DEMO_TIME_LIMIT_S}"]
+    limit = DEMO_TIME_LIMIT_S / len(demo_seeds())
+    overrides = [f"seed={seed}", f"time_limit_s={limit}"]
     if steps is not None:
         overrides.append(f"steps={steps}")
-    return make_run_config(ALGO, ENV_ID, overrides, base=tuned.base)
+    return make_run_config(algo, ENV_ID, overrides, base=tuned.base)
+
+
+def _run_dirs(out: Path, seeds: list[int]) -> dict[int, Path]:
+    if len(seeds) == 1:
+        return {seeds[0]: out / "run"}
+    return {s: out / "run" / f"seed{s}" for s in seeds}
 
 
 def run_demo(out: str | Path, *, steps: int | None = None, seed: int = 0) -> dict[str, Any]:
-    """Train (or resume), evaluate for 3 laps on each held-out track, plot, render, report."""
+    """Train (or resume) every seed, evaluate each for 3 laps on each held-out track, plot,
+    render the first seed's drive, report."""
     from kerb.train.config import read_run_config, to_plain
     from kerb.train.evaluate import evaluate, render_episode
     from kerb.train.loop import train
     from kerb.train.plot import plot_curves
 
     out = Path(out)
-    run_dir = out / "run"
     out.mkdir(parents=True, exist_ok=True)
+    algo = demo_algo()
+    seeds = demo_seeds(seed)
+    dirs = _run_dirs(out, seeds)
     prov = provenance()
     t0 = time.perf_counter()
-    if (run_dir / "config.yaml").exists():
-        print(f"Resuming the demo's training run in {run_dir} ...")
-        summary = train(None, None, run_dir, resume=True)
-    else:
-        run = demo_run_config(steps, seed)
-        print(f"Training DDAC on {ENV_ID} (procedural circuits) for {run.train.steps:,} steps ...")
-        summary = train(run, None, run_dir)
+    summaries: dict[int, dict[str, Any]] = {}
+    for s, run_dir in dirs.items():
+        if (run_dir / "config.yaml").exists():
+            print(f"Resuming the demo's training run in {run_dir} ...")
+            summaries[s] = train(None, None, run_dir, resume=True)
+        else:
+            run = demo_run_config(steps, s)
+            print(f"Training {algo.upper()} on {ENV_ID} (procedural circuits), seed {s}, for "
+                  f"{run.train.steps:,} steps ...")  # fmt: skip
+            run_dir.parent.mkdir(parents=True, exist_ok=True)
+            summaries[s] = train(run, None, run_dir)
+        if summaries[s]["interrupted"]:
+            return {"interrupted": summaries[s]["interrupted"], "run_dir": str(run_dir)}
     train_s = time.perf_counter() - t0
-    if summary["interrupted"]:
-        return {"interrupted": summary["interrupted"], "run_dir": str(run_dir)}
-    evaluations = {}
-    for track in held_out_tracks():
-        print(f"Evaluating on the held-out track {track!r} (3 laps) ...")
-        evaluations[track] = evaluate(
-            run_dir, ENV_ID, track, episodes=1, seed=0, max_laps=3, checkpoint="best"
-        )
-    curve = out / "learning_curve.png"
-    plot_curves([run_dir], curve, title="DDAC on kerb/LaneKeeping-v0: episode return")
+    per_seed = []
+    for s, run_dir in dirs.items():
+        held_out = {}
+        for track in held_out_tracks():
+            print(f"Evaluating seed {s} on the held-out track {track!r} (3 laps) ...")
+            ev = evaluate(
+                run_dir,
+                ENV_ID,
+                track,
+                episodes=1,
+                seed=0,
+                max_laps=3,
+                checkpoint="best",
+            )
+            held_out[track] = _headline(ev)
+        summary = summaries[s]
+        per_seed.append({
+            "seed": s,
+            "run_dir": str(run_dir),
+            "steps": summary["steps"],
+            "train_wall_time_s": summary["wall_time_s"],
+            # Over the whole training (a resumed run's summary covers only its last session).
+            "steps_per_s": round(summary["steps"] / max(summary["wall_time_s"], 1e-9), 1),
+            "best_checkpoint_step": _best_step(run_dir),
+            "held_out": held_out,
+            "drives": all(e["laps_mean"] >= 3 and e["off_track_rate"] == 0
+                          for e in held_out.values()),
+        })  # fmt: skip
+    first = dirs[seeds[0]]
+    curve: Path | None = out / "learning_curve.png"
+    try:
+        plot_curves(list(dirs.values()), curve, labels=[f"seed {s}" for s in seeds],
+                    title=f"{algo.upper()} on {ENV_ID}: episode return")  # fmt: skip
+    except ValueError:  # no episode ended yet (a tiny --steps): nothing to draw
+        curve = None
     gif = out / "drive.gif"
-    render_episode(run_dir, gif, track=HELD_OUT_TRACK, max_laps=1, checkpoint="best")
+    render_episode(first, gif, track=HELD_OUT_TRACK, max_laps=1, checkpoint="best")
     report = {
         "env_id": ENV_ID,
-        "algo": "ddac",
-        "train_env": to_plain(read_run_config(run_dir).train.env_options),
-        "steps": summary["steps"],
-        "best_checkpoint_step": _best_step(run_dir),
+        "algo": algo,
+        "train_env": to_plain(read_run_config(first).train.env_options),
+        "seeds": per_seed,
+        "seeds_driving": sum(r["drives"] for r in per_seed),
         "validation_track": VALIDATION_TRACK,
         "train_wall_time_s": round(train_s, 1),
-        "steps_per_s": summary["steps_per_s"],
-        "seed": seed,
-        "held_out": {t: _headline(e) for t, e in evaluations.items()},
-        "learning_curve": str(curve),
+        "learning_curve": str(curve) if curve else None,
         "gif": str(gif),
-        "expert": {t: _expert_reference(t) for t in evaluations},
+        "expert": {t: _expert_reference(t) for t in held_out_tracks()},
         "machine": f"{platform.machine()}, {_cores()} cores, Python {platform.python_version()}",
     }
     report["provenance"] = finish(prov)
@@ -129,27 +185,42 @@ def _yes(flag: bool) -> str:
 
 def _markdown(r: dict[str, Any]) -> str:
     rows = "\n".join(
-        f"| {t} | {e['laps_mean']:.0f} | {_yes(e['off_track_rate'] > 0)} | "
-        f"{e['mean_speed_kmh']:.1f} | "
-        f"{e['mean_abs_track_pos']:.3f} | {e['steer_jerk']:.4f} |"
-        for t, e in r["held_out"].items()
+        f"| {s['seed']} | {t} | {e['laps_mean']:.0f} | {_yes(e['off_track_rate'] > 0)} | "
+        f"{e['mean_speed_kmh']:.1f} | {e['mean_abs_track_pos']:.3f} | {e['steer_jerk']:.4f} |"
+        for s in r["seeds"]
+        for t, e in s["held_out"].items()
+    )
+    runs = "\n".join(
+        f"| {s['seed']} | {s['steps']:,} | {s['train_wall_time_s']:.0f} | "
+        f"{s['steps_per_s']:,.0f} | {s['best_checkpoint_step']:,} | {_yes(s['drives'])} |"
+        for s in r["seeds"]
     )
     expert_rows = "\n".join(
         f"| {t} | {e['laps']} | {_yes(e['off_track_steps'] > 0)} | {e['mean_speed_kmh']:.1f} | "
         f"{e['mean_abs_track_pos']:.3f} | {e['steer_jerk']:.4f} |"
         for t, e in r["expert"].items()
     )
-    return f"""# kerb demo: DDAC lane keeping
+    n = len(r["seeds"])
+    curves = (
+        f"Learning curves: `{Path(r['learning_curve']).name}`."
+        if r["learning_curve"]
+        else "No episode ended within the budget: no learning curve."
+    )
+    return f"""# kerb demo: {r["algo"].upper()} lane keeping, {n} seed{"s" if n > 1 else ""}
 
-Trained `{r["algo"]}` on `{r["env_id"]}` with {r["train_env"]} for {r["steps"]:,} env steps
-(seed {r["seed"]}) in {r["train_wall_time_s"]:.0f} s of wall time
-({r["steps_per_s"]:,.0f} env steps/s) on {r["machine"]}. Evaluations on the validation track
-`{r["validation_track"]}` during training picked the checkpoint of step
-{r["best_checkpoint_step"]:,}; the held-out tracks below were never trained or validated on.
-Each evaluation is one deterministic episode from the start line, up to 3 laps.
+Trained `{r["algo"]}` on `{r["env_id"]}` with {r["train_env"]} on {r["machine"]}:
+{r["train_wall_time_s"]:.0f} s of training in all. Evaluations on the validation track
+`{r["validation_track"]}` during training picked each run's checkpoint; the held-out tracks
+below were never trained or validated on. Each evaluation is one deterministic episode from the
+start line, up to 3 laps. **{r["seeds_driving"]} of {n}** seeds drove 3 laps of every held-out
+track without leaving the road.
 
-| held-out track | laps | off track | mean speed [km/h] | mean abs trackPos | steer jerk |
+| seed | env steps | training wall time [s] | env steps/s | best checkpoint | drives |
 |---|---|---|---|---|---|
+{runs}
+
+| seed | held-out track | laps | off track | mean speed [km/h] | mean abs trackPos | steer jerk |
+|---|---|---|---|---|---|---|
 {rows}
 
 For reference, the P-controller demonstrator (90 km/h limit) on the same tracks:
@@ -158,8 +229,8 @@ For reference, the P-controller demonstrator (90 km/h limit) on the same tracks:
 |---|---|---|---|---|---|
 {expert_rows}
 
-Learning curve: `{Path(r["learning_curve"]).name}`.
-A lap of `{HELD_OUT_TRACK}`: `{Path(r["gif"]).name}`.
+{curves}
+A lap of `{HELD_OUT_TRACK}` by seed {r["seeds"][0]["seed"]}: `{Path(r["gif"]).name}`.
 
 Rerun: `kerb demo --out DIR` (or `make demo`).
 """

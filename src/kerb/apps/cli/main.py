@@ -135,13 +135,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
         print(f"Training stopped by {report['interrupted']}: run the demo again to resume it.")
         return 130 if report["interrupted"] == "SIGINT" else 143
     out = Path(args.out)
-    for track, ev in report["held_out"].items():
-        print(
-            f"held-out {track}: {ev['laps_mean']:.0f} laps, off-track rate "
-            f"{ev['off_track_rate']:.0%}, mean speed {ev['mean_speed_kmh']:.1f} km/h"
-        )
+    for run in report["seeds"]:
+        for track, ev in run["held_out"].items():
+            print(
+                f"seed {run['seed']}, held-out {track}: {ev['laps_mean']:.0f} laps, off-track "
+                f"rate {ev['off_track_rate']:.0%}, mean speed {ev['mean_speed_kmh']:.1f} km/h"
+            )
+    print(f"Seeds driving:   {report['seeds_driving']} of {len(report['seeds'])}")
     print(f"Report:          {out / 'report.md'}")
-    print(f"Learning curve:  {report['learning_curve']}")
+    print(f"Learning curves: {report['learning_curve'] or 'none (no episode ended yet)'}")
     print(f"GIF of a lap:    {report['gif']}")
     print(f"Training run:    {out / 'run'}")
     return 0

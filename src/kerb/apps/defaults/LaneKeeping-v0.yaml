@@ -3,7 +3,7 @@
 # overrides: `steps` (the budget), `train` (loop keys), `env` (env keywords) and `agent` (the
 # algorithm's keys, over its config class's defaults). `evidence` names the committed result
 # that measured this configuration; an entry without one has not been shown to drive.
-recommended: ddac
+recommended: ppo
 algos:
   ddac:
     steps: 450000
