@@ -122,7 +122,7 @@ def run_demo(out: str | Path, *, steps: int | None = None, seed: int = 0) -> dic
     first = dirs[seeds[0]]
     curve: Path | None = out / "learning_curve.png"
     try:
-        plot_curves(list(dirs.values()), curve, labels=[f"seed {s}" for s in seeds],
+        plot_curves(list(dirs.values()), curve, labels=[_seeds_label(algo, seeds)] * len(seeds),
                     title=f"{algo.upper()} on {ENV_ID}: episode return")  # fmt: skip
     except ValueError:  # no episode ended yet (a tiny --steps): nothing to draw
         curve = None
@@ -145,6 +145,12 @@ def run_demo(out: str | Path, *, steps: int | None = None, seed: int = 0) -> dic
     atomic_write_text(out / "report.json", json.dumps(report, indent=2))
     atomic_write_text(out / "report.md", _markdown(report))
     return report
+
+
+def _seeds_label(algo: str, seeds: list[int]) -> str:
+    """The curve's legend: the seeds are one configuration, drawn as a mean with its band."""
+    names = f"seed {seeds[0]}" if len(seeds) == 1 else f"seeds {seeds[0]}-{seeds[-1]}"
+    return f"{algo.upper()}, {names}"
 
 
 def _best_step(run_dir: Path) -> int:
