@@ -27,14 +27,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
-import sys
 import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
+from ppo_time_to_drive import kerb_cli
 
 from kerb.apps.provenance import Timer, finish, provenance
 from kerb.fileio import atomic_write_text
@@ -47,16 +45,6 @@ JOBS = {
     "dqn": ("dqn", "kerb/LaneKeepingPixels-v0"),
 }
 """Job name -> (algorithm, env): the tuned defaults measured."""
-
-
-def _kerb(*args: str) -> dict[str, Any]:
-    cmd = [sys.executable, "-m", "kerb.apps.cli", *args]
-    proc = subprocess.run(
-        cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": SRC}
-    )
-    if proc.returncode != 0:
-        raise SystemExit(f"kerb {' '.join(args)} failed ({proc.returncode}):\n{proc.stderr}")
-    return json.loads(proc.stdout)
 
 
 def gpu() -> dict[str, Any]:
@@ -82,7 +70,7 @@ def one_job(
     if not evaluate:
         args.append("eval_every=0")
     with Timer() as wall:
-        summary = _kerb(*args)
+        summary = kerb_cli(*args)
     phases = summary.get("phases_s") or {}
     total = sum(phases.values())
     other = phases.get("other", 0.0)  # evaluations, checkpoints, logging

@@ -32,7 +32,9 @@ RESULTS = Path(__file__).resolve().parent / "results"
 SRC = str(Path(__file__).resolve().parents[1] / "src")
 
 
-def _kerb(*args: str) -> dict[str, Any]:
+def kerb_cli(*args: str) -> dict[str, Any]:
+    """The JSON that ``kerb ARGS`` (with ``--json``) prints, run on this checkout's sources;
+    SystemExit with its stderr when it fails."""
     cmd = [sys.executable, "-m", "kerb.apps.cli", *args]
     proc = subprocess.run(
         cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": SRC}
@@ -45,11 +47,11 @@ def _kerb(*args: str) -> dict[str, Any]:
 def one_seed(env_id: str, seed: int, root: Path) -> dict[str, Any]:
     out = root / f"seed{seed}"
     with Timer() as wall:
-        summary = _kerb("train", "--algo", "ppo", "--env", env_id, "--out", str(out),
+        summary = kerb_cli("train", "--algo", "ppo", "--env", env_id, "--out", str(out),
                         "--seed", str(seed), "--no-progress", "--json")  # fmt: skip
     evals = {}
     for track in held_out_tracks():
-        ev = _kerb("eval", str(out), "--track", track, "--json")
+        ev = kerb_cli("eval", str(out), "--track", track, "--json")
         keys = (
             "laps_mean",
             "off_track_rate",

@@ -46,7 +46,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ppo_time_to_drive import _kerb as kerb_cli
+from ppo_time_to_drive import kerb_cli
 from sb3_adapter import (
     SB3Policy,
     activation,
