@@ -58,6 +58,18 @@ def test_drive_expert_json(capsys: pytest.CaptureFixture, tmp_path) -> None:
     assert gif.read_bytes()[:6] in (b"GIF89a", b"GIF87a")
 
 
+def test_drive_traffic_expert_json(capsys: pytest.CaptureFixture) -> None:
+    code, out, _ = run(capsys, "drive", "--expert", "traffic", "--env", "kerb/Traffic-v0",
+                       "--track", "oval", "--laps", "1", "--json")  # fmt: skip
+    assert code == 0
+    data = json.loads(out)
+    assert data["expert"] == "traffic" and data["env"] == "kerb/Traffic-v0"
+    assert data["laps"] == 1 and data["off_track"] is False
+    assert data["collision_events"] == 0 and data["collision_events_per_km"] == 0.0
+    assert data["overtakes"] >= 1 and data["positions_gained"] <= data["overtakes"]
+    assert 0.0 <= data["headway_below_1s_share"] <= 1.0
+
+
 def test_bench_sim_json(capsys: pytest.CaptureFixture) -> None:
     code, out, _ = run(capsys, "bench", "sim", "--seconds", "0.2", "--num-envs", "64", "--json")
     assert code == 0
@@ -76,6 +88,9 @@ def test_bench_sim_json(capsys: pytest.CaptureFixture) -> None:
         (["bench", "sim", "--seconds", "nan"], "argument --seconds: must be a finite number"),
         (["demos", "record", "--expert", "--out", "d", "--episodes", "0"], "--episodes: must be"),
         (["drive", "--expert", "--track", "nosuch"], "unknown track 'nosuch'"),
+        (["drive", "--expert", "traffic", "--env", "kerb/NoSuch-v0"], "unknown env id"),
+        (["drive", "--expert", "--opponent-speed", "80", "60"], "needs LOW <= HIGH"),
+        (["drive", "--expert", "robot"], "argument --expert: invalid choice: 'robot'"),
         (["eval", "no/such/run"], "is not a kerb run directory"),
         (["train", "--env", "kerb/NoSuch-v0", "--out", "x"], "unknown env id 'kerb/NoSuch-v0'"),
         (

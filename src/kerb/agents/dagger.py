@@ -39,8 +39,9 @@ from kerb.agents.imitation import (
 from kerb.errors import ConfigError
 from kerb.nets.mlp import mlp_actor
 
-EXPERTS = ("pcontroller",)
-"""Demonstrators ``--expert`` accepts."""
+EXPERTS = ("pcontroller", "traffic")
+"""Demonstrators ``--expert`` accepts: the paper's P-controller (SCR sensors) and the traffic
+driver (:class:`kerb.agents.traffic_expert.TrafficExpert`: privileged simulator state)."""
 SCHEDULES = ("linear", "exponential", "expert")
 
 
@@ -120,16 +121,24 @@ class CloningConfig(DAggerConfig):
 
 def expert_source(name: str, venv: object) -> Callable[[], np.ndarray]:
     """The demonstrator ``name`` driving a kerb vector env: its actions (B, A) in the env's
-    action space for the current states, from the SCR sensors (the P-controller keeps the
-    env's speed limit, 90 km/h when the env has none)."""
+    action space for the current states (the demonstrator keeps the env's speed limit, 90 km/h
+    when the env has none). The P-controller reads the SCR sensors; the traffic driver the
+    simulator's state, of a vector env over one track (``tracks_at_once`` 1)."""
     from kerb.agents.demos import DEFAULT_SPEED_LIMIT_KMH, expert_to_env_actions
     from kerb.agents.experts import PController, PControllerConfig
+    from kerb.agents.traffic_expert import TrafficExpert, TrafficExpertConfig
 
     if name not in EXPERTS:
         raise ConfigError(f"unknown expert {name!r}; choose one of {', '.join(EXPERTS)}")
     task_config = venv.task.config
     limit = task_config.speed_limit_kmh
     limit = limit if limit and math.isfinite(limit) else DEFAULT_SPEED_LIMIT_KMH
+    if name == "traffic":
+        if len(venv.tasks) != 1:
+            raise ConfigError("the traffic expert drives a vector env over one track: set "
+                              "env.tracks_at_once=1")  # fmt: skip
+        driver = TrafficExpert(TrafficExpertConfig(speed_limit_kmh=limit))
+        return lambda: driver.act(venv.task)
     expert = PController(
         PControllerConfig(speed_limit_kmh=limit), track_angles_deg=task_config.track_angles_deg
     )

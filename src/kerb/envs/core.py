@@ -67,6 +67,8 @@ class TaskConfig:
     """Height and width of pixel observations [px]."""
     num_opponents: int = 0
     """Scripted opponent cars sharing the track (the traffic task)."""
+    opponent_speed_kmh: tuple[float, float] = (60.0, 140.0)
+    """Range of the opponents' target speeds, each drawn uniformly in it per spawn [km/h]."""
     terminate_on_collision: bool = False
     """Terminate when the ego car touches another car."""
     new_track_every: int = 0
@@ -122,6 +124,12 @@ class TaskConfig:
             raise ValueError(f"max_laps must be >= 1 or None, got {self.max_laps}")
         if self.num_opponents < 0 or self.num_opponents > 31:
             raise ValueError(f"num_opponents must be in 0..31, got {self.num_opponents}")
+        lo_hi = tuple(self.opponent_speed_kmh)
+        if len(lo_hi) != 2 or not 0.0 < lo_hi[0] <= lo_hi[1] < 400.0:
+            raise ValueError(
+                f"opponent_speed_kmh must be [low, high] with 0 < low <= high < 400, "
+                f"got {self.opponent_speed_kmh}"
+            )
         if not 16 <= self.image_size <= 256:
             raise ValueError(f"image_size must be in 16..256 px, got {self.image_size}")
         if self.initial_speed_kmh < 0 or self.initial_speed_kmh > 250:
@@ -194,7 +202,11 @@ class DrivingTask:
         self.action_low64 = self.action_low.astype(np.float64)
         self.action_high64 = self.action_high.astype(np.float64)
         self.cars_per_group = 1 + config.num_opponents
-        self.traffic_config = traffic.TrafficConfig(num_opponents=config.num_opponents)
+        self.traffic_config = traffic.TrafficConfig(
+            num_opponents=config.num_opponents,
+            speed_min_kmh=float(config.opponent_speed_kmh[0]),
+            speed_max_kmh=float(config.opponent_speed_kmh[1]),
+        )
         self.ego = np.arange(num_envs, dtype=np.int64) * self.cars_per_group
         self.ego_view = sim_render.EgoView(height_px=config.image_size, width_px=config.image_size)
         self.rng = np.random.default_rng(seed)

@@ -168,6 +168,9 @@ def run_episode(
         "distance_m": rec.distance_m,
         "collisions": rec.collisions,
         "collision_events": rec.collision_events,
+        "overtakes": rec.overtakes,
+        "overtaken": rec.overtaken,
+        "headway_below_1s_share": rec.headway_below_1s_share,
     }
     return record, rec.frames
 
@@ -183,12 +186,16 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
     distance_km, None
     when the episodes made no net progress (distance_km <= 0); likewise ``collision_events``
     (contacts, each counted once however many steps it lasts) and ``collision_events_per_km``.
+    ``overtakes_per_lap`` is the opponents passed over the laps completed (None without a lap),
+    ``positions_gained`` the mean over episodes of opponents passed minus times passed, and
+    ``headway_below_1s_share`` the mean share of moving steps closer than 1 s to a car ahead.
     """
     n = len(records)
     # An episode that ends behind its start drove no distance (it must not cancel another's).
     distance_km = sum(max(r["distance_m"], 0.0) for r in records) / 1000.0
     collisions = sum(r["collisions"] for r in records)
     events = sum(r["collision_events"] for r in records)
+    laps = sum(r["laps"] for r in records)
     return {
         "mean_return": float(np.mean([r["return"] for r in records])),
         "laps_mean": float(np.mean([r["laps"] for r in records])),
@@ -204,6 +211,15 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
         "collisions_per_km": float(collisions / distance_km) if distance_km > 0 else None,
         "collision_events": int(events),
         "collision_events_per_km": float(events / distance_km) if distance_km > 0 else None,
+        "overtakes_per_lap": (
+            sum(r.get("overtakes", 0) for r in records) / laps if laps > 0 else None
+        ),
+        "positions_gained": float(
+            np.mean([r.get("overtakes", 0) - r.get("overtaken", 0) for r in records])
+        ),
+        "headway_below_1s_share": float(
+            np.mean([r.get("headway_below_1s_share", 0.0) for r in records])
+        ),
     }
 
 

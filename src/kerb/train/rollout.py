@@ -13,6 +13,7 @@ import numpy as np
 
 from kerb.envs.driving_env import DrivingEnv
 from kerb.sim import car as car_model
+from kerb.train.traffic_tally import TrafficTally
 
 Controller = Callable[[np.ndarray, DrivingEnv], np.ndarray]
 """Maps (observation, the unwrapped env) to an action."""
@@ -35,7 +36,10 @@ class DriveRecord:
     counts once per step in contact, not once. ``collision_events`` counts the contacts
     instead: the steps in contact that follow a step without contact (the rising edges of
     ``info["collision"]``; touching a second car while still touching the first is no new
-    event). Both are 0 on envs without opponents.
+    event). Both are 0 on envs without opponents, as are ``overtakes`` (opponents passed),
+    ``overtaken`` (times passed by one) and ``headway_below_1s_share`` (share of the moving
+    steps following a car in the lane closer than 1 s), counted by
+    :class:`kerb.train.traffic_tally.TrafficTally`.
     """
 
     track: str
@@ -59,6 +63,9 @@ class DriveRecord:
     distance_m: float = 0.0
     collisions: int = 0
     collision_events: int = 0
+    overtakes: int = 0
+    overtaken: int = 0
+    headway_below_1s_share: float = 0.0
     trajectory: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 2)))
     speeds_kmh: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
     frames: list[np.ndarray] = field(repr=False, default_factory=list)
@@ -88,6 +95,14 @@ class DriveRecord:
             "distance_m": round(self.distance_m, 2),
             "collisions": self.collisions,
             "collision_events": self.collision_events,
+            "collision_events_per_km": (
+                round(self.collision_events / (self.distance_m / 1000.0), 4)
+                if self.distance_m > 0
+                else None
+            ),
+            "overtakes": self.overtakes,
+            "positions_gained": self.overtakes - self.overtaken,
+            "headway_below_1s_share": round(self.headway_below_1s_share, 4),
         }
 
 
@@ -106,6 +121,8 @@ def drive(
     base: DrivingEnv = env.unwrapped
     state = base.world.state
     obs, info = env.reset(seed=seed)
+    task = getattr(base, "task", None)
+    tally = TrafficTally(task) if task is not None and task.config.num_opponents else None
     xs, speeds, track_pos, steers, lateral = [], [], [], [], []
     frames: list[np.ndarray] = []
     lap_times: list[float] = []
@@ -124,6 +141,8 @@ def drive(
         obs, reward, terminated, truncated, info = env.step(action)
         steps += 1
         total += reward
+        if tally is not None:
+            tally.update()
         st = state[0]
         xs.append((st[car_model.X], st[car_model.Y]))
         speeds.append(info["speed_kmh"])
@@ -166,30 +185,77 @@ def drive(
         distance_m=float(info["dist_raced_m"]) if "dist_raced_m" in info else integrated_m,
         collisions=int(info.get("collisions", 0)),
         collision_events=events,
+        overtakes=tally.overtakes if tally else 0,
+        overtaken=tally.overtaken if tally else 0,
+        headway_below_1s_share=tally.close_share if tally else 0.0,
         trajectory=np.asarray(xs).reshape(-1, 2),
         speeds_kmh=speeds_a,
         frames=frames,
     )
 
 
-def expert_drive(
-    track: str, laps: int, speed_limit_kmh: float, render: Path | None, seed: int = 0
-) -> tuple[dict, DriveRecord]:
-    """Drive the P-controller for ``laps`` laps from the start line; (summary, record)."""
-    from kerb.agents.experts import PController, PControllerConfig
+EXPERTS = ("pcontroller", "traffic")
+"""The demonstrators ``kerb drive --expert`` drives: the paper's P-controller (SCR sensors
+only) and the traffic driver (:class:`kerb.agents.traffic_expert.TrafficExpert`, privileged)."""
 
+OPPONENT_SPEED_SHARE = (0.6, 0.8)
+"""Opponents' target speeds in a drive, as shares of the speed limit (the traffic target)."""
+
+
+def expert_drive(
+    track: str,
+    laps: int,
+    speed_limit_kmh: float,
+    render: Path | None,
+    seed: int = 0,
+    *,
+    expert: str = "pcontroller",
+    env_id: str = "kerb/LaneKeeping-v0",
+    opponent_speed_kmh: tuple[float, float] | None = None,
+) -> tuple[dict, DriveRecord]:
+    """Drive a demonstrator (:data:`EXPERTS`) for ``laps`` laps from the start line of
+    ``track`` in env ``env_id``; (summary, record). Among opponents (an env with
+    ``num_opponents``) their target speeds are drawn in ``opponent_speed_kmh`` [km/h], by
+    default :data:`OPPONENT_SPEED_SHARE` of the limit."""
+    from kerb.agents.experts import PController, PControllerConfig
+    from kerb.agents.traffic_expert import TrafficExpert, TrafficExpertConfig
+    from kerb.train.config import env_spec_kwargs
+
+    if expert not in EXPERTS:
+        raise ValueError(f"unknown expert {expert!r}; the experts: {', '.join(EXPERTS)}")
+    kwargs = {k: v for k, v in env_spec_kwargs(env_id).items() if k != "pixels"}
+    if kwargs.get("num_opponents"):
+        lo, hi = OPPONENT_SPEED_SHARE
+        kwargs["opponent_speed_kmh"] = opponent_speed_kmh or (
+            lo * speed_limit_kmh,
+            hi * speed_limit_kmh,
+        )
     env = DrivingEnv(
         render_mode="rgb_array" if render else None,
-        track=track,
-        start="start_line",
-        max_laps=laps,
-        max_steps=max(15000, int(laps * 400 * 50)),
-        speed_limit_kmh=speed_limit_kmh,
+        **{
+            **kwargs,
+            "track": track,
+            "start": "start_line",
+            "max_laps": laps,
+            "max_steps": max(15000, int(laps * 400 * 50)),
+            "speed_limit_kmh": speed_limit_kmh,
+        },
     )
-    expert = PController(PControllerConfig(speed_limit_kmh=speed_limit_kmh))
+    if expert == "traffic":
+        driver = TrafficExpert(TrafficExpertConfig(speed_limit_kmh=speed_limit_kmh))
+        driver.reset(env.task)
+
+        def controller(_obs: np.ndarray, e: DrivingEnv) -> np.ndarray:
+            return driver.act(e.task)[0]
+    else:
+        p_controller = PController(PControllerConfig(speed_limit_kmh=speed_limit_kmh))
+
+        def controller(_obs: np.ndarray, e: DrivingEnv) -> np.ndarray:
+            return p_controller.act(e.scr_sensors())
+
     record = drive(
         env,
-        lambda _obs, e: expert.act(e.scr_sensors()),
+        controller,
         seed=seed,
         record_every=4 if render else 0,
         speed_limit_kmh=speed_limit_kmh,
@@ -198,4 +264,5 @@ def expert_drive(
         from kerb.sim.render import write_gif
 
         write_gif(record.frames, render, fps=12)
-    return record.summary(), record
+    summary = {"expert": expert, "env": env_id, **record.summary()}
+    return summary, record

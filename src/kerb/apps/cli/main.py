@@ -80,15 +80,29 @@ def cmd_tracks_show(args: argparse.Namespace) -> int:
 
 
 def cmd_drive(args: argparse.Namespace) -> int:
-    if not args.expert:
+    if args.expert is None:
         print(
-            "kerb drive: only --expert is available (trained policies: kerb eval DIR)",
+            "kerb drive: name a demonstrator with --expert (pcontroller, traffic); "
+            "trained policies: kerb eval DIR",
             file=sys.stderr,
         )
         return 2
+    from kerb.train.config import ConfigError, env_spec_kwargs
     from kerb.train.rollout import expert_drive
 
-    summary, _ = expert_drive(args.track, args.laps, args.speed_limit, args.render, args.seed)
+    env_spec_kwargs(args.env)
+    if args.opponent_speed is not None and args.opponent_speed[0] > args.opponent_speed[1]:
+        raise ConfigError(f"--opponent-speed LOW HIGH needs LOW <= HIGH, got {args.opponent_speed}")
+    summary, _ = expert_drive(
+        args.track,
+        args.laps,
+        args.speed_limit,
+        args.render,
+        args.seed,
+        expert=args.expert,
+        env_id=args.env,
+        opponent_speed_kmh=tuple(args.opponent_speed) if args.opponent_speed else None,
+    )
     if args.render:
         summary["render"] = str(args.render)
     if args.json:
@@ -101,6 +115,14 @@ def cmd_drive(args: argparse.Namespace) -> int:
             f"mean |trackPos| {summary['mean_abs_track_pos']}, "
             f"off track: {summary['off_track']}"
         )
+        if summary["overtakes"] or summary["collision_events"] or "Traffic" in args.env:
+            print(
+                f"contacts: {summary['collision_events']} "
+                f"({summary['collision_events_per_km']} per km), "
+                f"overtakes: {summary['overtakes']}, "
+                f"positions gained: {summary['positions_gained']}, "
+                f"time headway under 1 s: {summary['headway_below_1s_share']:.1%} of the steps"
+            )
         if args.render:
             print(f"GIF: {args.render}")
     return 0
@@ -456,8 +478,25 @@ def build_parser() -> argparse.ArgumentParser:
     ts.add_argument("--json", action="store_true")
     ts.set_defaults(func=cmd_tracks_show)
 
-    drv = sub.add_parser("drive", help="drive the P-controller expert")
-    drv.add_argument("--expert", action="store_true", help="drive the P-controller demonstrator")
+    drv = sub.add_parser("drive", help="drive a demonstrator (P-controller, traffic driver)")
+    drv.add_argument(
+        "--expert",
+        nargs="?",
+        const="pcontroller",
+        default=None,
+        choices=("pcontroller", "traffic"),
+        help="the demonstrator: pcontroller (SCR sensors only, the default) or traffic "
+        "(follows and overtakes, reads the simulator's state)",
+    )
+    drv.add_argument("--env", default="kerb/LaneKeeping-v0", help="env id, e.g. kerb/Traffic-v0")
+    drv.add_argument(
+        "--opponent-speed",
+        type=_positive_float,
+        nargs=2,
+        metavar=("LOW", "HIGH"),
+        default=None,
+        help="range of the opponents' target speeds [km/h] (default 60-80%% of the limit)",
+    )
     drv.add_argument("--track", default=DEFAULT_TRACK)
     drv.add_argument("--laps", type=_positive_int, default=1)
     drv.add_argument("--speed-limit", type=_positive_float, default=90.0, help="[km/h]")

@@ -481,9 +481,11 @@ def _opponent_actions_impl(
     y: np.ndarray, yaw: np.ndarray, speed: np.ndarray, s: np.ndarray, t: np.ndarray,
     piece: np.ndarray, target_speed: np.ndarray, lane: np.ndarray, home_lane: np.ndarray,
     lane_offsets: np.ndarray, out_actions: np.ndarray, params: np.ndarray,
-    gear_speeds: np.ndarray,
+    gear_speeds: np.ndarray, egos: bool,
 ) -> None:  # fmt: skip
-    """Action rows ``out_actions[i] = [steer, accel, brake, gear, clutch]`` of every opponent.
+    """Action rows ``out_actions[i] = [steer, accel, brake, gear, clutch]`` of every opponent
+    (``egos`` False) or of every ego car (``egos`` True: the same driver at the wheel of the
+    ego car, for the traffic demonstrator).
 
     Arrays are (N,) over all cars: x, y [m], yaw [rad], speed [m/s forward], s [m], t [m, + left],
     piece (the track piece holding s; a wrong hint costs a binary search), target_speed [m/s],
@@ -491,7 +493,7 @@ def _opponent_actions_impl(
     home_lane (int64, the lane it returns to after passing; out of range: none).
     ``lane_offsets`` (num_lanes,) are fractions of the local half width;
     ``params`` is :attr:`TrafficConfig.driver_params`, ``gear_speeds`` is
-    :attr:`TrafficConfig.gear_up_speeds`. Ego rows (``group_start[g]``) are left untouched.
+    :attr:`TrafficConfig.gear_up_speeds`. The rows of the other kind are left untouched.
     Opponents of a group are handled in index order, so a lane change is seen by the next cars.
     """
     n = x.shape[0]
@@ -515,7 +517,9 @@ def _opponent_actions_impl(
             shift = half_l * math.sin(psi) if math.cos(psi) > 0.0 else 0.0
             t_front[k] = t[k] + shift
             t_rear[k] = t[k] - shift
-        for i in range(g0 + 1, g1):
+        lo = g0 if egos else g0 + 1
+        hi = g0 + 1 if egos else g1
+        for i in range(lo, hi):
             _drive_one(
                 i, g0, g1, table, track_length, x, y, yaw, speed, s, t, t_front, t_rear, span,
                 pieces[i], target_speed, lane, home_lane, lane_offsets, out_actions, params,
@@ -561,7 +565,37 @@ def opponent_actions(
     kernel(
         table, float(track_length), group_start, x, y, yaw, speed, s, t, piece, target_speed,
         lane, home_lane, config.lane_offset_array, out_actions, config.driver_params,
-        config.gear_up_speeds,
+        config.gear_up_speeds, False,
+    )  # fmt: skip
+
+
+def ego_actions(
+    table: np.ndarray,
+    track_length: float,
+    group_start: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    yaw: np.ndarray,
+    speed: np.ndarray,
+    s: np.ndarray,
+    t: np.ndarray,
+    piece: np.ndarray,
+    target_speed: np.ndarray,
+    lane: np.ndarray,
+    config: TrafficConfig,
+    out_actions: np.ndarray,
+    home_lane: np.ndarray,
+) -> None:
+    """Fill the action rows (N, 5) of every ego car (``group_start[g]``) with the scripted
+    driver's: it follows, passes and returns to ``home_lane`` as an opponent does, towards its
+    ``target_speed`` row. Arrays as in :func:`opponent_actions`; only the ego rows of ``lane``
+    and ``out_actions`` change."""
+    parallel = x.shape[0] >= PARALLEL_MIN_CARS
+    kernel = opponent_actions_parallel if parallel else opponent_actions_serial
+    kernel(
+        table, float(track_length), group_start, x, y, yaw, speed, s, t, piece, target_speed,
+        lane, home_lane, config.lane_offset_array, out_actions, config.driver_params,
+        config.gear_up_speeds, True,
     )  # fmt: skip
 
 

@@ -1,0 +1,116 @@
+"""The traffic demonstrator: the scripted traffic driver at the wheel of the ego car.
+
+It follows a slower car at the Intelligent Driver Model's headway, passes it in the
+neighbouring lane when that lane is free ahead and behind, returns to its own lane after, and
+brakes for the curves ahead within the tyres' grip (:mod:`kerb.sim.traffic.driver`). It reads
+privileged state (every car's position, lane and speed and the track's curvature), so it is a
+teacher for the embedded simulator, not an SCR client.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from kerb.envs.core import DrivingTask
+from kerb.sim import car as car_model
+from kerb.sim import traffic
+
+
+@dataclass(frozen=True)
+class TrafficExpertConfig:
+    """Speed and lane of the traffic demonstrator."""
+
+    speed_limit_kmh: float = 90.0
+    """Speed limit of the task [km/h]."""
+    speed_share: float = 0.98
+    """Share of the limit the driver aims at on a free road (its speed loop overshoots a
+    little on the way up)."""
+    home_lane: int = -1
+    """Lane it returns to after passing (an index into the task's lane offsets); -1: the lane
+    nearest to where it starts."""
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.speed_limit_kmh) and self.speed_limit_kmh > 0):
+            raise ValueError(f"speed_limit_kmh must be > 0, got {self.speed_limit_kmh}")
+        if not 0.0 < self.speed_share <= 1.0:
+            raise ValueError(f"speed_share must be in (0, 1], got {self.speed_share}")
+
+
+class TrafficExpert:
+    """Actions for every ego car of a :class:`~kerb.envs.core.DrivingTask`, from its world."""
+
+    def __init__(self, config: TrafficExpertConfig | None = None) -> None:
+        self.config = config or TrafficExpertConfig()
+        self._lane: np.ndarray | None = None
+        self._home: np.ndarray | None = None
+        self._scratch: np.ndarray | None = None
+
+    def reset(self, task: DrivingTask, envs: np.ndarray | None = None) -> None:
+        """Forget the lanes of ``envs`` (default: all): after an episode starts they drive in
+        the lane nearest to them again."""
+        self._ensure(task)
+        assert self._lane is not None and self._home is not None
+        rows = task.ego if envs is None else task.ego[np.asarray(envs)]
+        self._lane[rows] = -1
+        self._home[rows] = -1
+
+    def act(self, task: DrivingTask) -> np.ndarray:
+        """Env actions (G, action_dim) of every ego car, in the task's action layout."""
+        self._ensure(task)
+        assert self._lane is not None and self._home is not None and self._scratch is not None
+        fresh = task.steps == 0
+        if np.any(fresh):  # episodes that have just started: lanes from where the cars are
+            self.reset(task, np.flatnonzero(fresh))
+        w = task.world
+        st = w.state
+        ego = task.ego
+        target = task.opponent_target_speed.copy()
+        target[ego] = self.config.speed_share * self.config.speed_limit_kmh / 3.6
+        lane = task.opponent_lane.copy()
+        lane[ego] = self._lane[ego]
+        home = task.opponent_home_lane.copy()
+        unset = self._home[ego] < 0
+        if self.config.home_lane >= 0:
+            self._home[ego[unset]] = self.config.home_lane
+        else:
+            self._home[ego[unset]] = self._nearest_lane(task, ego[unset])
+        home[ego] = self._home[ego]
+        rows = self._scratch
+        rows[:] = 0.0
+        traffic.ego_actions(
+            task.track.table, task.track.length, w.group_start, st[:, car_model.X],
+            st[:, car_model.Y], st[:, car_model.YAW], st[:, car_model.VX], w.s, w.t, w.piece,
+            target, lane, task.traffic_config, rows, home,
+        )  # fmt: skip
+        self._lane[ego] = lane[ego]
+        return env_actions(task, rows[ego])
+
+    def _nearest_lane(self, task: DrivingTask, cars: np.ndarray) -> np.ndarray:
+        """Index of the lane centre nearest to each car's lateral offset."""
+        offsets = task.traffic_config.lane_offset_array
+        half = 0.5 * task.track.width_at(task.world.s[cars] % task.track.length)
+        centres = offsets[None, :] * half[:, None]
+        return np.argmin(np.abs(centres - task.world.t[cars][:, None]), axis=1).astype(np.int64)
+
+    def _ensure(self, task: DrivingTask) -> None:
+        n = task.world.state.shape[0]
+        if self._lane is None or self._lane.shape[0] != n:
+            self._lane = np.full(n, -1, dtype=np.int64)
+            self._home = np.full(n, -1, dtype=np.int64)
+            self._scratch = np.zeros((n, task.world.actions.shape[1]))
+
+
+def env_actions(task: DrivingTask, rows: np.ndarray) -> np.ndarray:
+    """Car action rows (G, 5) [steer, accel, brake, gear, clutch] as the task's env actions:
+    [steer, pedal] or [steer, accel, brake], then the gear when the task shifts by hand."""
+    steer = rows[:, car_model.A_STEER]
+    accel = rows[:, car_model.A_ACCEL]
+    brake = rows[:, car_model.A_BRAKE]
+    cols = [steer, accel - brake] if task.config.pedal else [steer, accel, brake]
+    if task.manual_gear:
+        cols.append(rows[:, car_model.A_GEAR])
+    out = np.stack(cols, axis=1)
+    return np.clip(out, task.action_low64, task.action_high64)

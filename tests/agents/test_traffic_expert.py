@@ -1,0 +1,126 @@
+"""The traffic demonstrator: it passes a slower car when the other lane is free, follows at the
+IDM headway when it is not, and drives whole laps of a held-out track among 5 opponents."""
+
+import numpy as np
+import pytest
+
+from kerb.agents.traffic_expert import TrafficExpert, TrafficExpertConfig, env_actions
+from kerb.envs.driving_env import DrivingEnv
+from kerb.sim import car
+from kerb.train.rollout import expert_drive
+from kerb.train.traffic_tally import TrafficTally
+
+SLOW_KMH = 50.0
+
+
+def _oval_with(opponents: list[tuple[float, int]]) -> tuple[DrivingEnv, TrafficExpert]:
+    """The 'oval' layout (600 m straights, 15 m wide) with the ego car standing at s = 0 in
+    the right lane (index 1) and opponents at (s [m], lane) driving SLOW_KMH."""
+    env = DrivingEnv(
+        track="oval", start="start_line", num_opponents=len(opponents), speed_limit_kmh=90.0,
+        opponent_speed_kmh=(SLOW_KMH, SLOW_KMH), max_steps=100_000,
+    )  # fmt: skip
+    env.reset(seed=0)
+    task = env.task
+    offsets = task.traffic_config.lane_offset_array
+    half = 7.5
+    w = task.world
+    w.place(np.array([0]), np.array([0.0]), np.array([offsets[1] * half]), np.array([0.0]))
+    for k, (s, lane) in enumerate(opponents, start=1):
+        w.place(np.array([k]), np.array([s]), np.array([offsets[lane] * half]),
+                np.array([SLOW_KMH / 3.6]))  # fmt: skip
+        task.opponent_target_speed[k] = SLOW_KMH / 3.6
+        task.opponent_lane[k] = lane
+        task.opponent_home_lane[k] = lane
+    w.compute_sensors(task.ego)
+    expert = TrafficExpert(TrafficExpertConfig(speed_limit_kmh=90.0))
+    expert.reset(task)
+    return env, expert
+
+
+def _run(
+    env: DrivingEnv, expert: TrafficExpert, steps: int
+) -> tuple[TrafficTally, list[float], int]:
+    tally = TrafficTally(env.task)
+    speeds, hits = [], 0
+    for _ in range(steps):
+        _, _, term, trunc, info = env.step(expert.act(env.task)[0])
+        tally.update()
+        speeds.append(info["speed_kmh"])
+        hits += int(info["collision"])
+        assert not (term or trunc)
+    return tally, speeds, hits
+
+
+def test_passes_a_slower_car_in_the_free_lane_and_returns() -> None:
+    env, expert = _oval_with([(60.0, 1)])
+    tally, speeds, hits = _run(env, expert, 1500)  # 30 s
+    assert hits == 0
+    assert tally.overtakes == 1 and tally.overtaken == 0
+    assert max(speeds) > 80.0  # it did not queue behind the 50 km/h car
+    ego_t = env.task.world.t[0]
+    assert ego_t < 0.0  # back in its own (right) lane after passing
+
+
+def test_follows_at_a_safe_headway_when_both_lanes_are_blocked() -> None:
+    # Two slow cars side by side: no lane is free, so it queues behind them.
+    env, expert = _oval_with([(80.0, 0), (80.0, 1)])
+    task = env.task
+    w = task.world
+    v_lead = SLOW_KMH / 3.6
+    # The IDM equilibrium gap at equal speeds: min_gap + v * time_gap [m].
+    idm_gap = task.traffic_config.min_gap + v_lead * task.traffic_config.time_gap
+    tally = TrafficTally(task)
+    gaps = []
+    for _ in range(1500):  # 30 s
+        _, _, _, _, info = env.step(expert.act(task)[0])
+        tally.update()
+        assert not info["collision"]
+        gaps.append(w.s[1] - w.s[0] - task.traffic_config.car_length)
+    assert tally.overtakes == 0
+    assert abs(info["speed_kmh"] - SLOW_KMH) < 4.0  # matched the leaders' speed
+    assert min(gaps) > idm_gap  # never closer than the IDM gap, on the way in included
+    assert gaps[-1] < 3.0 * idm_gap  # but it closed up on them
+
+
+def test_env_actions_follow_the_task_layout() -> None:
+    rows = np.zeros((2, 5))
+    rows[:, car.A_STEER] = [0.3, -0.2]
+    rows[:, car.A_ACCEL] = [0.8, 0.0]
+    rows[:, car.A_BRAKE] = [0.0, 0.5]
+    pedal = DrivingEnv(track="oval", pedal=True).task
+    np.testing.assert_allclose(env_actions(pedal, rows[:1]), [[0.3, 0.8]])
+    np.testing.assert_allclose(env_actions(pedal, rows[1:]), [[-0.2, -0.5]])
+    three = DrivingEnv(track="oval").task
+    np.testing.assert_allclose(env_actions(three, rows[1:]), [[-0.2, 0.0, 0.5]])
+
+
+def test_config_rejects_bad_values() -> None:
+    with pytest.raises(ValueError, match="speed_share"):
+        TrafficExpertConfig(speed_share=1.5)
+    with pytest.raises(ValueError, match="speed_limit_kmh"):
+        TrafficExpertConfig(speed_limit_kmh=0.0)
+
+
+def test_laps_g_track_among_five_opponents_without_contact() -> None:
+    summary, _ = expert_drive("g-track-1", 1, 90.0, None, 0, expert="traffic",
+                              env_id="kerb/Traffic-v0")  # fmt: skip
+    assert summary["laps"] == 1 and not summary["off_track"]
+    assert summary["collision_events"] == 0
+    assert summary["overtakes"] >= 1
+    assert summary["max_speed_kmh"] <= 90.0
+
+
+def test_dagger_binds_the_traffic_expert_to_a_vector_env() -> None:
+    import kerb
+    from kerb.agents.dagger import expert_source
+    from kerb.errors import ConfigError
+
+    venv = kerb.make_vec("kerb/Traffic-v0", 4, track="oval", pedal=True, speed_limit_kmh=90.0)
+    venv.reset(seed=0)
+    actions = expert_source("traffic", venv)()
+    assert actions.shape == (4, 2)
+    assert np.all(actions[:, 1] > 0.0)  # standing at the start: every car accelerates
+    two = kerb.make_vec("kerb/Traffic-v0", 4, track="random", tracks_at_once=2)
+    with pytest.raises(ConfigError, match="tracks_at_once=1"):
+        expert_source("traffic", two)
