@@ -17,7 +17,7 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import kerb  # noqa: F401  (registers the ids)
-from kerb.envs.registration import ENV_IDS, SCR_ENV_ID
+from kerb.envs.registration import ENV_IDS, MANY_CAR_IDS, SCR_ENV_ID
 from kerb.scr.server import SCRServer
 from kerb.sim.torcs_xml import find_torcs_track
 
@@ -205,7 +205,8 @@ DETERMINISM = {
 
 
 def test_every_registered_id_has_a_determinism_case() -> None:
-    registered = sorted(k for k in gym.registry if k.startswith("kerb/"))
+    """Single-car ids here; the many-car ones in test_parallel_env."""
+    registered = sorted(k for k in gym.registry if k.startswith("kerb/") and k not in MANY_CAR_IDS)
     assert registered == sorted(DETERMINISM) == ALL_IDS
 
 

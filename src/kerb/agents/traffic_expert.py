@@ -83,7 +83,7 @@ class TrafficExpert:
         traffic.ego_actions(
             task.track.table, task.track.length, w.group_start, st[:, car_model.X],
             st[:, car_model.Y], st[:, car_model.YAW], st[:, car_model.VX], w.s, w.t, w.piece,
-            target, lane, task.traffic_config, rows, home,
+            target, lane, task.traffic_config, rows, home, learnt=task.learnt_cars,
         )  # fmt: skip
         self._lane[ego] = lane[ego]
         return env_actions(task, rows[ego])

@@ -67,9 +67,16 @@ class TaskConfig:
     """Height and width of pixel observations [px]."""
     num_opponents: int = 0
     """Scripted opponent cars sharing the track (the traffic task)."""
+    learnt_cars: int = 1
+    """Cars per group driven by the agent (the first ones of each group; every one is a
+    sub-environment); the ``num_opponents`` after them are scripted."""
     opponent_speed_kmh: tuple[float, float] = (60.0, 140.0)
     """Range of the opponents' target speeds, each drawn uniformly in it per spawn [km/h]."""
     terminate_on_collision: bool = False
+    terminate_on_stall: bool = False
+    """End an episode as terminated, not truncated, when the car gains less than
+    ``min_progress_m`` in ``no_progress_steps`` steps (the ``stalled`` reward term marks that
+    step): standing or crawling is then a failure, as leaving the road is."""
     """Terminate when the ego car touches another car."""
     new_track_every: int = 0
     """With ``track="random"`` in a vector env: draw a new procedural track every this many
@@ -124,6 +131,11 @@ class TaskConfig:
             raise ValueError(f"max_laps must be >= 1 or None, got {self.max_laps}")
         if self.num_opponents < 0 or self.num_opponents > 31:
             raise ValueError(f"num_opponents must be in 0..31, got {self.num_opponents}")
+        if self.learnt_cars < 1 or self.learnt_cars + self.num_opponents > 32:
+            raise ValueError(
+                f"learnt_cars must be >= 1 with learnt_cars + num_opponents <= 32, got "
+                f"{self.learnt_cars} + {self.num_opponents}"
+            )
         lo_hi = tuple(self.opponent_speed_kmh)
         if len(lo_hi) != 2 or not 0.0 < lo_hi[0] <= lo_hi[1] < 400.0:
             raise ValueError(
@@ -175,6 +187,12 @@ class StepResult:
     terms: dict[str, np.ndarray] = field(default_factory=dict)
 
 
+GRID_GAP = 16.0
+"""Distance along s between grid rows of a group with several learnt cars [m]."""
+RESPAWN_CLEAR = 40.0
+"""A learnt car restarting alone is put where no car of its group is within this [m]."""
+
+
 class DrivingTask:
     """The lane-keeping / traffic task for ``num_envs`` independent groups of one world."""
 
@@ -201,13 +219,24 @@ class DrivingTask:
         self.action_high = np.array(high, dtype=np.float32)
         self.action_low64 = self.action_low.astype(np.float64)
         self.action_high64 = self.action_high.astype(np.float64)
-        self.cars_per_group = 1 + config.num_opponents
+        self.learnt_cars = config.learnt_cars
+        if num_envs % self.learnt_cars:
+            raise ValueError(
+                f"num_envs={num_envs} must be a multiple of learnt_cars={self.learnt_cars} "
+                "(every learnt car is a sub-environment)"
+            )
+        self.num_groups = num_envs // self.learnt_cars
+        self.cars_per_group = self.learnt_cars + config.num_opponents
         self.traffic_config = traffic.TrafficConfig(
             num_opponents=config.num_opponents,
             speed_min_kmh=float(config.opponent_speed_kmh[0]),
             speed_max_kmh=float(config.opponent_speed_kmh[1]),
         )
-        self.ego = np.arange(num_envs, dtype=np.int64) * self.cars_per_group
+        self.ego = (
+            np.arange(self.num_groups, dtype=np.int64)[:, None] * self.cars_per_group
+            + np.arange(self.learnt_cars)[None, :]
+        ).ravel()
+        """The learnt cars' rows in the world, one per sub-environment (group-major)."""
         self.ego_view = sim_render.EgoView(height_px=config.image_size, width_px=config.image_size)
         self.rng = np.random.default_rng(seed)
         self.track = self._load_track(seed)
@@ -234,13 +263,21 @@ class DrivingTask:
             ],
             dtype=np.float64,
         )
-        self._flags = np.array([config.terminate_off_track, config.terminate_on_collision])
+        self._flags = np.array(
+            [config.terminate_off_track, config.terminate_on_collision, config.terminate_on_stall]
+        )
         self.obs_buffer = np.zeros((g, self.obs_spec.size), dtype=np.float32)
-        self.opponent_target_speed = np.zeros(self.world.num_cars)
-        self.opponent_lane = np.zeros(self.world.num_cars, dtype=np.int64)
-        self.opponent_home_lane = np.zeros(self.world.num_cars, dtype=np.int64)
+        self._clear_opponents()
 
     # --- set-up -------------------------------------------------------------------------
+
+    def _clear_opponents(self) -> None:
+        """Scripted-driver state per world car: target speed [m/s], lane and home lane (-1,
+        no lane, for the learnt cars: the scripted drivers see them as cars, not lanes)."""
+        n = self.world.num_cars
+        self.opponent_target_speed = np.zeros(n)
+        self.opponent_lane = np.full(n, -1, dtype=np.int64)
+        self.opponent_home_lane = np.full(n, -1, dtype=np.int64)
 
     def _load_track(self, seed: int | None) -> Track:
         if self.config.track == "random":
@@ -255,7 +292,7 @@ class DrivingTask:
         if angles is not None:
             wcfg = replace(wcfg, track_angles_deg=angles)
         seed = int(self.rng.integers(2**63))
-        world = World(self.track, self.num_envs, self.cars_per_group, wcfg, seed=seed)
+        world = World(self.track, self.num_groups, self.cars_per_group, wcfg, seed=seed)
         if self.manual_gear:
             world.auto_gear[self.ego] = 0
         return world
@@ -277,16 +314,18 @@ class DrivingTask:
         """Rebuild the world on the procedural track of ``seed`` (``track_seed`` names it)."""
         self.track = self._load_track(seed)
         self.world = self._make_world()
-        self.opponent_target_speed = np.zeros(self.world.num_cars)
-        self.opponent_lane = np.zeros(self.world.num_cars, dtype=np.int64)
-        self.opponent_home_lane = np.zeros(self.world.num_cars, dtype=np.int64)
+        self._clear_opponents()
 
     # --- episodes -----------------------------------------------------------------------
 
     def reset_envs(self, envs: np.ndarray) -> None:
-        """Start new episodes in the groups ``envs``."""
+        """Start new episodes in the sub-environments ``envs`` (with one learnt car per group,
+        the groups; with more, see :meth:`_reset_cars`)."""
         envs = np.asarray(envs, dtype=np.int64)
         if envs.size == 0:
+            return
+        if self.learnt_cars > 1:
+            self._reset_cars(envs)
             return
         cfg = self.config
         n = envs.size
@@ -313,6 +352,63 @@ class DrivingTask:
         self.collisions[envs] = 0
         if cfg.num_opponents:  # the groups' readings with their opponents placed
             self.world.compute_sensors(ego)
+
+    def _reset_cars(self, envs: np.ndarray) -> None:
+        """New episodes for learnt cars ``envs`` of groups with several. A group whose every
+        learnt car restarts is laid out afresh on a grid: two columns (the lanes, +-W/4)
+        GRID_GAP apart along s, the learnt cars first, then the scripted ones, behind the
+        start line (``start="start_line"``) or behind a random point; learnt cars start at up
+        to ``initial_speed_kmh``, scripted ones stand. A car that restarts alone (its group
+        drives on) is put back at the centre of the road where no car of its group is within
+        RESPAWN_CLEAR along s, standing."""
+        cfg = self.config
+        lc, cpg = self.learnt_cars, self.cars_per_group
+        group_of = envs // lc
+        groups, counts = np.unique(group_of, return_counts=True)
+        whole = groups[counts == lc]
+        length = self.track.length
+        w = self.world
+        if whole.size:
+            base = (
+                self.rng.uniform(0.0, length, whole.size)
+                if cfg.start == "random"
+                else np.zeros(whole.size)
+            )
+            slot = np.arange(cpg)
+            ds = -(slot // 2) * GRID_GAP - (slot % 2) * 0.5 * GRID_GAP
+            s = (base[:, None] + ds[None, :]) % length
+            side = np.where(slot % 2 == 0, 0.5, -0.5)
+            t = side[None, :] * 0.5 * self.track.width_at(s.ravel()).reshape(s.shape)
+            speed = np.zeros(s.shape)
+            speed[:, :lc] = self.rng.uniform(0.0, cfg.initial_speed_kmh / 3.6, (whole.size, lc))
+            cars = (whole[:, None] * cpg + slot[None, :]).ravel()
+            w.place(cars, s.ravel(), t.ravel(), speed.ravel())
+            if cfg.num_opponents:
+                tc = self.traffic_config
+                opp = (whole[:, None] * cpg + np.arange(lc, cpg)[None, :]).ravel()
+                self.opponent_target_speed[opp] = (
+                    self.rng.uniform(tc.speed_min_kmh, tc.speed_max_kmh, opp.size) / 3.6
+                )
+                lanes = np.where(np.arange(lc, cpg) % 2 == 0, 0, 1)
+                self.opponent_lane[opp] = np.tile(lanes, whole.size)
+                self.opponent_home_lane[opp] = self.opponent_lane[opp]
+        single = envs[np.isin(group_of, whole, invert=True)]
+        for e in single:
+            g = int(e // lc)
+            others = np.delete(np.arange(g * cpg, (g + 1) * cpg), int(self.ego[e] - g * cpg))
+            spot = self.rng.uniform(0.0, length)
+            for cand in self.rng.uniform(0.0, length, 64):
+                gap = np.abs((w.s[others] - cand + 0.5 * length) % length - 0.5 * length)
+                if gap.min() >= RESPAWN_CLEAR:
+                    spot = float(cand)
+                    break
+            w.place(self.ego[e : e + 1], np.array([spot]), np.zeros(1), np.zeros(1))
+        self.steps[envs] = 0
+        self.no_progress[envs] = 0
+        self.progress_mark[envs] = w.dist_raced[self.ego[envs]]
+        self.prev_steer[envs] = 0.0
+        self.collisions[envs] = 0
+        w.compute_sensors(self.ego[envs])
 
     def _spawn_opponents(self, envs: np.ndarray, ego_s: np.ndarray) -> None:
         cpg = self.cars_per_group
@@ -381,7 +477,7 @@ class DrivingTask:
             self.track.table, self.track.length, w.group_start, st[:, car_model.X],
             st[:, car_model.Y], st[:, car_model.YAW], st[:, car_model.VX], w.s, w.t, w.piece,
             self.opponent_target_speed, self.opponent_lane, self.traffic_config, w.actions,
-            home_lane=self.opponent_home_lane,
+            home_lane=self.opponent_home_lane, learnt=self.learnt_cars,
         )  # fmt: skip
 
     def _outcome(self, steer: np.ndarray) -> StepResult:

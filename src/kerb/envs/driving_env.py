@@ -38,6 +38,12 @@ class DrivingEnv(gym.Env):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         self.config = TaskConfig.from_kwargs(**kwargs)
+        if self.config.learnt_cars > 1:
+            raise ValueError(
+                f"learnt_cars={self.config.learnt_cars}: one gymnasium env drives one car; "
+                "several learnt cars are a PettingZoo env (kerb.make_parallel) or a vector env "
+                "of learnt_cars sub-environments per track (kerb.make_vec)"
+            )
         self.render_mode = render_mode
         self.task = DrivingTask(self.config, num_envs=1)
         self.observation_space = observation_space(self.task)

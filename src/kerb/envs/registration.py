@@ -10,7 +10,18 @@ ENV_IDS: dict[str, dict[str, object]] = {
     "kerb/Traffic-v0": {"num_opponents": 5, "obs_keys": "traffic"},
     "kerb/LaneKeepingFlicker-v0": {"flicker_p": 0.5},
 }
-"""The envs on the embedded simulator (each also natively batched through ``kerb.make_vec``)."""
+"""The single-car envs on the embedded simulator (each also natively batched through
+``kerb.make_vec``)."""
+
+MANY_CAR_IDS: dict[str, dict[str, object]] = {
+    "kerb/MultiCar-v0": {"learnt_cars": 8, "obs_keys": "traffic", "start": "start_line"},
+}
+"""Envs with several learnt cars per track: a PettingZoo ``ParallelEnv`` through
+``kerb.make_parallel``, and a vector env of one sub-environment per car through
+``kerb.make_vec`` (for kerb's trainer); ``gymnasium.make`` says so."""
+
+PARALLEL_ENV_IDS = tuple(MANY_CAR_IDS)
+"""The ids ``kerb.make_parallel`` builds a PettingZoo ``ParallelEnv`` of."""
 
 SCR_ENV_ID = "kerb/TorcsSCR-v0"
 """The lane-keeping task over an SCR server (real TORCS or ``kerb serve``); one env, no
@@ -19,7 +30,7 @@ native vector env."""
 
 def register_envs() -> None:
     """Register every kerb env id with Gymnasium (idempotent)."""
-    for env_id, kwargs in ENV_IDS.items():
+    for env_id, kwargs in {**ENV_IDS, **MANY_CAR_IDS}.items():
         if env_id in gym.registry:
             continue
         gym.register(

@@ -20,6 +20,7 @@ TERMS: dict[str, str] = {
     "speed_limit": "minus the excess over the speed limit, -max(0, v - limit) / 100 km/h",
     "steer_change": "minus the absolute change of the steering command since the last step",
     "alive": "+1 on every step",
+    "stalled": "-1 on the step an episode ends for lack of progress (terminate_on_stall)",
 }
 
 DEFAULT_WEIGHTS: dict[str, float] = {

@@ -44,6 +44,7 @@ CLIENT_OPTIONS: tuple[str, ...] = (
     "backward_speed_kmh",
     "speed_limit_kmh",
     "terminate_on_collision",
+    "terminate_on_stall",
     "track_angles_deg",
 )
 """The :class:`~kerb.envs.core.TaskConfig` options this env takes; the others (track, start,
@@ -139,7 +140,9 @@ class TorcsSCREnv(gym.Env):
             ],
             dtype=np.float64,
         )
-        self._flags = np.array([cfg.terminate_off_track, cfg.terminate_on_collision])
+        self._flags = np.array(
+            [cfg.terminate_off_track, cfg.terminate_on_collision, cfg.terminate_on_stall]
+        )
         self._car = car_model.CarParams()
         self._rows = np.zeros((1, N_SENSORS))
         self._ego = np.zeros(1, dtype=np.int64)

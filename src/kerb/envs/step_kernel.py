@@ -25,6 +25,7 @@ _T_COLL = TERM_INDEX["collision"]
 _T_LIMIT = TERM_INDEX["speed_limit"]
 _T_STEER = TERM_INDEX["steer_change"]
 _T_ALIVE = TERM_INDEX["alive"]
+_T_STALL = TERM_INDEX["stalled"]
 
 
 @njit(cache=True)
@@ -52,7 +53,7 @@ def task_outcome(  # noqa: PLR0913
 
     ``limits``: speed limit [m/s] (inf: none), backward speed [m/s], min progress [m],
     no-progress steps, max steps, max laps (0: none). ``flags``: terminate off track,
-    terminate on collision.
+    terminate on collision, terminate on stall.
     """
     speed_limit, backward_mps, min_progress = limits[0], limits[1], limits[2]
     no_progress_steps, max_steps, max_laps = limits[3], limits[4], limits[5]
@@ -82,13 +83,15 @@ def task_outcome(  # noqa: PLR0913
         terms[g, _T_LIMIT] = -max(0.0, v - speed_limit) / V_REF_MPS
         terms[g, _T_STEER] = -abs(steer[g] - prev_steer[g])
         terms[g, _T_ALIVE] = 1.0
+        stalled = no_progress[g] >= no_progress_steps
+        terms[g, _T_STALL] = -1.0 if stalled and flags[2] else 0.0
         prev_steer[g] = steer[g]
         total = 0.0
         for k in range(weights.shape[0]):
             total += weights[k] * terms[g, k]
         reward[g] = total
-        term = back or (off and flags[0]) or (hit and flags[1])
-        trunc = steps[g] >= max_steps or no_progress[g] >= no_progress_steps
+        term = back or (off and flags[0]) or (hit and flags[1]) or (stalled and flags[2])
+        trunc = steps[g] >= max_steps or stalled
         if max_laps > 0 and best_laps[i] >= max_laps:
             trunc = True
         terminated[g] = term

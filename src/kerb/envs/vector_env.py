@@ -33,9 +33,17 @@ class DrivingVectorEnv(VectorEnv):
         self.num_envs = int(num_envs)
         self.config = TaskConfig.from_kwargs(**kwargs)
         k = self.config.tracks_at_once
-        if k > self.num_envs:
-            raise ValueError(f"tracks_at_once={k} needs at least as many envs, got {num_envs}")
-        sizes = [len(part) for part in np.array_split(np.arange(self.num_envs), k)]
+        cars = self.config.learnt_cars
+        if self.num_envs % cars:
+            raise ValueError(
+                f"num_envs={num_envs} must be a multiple of learnt_cars={cars} (every learnt "
+                "car is a sub-environment)"
+            )
+        if k * cars > self.num_envs:
+            raise ValueError(f"tracks_at_once={k} needs at least as many envs (groups of "
+                             f"{cars} learnt car(s)), got {num_envs}")  # fmt: skip
+        groups = self.num_envs // cars
+        sizes = [len(part) * cars for part in np.array_split(np.arange(groups), k)]
         self.tasks = [DrivingTask(self.config, num_envs=size) for size in sizes]
         """One task (and world) per procedural track driven at once."""
         self.task = self.tasks[0]
@@ -177,8 +185,9 @@ def make_vec(env_id: str, num_envs: int = 1, **kwargs: Any) -> DrivingVectorEnv:
 def env_spaces(env_id: str, **kwargs: Any) -> tuple[gym.Space, gym.Space]:
     """The (observation, action) spaces of one sub-environment of ``env_id`` with ``kwargs``:
     what an agent for that env is built for."""
-    # One sub-environment is enough to know the spaces (on one track, however many at once).
-    probe = make_vec(env_id, 1, **{**kwargs, "tracks_at_once": 1})
+    # One group is enough to know the spaces (on one track, however many at once).
+    cars = int({**gym.spec(env_id).kwargs, **kwargs}.get("learnt_cars", 1))
+    probe = make_vec(env_id, cars, **{**kwargs, "tracks_at_once": 1})
     try:
         return probe.single_observation_space, probe.single_action_space
     finally:

@@ -186,7 +186,7 @@ def typed_env_kwargs(
     keys = set(base_values) | set(user) | forced
     typed = {k: getattr(task, k) for k in sorted(keys)}
     try:
-        kerb.make_vec(env_id, max(1, task.tracks_at_once), **typed).close()
+        kerb.make_vec(env_id, max(1, task.tracks_at_once) * task.learnt_cars, **typed).close()
     except (TypeError, ValueError, TrackError) as err:
         raise ConfigError(f"env options of {env_id}: {err}") from None
     return typed, notes

@@ -27,6 +27,7 @@ from kerb.train.config import (
     env_spec_kwargs,
     read_run_config,
 )
+from kerb.train.evaluate_cars import evaluate_cars, is_many_car
 
 METRIC_KEYS = (
     "mean_return",
@@ -247,7 +248,9 @@ def evaluate(
     ``distance_km``, ``collisions``, ``collisions_per_km`` (None without net progress),
     ``collision_events``, ``collision_events_per_km`` (see :func:`summarize`) and the
     per-episode records under ``per_episode``. ``max_steps`` caps an episode's length (see
-    :func:`make_eval_env`).
+    :func:`make_eval_env`). An env with several learnt cars per track is driven once with the
+    policy at the wheel of every car (:func:`kerb.train.evaluate_cars.evaluate_cars`): the
+    metrics are over the cars, the records under ``per_car``.
     """
     info: dict[str, Any] = {}
     if isinstance(source, str | Path):
@@ -265,6 +268,13 @@ def evaluate(
     episodes = 1 if episodes is None else episodes
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if env is None and is_many_car(env_id, env_kwargs):
+        summary, records = evaluate_cars(
+            agent, env_id, env_kwargs, track, seed, max_laps,
+            max_steps or max(15000, max_laps * EVAL_STEPS_PER_LAP),
+        )  # fmt: skip
+        return {**summary, "env_id": env_id, "track": track, "episodes": 1, "seed": seed,
+                "max_laps": max_laps, **info, "per_car": records}  # fmt: skip
     own_env = env is None
     if env is None:
         env = make_eval_env(

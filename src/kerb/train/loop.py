@@ -56,6 +56,7 @@ from kerb.train.config import (
     write_run_config,
 )
 from kerb.train.evaluate import METRIC_KEYS, evaluate, make_eval_env
+from kerb.train.evaluate_cars import is_many_car
 from kerb.train.logger import Logger
 from kerb.train.write_errors import concerns, dir_identity, run_dir_gone, write_failure
 
@@ -584,7 +585,7 @@ class _Trainer:
         cfg = self.cfg
         assert self.eval_agent is not None
         self.eval_agent.load_state_dict(self.agent.state_dict())
-        if self.eval_env is None:
+        if self.eval_env is None and not is_many_car(cfg.env_id, cfg.env_options):
             self.eval_env = make_eval_env(
                 cfg.env_id,
                 env_kwargs=cfg.env_options,
@@ -600,6 +601,7 @@ class _Trainer:
             seed=cfg.seed,
             max_laps=cfg.eval_max_laps,
             env=self.eval_env,
+            env_kwargs=cfg.env_options,
         )
         scalars = {k: float(result[k]) for k in METRIC_KEYS}
         self.state.last_eval = scalars

@@ -481,11 +481,12 @@ def _opponent_actions_impl(
     y: np.ndarray, yaw: np.ndarray, speed: np.ndarray, s: np.ndarray, t: np.ndarray,
     piece: np.ndarray, target_speed: np.ndarray, lane: np.ndarray, home_lane: np.ndarray,
     lane_offsets: np.ndarray, out_actions: np.ndarray, params: np.ndarray,
-    gear_speeds: np.ndarray, egos: bool,
+    gear_speeds: np.ndarray, learnt: int, egos: bool,
 ) -> None:  # fmt: skip
     """Action rows ``out_actions[i] = [steer, accel, brake, gear, clutch]`` of every opponent
     (``egos`` False) or of every ego car (``egos`` True: the same driver at the wheel of the
-    ego car, for the traffic demonstrator).
+    ego cars, for the traffic demonstrator). The first ``learnt`` cars of each group are the
+    ego cars, the others the opponents.
 
     Arrays are (N,) over all cars: x, y [m], yaw [rad], speed [m/s forward], s [m], t [m, + left],
     piece (the track piece holding s; a wrong hint costs a binary search), target_speed [m/s],
@@ -517,8 +518,8 @@ def _opponent_actions_impl(
             shift = half_l * math.sin(psi) if math.cos(psi) > 0.0 else 0.0
             t_front[k] = t[k] + shift
             t_rear[k] = t[k] - shift
-        lo = g0 if egos else g0 + 1
-        hi = g0 + 1 if egos else g1
+        lo = g0 if egos else g0 + learnt
+        hi = g0 + learnt if egos else g1
         for i in range(lo, hi):
             _drive_one(
                 i, g0, g1, table, track_length, x, y, yaw, speed, s, t, t_front, t_rear, span,
@@ -549,8 +550,10 @@ def opponent_actions(
     out_actions: np.ndarray,
     home_lane: np.ndarray | None = None,
     parallel: bool | None = None,
+    learnt: int = 1,
 ) -> None:
-    """Fill the action rows (N, 5) ``[steer, accel, brake, gear, clutch]`` of every opponent.
+    """Fill the action rows (N, 5) ``[steer, accel, brake, gear, clutch]`` of every opponent
+    (the cars of each group after its first ``learnt``).
 
     The arrays are as in :func:`opponent_actions_serial` (the kernel), the driver settings come
     from ``config``. ``home_lane`` (N,) int64 is each car's preferred lane, to which it returns
@@ -565,7 +568,7 @@ def opponent_actions(
     kernel(
         table, float(track_length), group_start, x, y, yaw, speed, s, t, piece, target_speed,
         lane, home_lane, config.lane_offset_array, out_actions, config.driver_params,
-        config.gear_up_speeds, False,
+        config.gear_up_speeds, int(learnt), False,
     )  # fmt: skip
 
 
@@ -585,8 +588,10 @@ def ego_actions(
     config: TrafficConfig,
     out_actions: np.ndarray,
     home_lane: np.ndarray,
+    learnt: int = 1,
 ) -> None:
-    """Fill the action rows (N, 5) of every ego car (``group_start[g]``) with the scripted
+    """Fill the action rows (N, 5) of every ego car (the first ``learnt`` of each group) with the
+    scripted
     driver's: it follows, passes and returns to ``home_lane`` as an opponent does, towards its
     ``target_speed`` row. Arrays as in :func:`opponent_actions`; only the ego rows of ``lane``
     and ``out_actions`` change."""
@@ -595,7 +600,7 @@ def ego_actions(
     kernel(
         table, float(track_length), group_start, x, y, yaw, speed, s, t, piece, target_speed,
         lane, home_lane, config.lane_offset_array, out_actions, config.driver_params,
-        config.gear_up_speeds, True,
+        config.gear_up_speeds, int(learnt), True,
     )  # fmt: skip
 
 
