@@ -6,8 +6,10 @@ For each held-out track and seed: ``kerb drive --expert traffic --env kerb/Traff
 paper's P-controller (``--expert pcontroller``), which keeps its line and its speed whatever is
 ahead. Reported per drive and totalled per expert: laps, off-track, contacts
 (``collision_events``) per km, mean speed, overtakes and positions gained, and the share of
-steps with a time headway under 1 s. The target of the issue: every drive 3 laps, never off
-the road, no contact. Writes ``benchmarks/results/traffic_expert_seeds<a>-<b>.json``.
+steps with a time headway under 1 s; and each expert's mean speed on the empty road
+(``kerb/LaneKeeping-v0``, the same tracks), to which its speed in traffic is compared. The
+target of the issue: every drive 3 laps, never off the road, no contact. Writes
+``benchmarks/results/traffic_expert_seeds<a>-<b>.json``.
 
 Run: ``.venv/bin/python benchmarks/traffic_expert.py [--seeds 5]``.
 """
@@ -75,10 +77,20 @@ def main() -> None:
                 print(f"{expert} {track} seed {seed}: {d['laps']} laps, off {d['off_track']}, "
                       f"{d['collision_events']} contacts, {d['mean_speed_kmh']} km/h, "
                       f"{d['overtakes']} overtakes", flush=True)  # fmt: skip
+        alone = {
+            track: expert_drive(track, 3, SPEED_LIMIT_KMH, None, 0, expert=expert)[0][
+                "mean_speed_kmh"
+            ]
+            for track in held_out_tracks()
+        }
+        summary = totals(drives)
+        empty_mean = sum(alone.values()) / len(alone)
         experts[expert] = {
             "command": f"kerb drive --expert {expert} --env {ENV_ID} --track T --laps 3 "
             "--seed S --json",
-            "totals": totals(drives),
+            "totals": summary,
+            "empty_road_mean_speed_kmh": {t: round(v, 2) for t, v in alone.items()},
+            "speed_in_traffic_over_empty_road": round(summary["mean_speed_kmh"] / empty_mean, 4),
             "drives": drives,
         }
     result = {
