@@ -1,7 +1,9 @@
 # Tuned defaults of `kerb train --env kerb/Traffic-v0` (see LaneKeeping-v0.yaml for the
-# layout). Among 5 scripted opponents; no learnt policy drives here yet without contact
-# (issue 15): this is the traffic cell of `kerb reproduce paper`.
-recommended: ddac
+# layout). Among 5 scripted opponents whose target speeds are drawn in 60-80% of the 90 km/h
+# limit (54-72 km/h), the traffic target of issue 15. The recommended driver is DAgger from
+# the P-controller over the traffic observations (lane keeping's 29 values and the opponents
+# sensor); `ddac` is the traffic cell of `kerb reproduce paper`.
+recommended: dagger
 algos:
   ddac:
     steps: 450000
@@ -17,6 +19,7 @@ algos:
       pedal: true
       speed_limit_kmh: 90.0
       reward_weights: {speed_limit: 3.0}
+      opponent_speed_kmh: [54.0, 72.0]
     agent: {}
   ppo:
     # LaneKeeping's PPO default among 5 opponents (not tuned for traffic: a measurement of
@@ -35,6 +38,7 @@ algos:
       pedal: true
       speed_limit_kmh: 90.0
       reward_weights: {speed_limit: 3.0}
+      opponent_speed_kmh: [54.0, 72.0]
     agent:
       hidden: [32, 32]
       activation: relu
@@ -51,9 +55,16 @@ algos:
       new_track_every: 2000
       speed_limit_kmh: 90.0
       reward_weights: {speed_limit: 3.0}
+      opponent_speed_kmh: [54.0, 72.0]
     agent: {}
   dagger:
     steps: 160000
     train: {num_envs: 8, eval_every: 0, keep_best: false}
-    env: {track: random, new_track_every: 500, pedal: true, speed_limit_kmh: 90.0}
+    env:
+      track: random
+      new_track_every: 500
+      pedal: true
+      speed_limit_kmh: 90.0
+      opponent_speed_kmh: [54.0, 72.0]
     agent: {rounds: 8, round_steps: 20000}
+    evidence: benchmarks/results/traffic_driver_dagger_seeds0-4.json
