@@ -17,6 +17,7 @@ import numpy as np
 
 from kerb.agents.base import Agent
 from kerb.errors import ConfigError
+from kerb.sim.car import ACCEL_Y
 
 TRAIN_ONLY = ("new_track_every", "tracks_at_once")
 """Env options of training that an evaluation on a fixed track drops."""
@@ -62,6 +63,10 @@ def evaluate_cars(
         speed_sum = dict.fromkeys(names, 0.0)
         speed_max = dict.fromkeys(names, 0.0)
         pos_sum = dict.fromkeys(names, 0.0)
+        lateral_sum = dict.fromkeys(names, 0.0)
+        jerk_sum = dict.fromkeys(names, 0.0)
+        steer_prev: dict[str, float | None] = dict.fromkeys(names, None)
+        state = env.task.world.state
         total = dict.fromkeys(names, 0.0)
         events = dict.fromkeys(names, 0)
         touching = dict.fromkeys(names, False)
@@ -75,8 +80,13 @@ def evaluate_cars(
             live = list(env.agents)
             actions = agent.act(np.stack([obs[a] for a in live]), explore=False)
             obs, rewards, terms, truncs, infos = env.step(dict(zip(live, actions, strict=True)))
-            for a in live:
+            for a, action in zip(live, actions, strict=True):
                 info = infos[a]
+                steer = float(action[0])
+                if steer_prev[a] is not None:
+                    jerk_sum[a] += abs(steer - steer_prev[a])
+                steer_prev[a] = steer
+                lateral_sum[a] += abs(float(state[env.task.ego[env.agent_index[a]], ACCEL_Y]))
                 steps[a] += 1
                 total[a] += rewards[a]
                 speed_sum[a] += float(info["speed_kmh"])
@@ -106,13 +116,16 @@ def evaluate_cars(
             "mean_abs_track_pos": pos_sum[a] / max(steps[a], 1),
             "mean_speed_kmh": speed_sum[a] / max(steps[a], 1),
             "max_speed_kmh": speed_max[a],
-            "steer_jerk": 0.0,
-            "lateral_accel_mean": 0.0,
+            "steer_jerk": jerk_sum[a] / max(steps[a] - 1, 1),
+            "lateral_accel_mean": lateral_sum[a] / max(steps[a], 1),
             "distance_m": float(info.get("dist_raced_m", 0.0)),
             "collisions": int(info.get("collisions", 0)),
             "collision_events": events[a],
         })  # fmt: skip
     summary = summarize(records)
+    # Passing is counted against scripted opponents (TrafficTally), not among learnt cars.
+    summary["overtakes_per_lap"] = None
+    summary["positions_gained"] = None
     summary["cars"] = cars
     summary["cars_lapping"] = sum(r["laps"] >= max_laps and not r["off_track"] for r in records)
     return summary, records

@@ -321,9 +321,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.json:
         print_json(result)
     else:
+        many = "per_car" in result
+        runs = f"{result['cars']} cars together" if many else f"{result['episodes']} episode(s)"
         print(
             f"{result['env_id']} on {result['track']}, checkpoint step "
-            f"{result['checkpoint_step']:,}, {result['episodes']} episode(s):"
+            f"{result['checkpoint_step']:,}, {runs}:"
         )
         print(
             f"  mean return {result['mean_return']:.2f}, laps {result['laps_completed']}, "
@@ -335,6 +337,19 @@ def cmd_eval(args: argparse.Namespace) -> int:
             f"steer jerk {result['steer_jerk']:.4f}, "
             f"mean |lateral accel| {result['lateral_accel_mean']:.2f} m/s^2"
         )
+        if many or result["collision_events"] or result["overtakes_per_lap"]:
+            per_km = result["collision_events_per_km"]
+            line = (
+                f"  contacts {result['collision_events']} "
+                f"({'-' if per_km is None else f'{per_km:.3f}'} per km over "
+                f"{result['distance_km']:.2f} km)"
+            )
+            if not many:
+                line += (
+                    f", overtakes per lap {result['overtakes_per_lap'] or 0:.2f}, "
+                    f"positions gained {result['positions_gained']}"
+                )
+            print(line)
         print(f"  written to {out}")
     return 0
 
