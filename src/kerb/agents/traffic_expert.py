@@ -80,10 +80,11 @@ class TrafficExpert:
         home[ego] = self._home[ego]
         rows = self._scratch
         rows[:] = 0.0
-        traffic.ego_actions(
+        traffic.opponent_actions(
             task.track.table, task.track.length, w.group_start, st[:, car_model.X],
             st[:, car_model.Y], st[:, car_model.YAW], st[:, car_model.VX], w.s, w.t, w.piece,
-            target, lane, task.traffic_config, rows, home, learnt=task.learnt_cars,
+            target, lane, task.traffic_config, rows, home_lane=home, learnt=task.learnt_cars,
+            egos=True,
         )  # fmt: skip
         self._lane[ego] = lane[ego]
         return env_actions(task, rows[ego])

@@ -551,9 +551,13 @@ def opponent_actions(
     home_lane: np.ndarray | None = None,
     parallel: bool | None = None,
     learnt: int = 1,
+    egos: bool = False,
 ) -> None:
     """Fill the action rows (N, 5) ``[steer, accel, brake, gear, clutch]`` of every opponent
-    (the cars of each group after its first ``learnt``).
+    (the cars of each group after its first ``learnt``), or with ``egos`` of every ego car
+    instead (the first ``learnt``: the same driver at their wheel, towards their
+    ``target_speed`` rows, for the traffic demonstrator); the other rows of ``lane`` and
+    ``out_actions`` are left as they are.
 
     The arrays are as in :func:`opponent_actions_serial` (the kernel), the driver settings come
     from ``config``. ``home_lane`` (N,) int64 is each car's preferred lane, to which it returns
@@ -568,39 +572,7 @@ def opponent_actions(
     kernel(
         table, float(track_length), group_start, x, y, yaw, speed, s, t, piece, target_speed,
         lane, home_lane, config.lane_offset_array, out_actions, config.driver_params,
-        config.gear_up_speeds, int(learnt), False,
-    )  # fmt: skip
-
-
-def ego_actions(
-    table: np.ndarray,
-    track_length: float,
-    group_start: np.ndarray,
-    x: np.ndarray,
-    y: np.ndarray,
-    yaw: np.ndarray,
-    speed: np.ndarray,
-    s: np.ndarray,
-    t: np.ndarray,
-    piece: np.ndarray,
-    target_speed: np.ndarray,
-    lane: np.ndarray,
-    config: TrafficConfig,
-    out_actions: np.ndarray,
-    home_lane: np.ndarray,
-    learnt: int = 1,
-) -> None:
-    """Fill the action rows (N, 5) of every ego car (the first ``learnt`` of each group) with the
-    scripted
-    driver's: it follows, passes and returns to ``home_lane`` as an opponent does, towards its
-    ``target_speed`` row. Arrays as in :func:`opponent_actions`; only the ego rows of ``lane``
-    and ``out_actions`` change."""
-    parallel = x.shape[0] >= PARALLEL_MIN_CARS
-    kernel = opponent_actions_parallel if parallel else opponent_actions_serial
-    kernel(
-        table, float(track_length), group_start, x, y, yaw, speed, s, t, piece, target_speed,
-        lane, home_lane, config.lane_offset_array, out_actions, config.driver_params,
-        config.gear_up_speeds, int(learnt), True,
+        config.gear_up_speeds, int(learnt), bool(egos),
     )  # fmt: skip
 
 
