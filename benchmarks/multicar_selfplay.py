@@ -14,18 +14,15 @@ Run: ``.venv/bin/python benchmarks/multicar_selfplay.py [--seeds 5]``.
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 from pathlib import Path
 from typing import Any
 
-from ppo_time_to_drive import kerb_cli
+from ppo_time_to_drive import eval_held_out, kerb_cli, write_result
 
 from kerb.apps.protocol import held_out_tracks
 from kerb.apps.provenance import Timer, finish, provenance
-from kerb.fileio import atomic_write_text
 
-RESULTS = Path(__file__).resolve().parent / "results"
 ENV_ID = "kerb/MultiCar-v0"
 KEYS = (
     "cars", "cars_lapping", "laps_completed", "off_track_rate", "mean_speed_kmh",
@@ -39,10 +36,7 @@ def one_seed(seed: int, root: Path) -> dict[str, Any]:
     with Timer() as wall:
         summary = kerb_cli("train", "--env", ENV_ID, "--out", str(out), "--seed", str(seed),
                            "--no-progress", "--json")  # fmt: skip
-    evals = {}
-    for track in held_out_tracks():
-        ev = kerb_cli("eval", str(out), "--track", track, "--json")
-        evals[track] = {k: ev[k] for k in KEYS}
+    evals = eval_held_out(out, KEYS)
     return {
         "seed": seed,
         "command": f"kerb train --env {ENV_ID} --out DIR --seed {seed}",
@@ -89,9 +83,7 @@ def main() -> None:
         "runs": runs,
         "provenance": finish(prov),
     }
-    name = f"multicar_selfplay_seeds0-{args.seeds - 1}.json"
-    atomic_write_text(RESULTS / name, json.dumps(result, indent=2))
-    print(f"wrote {RESULTS / name}")
+    write_result(f"multicar_selfplay_seeds0-{args.seeds - 1}.json", result)
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ import os
 import subprocess
 import sys
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -44,24 +45,40 @@ def kerb_cli(*args: str) -> dict[str, Any]:
     return json.loads(proc.stdout)
 
 
+def eval_held_out(run_dir: Path, keys: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """``kerb eval RUN_DIR --track T --json`` on every held-out track: the ``keys`` of each."""
+    evals = {}
+    for track in held_out_tracks():
+        ev = kerb_cli("eval", str(run_dir), "--track", track, "--json")
+        evals[track] = {k: ev[k] for k in keys}
+    return evals
+
+
+def write_result(name: str, result: dict[str, Any]) -> Path:
+    """Write ``result`` to ``benchmarks/results/NAME`` atomically and say where."""
+    path = RESULTS / name
+    atomic_write_text(path, json.dumps(result, indent=2))
+    print(f"wrote {path}")
+    return path
+
+
+EVAL_KEYS = (
+    "laps_mean",
+    "off_track_rate",
+    "mean_speed_kmh",
+    "max_speed_kmh",
+    "checkpoint_step",
+    "collision_events",
+    "collision_events_per_km",
+)
+
+
 def one_seed(env_id: str, seed: int, root: Path) -> dict[str, Any]:
     out = root / f"seed{seed}"
     with Timer() as wall:
         summary = kerb_cli("train", "--algo", "ppo", "--env", env_id, "--out", str(out),
                         "--seed", str(seed), "--no-progress", "--json")  # fmt: skip
-    evals = {}
-    for track in held_out_tracks():
-        ev = kerb_cli("eval", str(out), "--track", track, "--json")
-        keys = (
-            "laps_mean",
-            "off_track_rate",
-            "mean_speed_kmh",
-            "max_speed_kmh",
-            "checkpoint_step",
-            "collision_events",
-            "collision_events_per_km",
-        )
-        evals[track] = {k: ev[k] for k in keys}
+    evals = eval_held_out(out, EVAL_KEYS)
     drives = all(e["laps_mean"] >= 3 and e["off_track_rate"] == 0 for e in evals.values())
     fast = all(e["mean_speed_kmh"] >= 80.0 for e in evals.values())
     return {
@@ -114,9 +131,8 @@ def main() -> None:
         "quiet": quiet,
         "provenance": finish(prov),
     }
-    name = f"ppo_time_to_drive_{args.env.split('/')[-1]}_seeds0-{args.seeds - 1}.json"
-    atomic_write_text(RESULTS / name, json.dumps(result, indent=2))
-    print(f"wrote {RESULTS / name}")
+    env_name = args.env.split("/")[-1]
+    write_result(f"ppo_time_to_drive_{env_name}_seeds0-{args.seeds - 1}.json", result)
 
 
 if __name__ == "__main__":

@@ -17,20 +17,17 @@ Run: ``.venv/bin/python benchmarks/traffic_driver.py [--seeds 5]``.
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 from pathlib import Path
 from typing import Any
 
-from ppo_time_to_drive import kerb_cli
+from ppo_time_to_drive import eval_held_out, kerb_cli, write_result
 
 from kerb.apps import defaults
 from kerb.apps.protocol import held_out_tracks
 from kerb.apps.provenance import Timer, finish, provenance
-from kerb.fileio import atomic_write_text
 from kerb.train.evaluate import evaluate
 
-RESULTS = Path(__file__).resolve().parent / "results"
 ENV_ID = "kerb/Traffic-v0"
 KEYS = (
     "laps_mean", "off_track_rate", "mean_speed_kmh", "max_speed_kmh", "distance_km",
@@ -44,10 +41,9 @@ def one_seed(seed: int, root: Path) -> dict[str, Any]:
     with Timer() as wall:
         summary = kerb_cli("train", "--env", ENV_ID, "--out", str(out), "--seed", str(seed),
                            "--no-progress", "--json")  # fmt: skip
-    traffic, empty = {}, {}
-    for track in held_out_tracks():
-        ev = kerb_cli("eval", str(out), "--track", track, "--json")
-        traffic[track] = {k: ev[k] for k in KEYS}
+    traffic = eval_held_out(out, KEYS)
+    empty = {}
+    for track in traffic:
         alone = evaluate(out, track=track, checkpoint="auto",
                          env_kwargs={**_env_options(out), "num_opponents": 0})  # fmt: skip
         empty[track] = {k: alone[k] for k in ("laps_mean", "off_track_rate", "mean_speed_kmh")}
@@ -117,9 +113,7 @@ def main() -> None:
         "runs": runs,
         "provenance": finish(prov),
     }
-    name = f"traffic_driver_{algo}_seeds0-{args.seeds - 1}.json"
-    atomic_write_text(RESULTS / name, json.dumps(result, indent=2))
-    print(f"wrote {RESULTS / name}")
+    write_result(f"traffic_driver_{algo}_seeds0-{args.seeds - 1}.json", result)
 
 
 if __name__ == "__main__":

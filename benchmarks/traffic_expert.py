@@ -17,16 +17,14 @@ Run: ``.venv/bin/python benchmarks/traffic_expert.py [--seeds 5]``.
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
 from typing import Any
+
+from ppo_time_to_drive import write_result
 
 from kerb.apps.protocol import held_out_tracks
 from kerb.apps.provenance import finish, provenance
-from kerb.fileio import atomic_write_text
 from kerb.train.rollout import expert_drive
 
-RESULTS = Path(__file__).resolve().parent / "results"
 ENV_ID = "kerb/Traffic-v0"
 SPEED_LIMIT_KMH = 90.0
 
@@ -103,9 +101,7 @@ def main() -> None:
         "experts": experts,
         "provenance": finish(prov),
     }
-    name = f"traffic_expert_seeds0-{args.seeds - 1}.json"
-    atomic_write_text(RESULTS / name, json.dumps(result, indent=2))
-    print(f"wrote {RESULTS / name}")
+    write_result(f"traffic_expert_seeds0-{args.seeds - 1}.json", result)
 
 
 if __name__ == "__main__":
