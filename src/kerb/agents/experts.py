@@ -33,10 +33,17 @@ class PControllerConfig:
     """Distance kept to the road edge straight ahead when planning the speed [m]."""
     min_speed_kmh: float = 40.0
     """Target speed floor on the tightest bends [km/h]."""
+    track_pos_target: float = 0.0
+    """The trackPos the controller steers to: 0 the centre line, +-0.5 lanes a quarter of the
+    road's width either side of it (+ to the left)."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.speed_limit_kmh) and self.speed_limit_kmh > 0):
             raise ValueError(f"speed_limit_kmh must be > 0, got {self.speed_limit_kmh}")
+        if not (math.isfinite(self.track_pos_target) and abs(self.track_pos_target) < 1.0):
+            raise ValueError(
+                f"track_pos_target must be in (-1, 1) (on the road), got {self.track_pos_target}"
+            )
 
 
 class PController:
@@ -71,7 +78,7 @@ class PController:
         rows = np.atleast_2d(np.asarray(sensors, dtype=np.float64))
         cfg = self.config
         angle = rows[:, COL["angle"]]
-        pos = rows[:, COL["trackPos"]]
+        pos = rows[:, COL["trackPos"]] - cfg.track_pos_target
         speed = rows[:, COL["speedX"]]
         steer = np.clip((cfg.k_angle * angle - cfg.k_track_pos * pos) / STEER_LOCK_RAD, -1, 1)
         err = self.target_speed_kmh(rows) - speed

@@ -4,6 +4,8 @@
 * ``kerb torcs install``: build the bridge (fetching the headers if needed) and install it.
 * ``kerb torcs run --track g-track-1 [--port 3001] [--laps L]``: run TORCS headless with the
   bridge until the race ends or Ctrl-C; SCR clients connect to the printed port(s).
+* ``kerb torcs race RUN_DIR [--opponents 4] [--laps 3]``: a trained run's policy races among
+  slower P-controller SCR cars in real TORCS (:mod:`kerb.train.torcs_race`).
 """
 
 from __future__ import annotations
@@ -183,6 +185,41 @@ def cmd_torcs_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_torcs_race(args: argparse.Namespace) -> int:
+    from kerb.train.torcs_race import TorcsRaceConfig, race_in_torcs
+
+    try:
+        cfg = TorcsRaceConfig(
+            track=args.track,
+            laps=args.laps,
+            opponents=args.opponents,
+            opponent_speed_share=tuple(args.opponent_speed),
+            seed=args.seed,
+            port=args.port,
+            wall_limit_s=args.wall_limit,
+        )
+        report = race_in_torcs(args.run_dir, cfg, checkpoint=args.checkpoint)
+    except (bridge.TorcsError, ValueError) as err:
+        return _fail(err)
+    if args.json:
+        print_json(report)
+        return 0
+    print(
+        f"kerb torcs race: {report['algo']} policy of {report['run_dir']} on {report['track']} "
+        f"among {report['opponents']} P-controller(s): {report['end']} in {report['wall_s']} s"
+    )
+    for car in report["cars"]:
+        limit = f", limit {car['speed_limit_kmh']} km/h" if "speed_limit_kmh" in car else ""
+        print(
+            f"  {car['name']}: {car['laps']} lap(s) {car['lap_times_s']}, "
+            f"{car['mean_speed_kmh']} km/h{limit}, damage {car['damage']:g} "
+            f"({car['contacts']} contact(s)), {car['off_track_steps']} step(s) off the road, "
+            f"position {car['race_pos_start']} -> {car['race_pos_end']}"
+            + (f", error: {car['error']}" if car["error"] else "")
+        )
+    return 0
+
+
 def add_torcs_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add ``torcs`` and its subcommands to the ``kerb`` command's subparsers."""
     torcs = sub.add_parser("torcs", help="real TORCS headless with the SCR bridge")
@@ -226,4 +263,26 @@ def add_torcs_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
     run.add_argument("--verbose", action="store_true", help="the bridge logs identifications")
     run.add_argument("--json", action="store_true")
     run.set_defaults(func=cmd_torcs_run)
+
+    race = tsub.add_parser(
+        "race", help="a trained policy races among slower P-controller cars in real TORCS"
+    )
+    race.add_argument("run_dir", type=Path, help="a kerb train run directory")
+    race.add_argument("--checkpoint", default="latest", help="latest, best or a step")
+    race.add_argument("--track", default="g-track-1", help="an installed TORCS track")
+    race.add_argument("--laps", type=int, default=3, help="laps the learnt car drives")
+    race.add_argument("--opponents", type=int, default=4, help="P-controller cars ahead of it")
+    race.add_argument(
+        "--opponent-speed",
+        type=float,
+        nargs=2,
+        default=(0.6, 0.8),
+        metavar=("LOW", "HIGH"),
+        help="range of the opponents' speed limits, shares of the policy's limit",
+    )
+    race.add_argument("--seed", type=int, default=0, help="seeds the opponents' speeds")
+    race.add_argument("--port", type=int, default=bridge.DEFAULT_PORT, help="UDP port of car 0")
+    race.add_argument("--wall-limit", type=float, default=900.0, help="stop after S s of wall time")
+    race.add_argument("--json", action="store_true")
+    race.set_defaults(func=cmd_torcs_race)
     return torcs
