@@ -124,3 +124,25 @@ def test_dagger_binds_the_traffic_expert_to_a_vector_env() -> None:
     two = kerb.make_vec("kerb/Traffic-v0", 4, track="random", tracks_at_once=2)
     with pytest.raises(ConfigError, match="tracks_at_once=1"):
         expert_source("traffic", two)
+
+
+def test_the_follower_keeps_its_lane_and_queues_instead_of_passing() -> None:
+    """``follower`` is the traffic driver that never changes lane: among the 5 slower
+    opponents of kerb/Traffic-v0 on ``test`` it laps without contact and passes nobody."""
+    summary, _ = expert_drive(
+        "test", laps=1, speed_limit_kmh=90.0, render=None, expert="follower",
+        env_id="kerb/Traffic-v0",
+    )  # fmt: skip
+    assert summary["laps"] == 1 and not summary["off_track"]
+    assert summary["collision_events"] == 0
+    assert summary["overtakes"] == 0
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [({"lanes": ()}, "lanes"), ({"lanes": (1.0,)}, "lanes"), ({"lanes": (0.0,), "home_lane": 1},
+     "home_lane")],
+)  # fmt: skip
+def test_bad_lanes_are_named(kwargs: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        TrafficExpertConfig(**kwargs)

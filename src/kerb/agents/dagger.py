@@ -39,9 +39,10 @@ from kerb.agents.imitation import (
 from kerb.errors import ConfigError
 from kerb.nets.mlp import mlp_actor
 
-EXPERTS = ("pcontroller", "traffic")
-"""Demonstrators ``--expert`` accepts: the paper's P-controller (SCR sensors) and the traffic
-driver (:class:`kerb.agents.traffic_expert.TrafficExpert`: privileged simulator state)."""
+EXPERTS = ("pcontroller", "traffic", "follower")
+"""Demonstrators ``--expert`` accepts: the paper's P-controller (SCR sensors), the traffic
+driver (:class:`kerb.agents.traffic_expert.TrafficExpert`: privileged simulator state) and
+the traffic driver kept in its lane (``follower``: it follows, never passes)."""
 SCHEDULES = ("linear", "exponential", "expert")
 
 
@@ -133,11 +134,11 @@ def expert_source(name: str, venv: object) -> Callable[[], np.ndarray]:
     task_config = venv.task.config
     limit = task_config.speed_limit_kmh
     limit = limit if limit and math.isfinite(limit) else DEFAULT_SPEED_LIMIT_KMH
-    if name == "traffic":
+    if name in ("traffic", "follower"):
         if len(venv.tasks) != 1:
-            raise ConfigError("the traffic expert drives a vector env over one track: set "
+            raise ConfigError(f"the {name} expert drives a vector env over one track: set "
                               "env.tracks_at_once=1")  # fmt: skip
-        driver = TrafficExpert(TrafficExpertConfig(speed_limit_kmh=limit))
+        driver = TrafficExpert(TrafficExpertConfig.named(name, limit))
         return lambda: driver.act(venv.task)
     expert = PController(
         PControllerConfig(speed_limit_kmh=limit), track_angles_deg=task_config.track_angles_deg

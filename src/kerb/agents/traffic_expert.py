@@ -9,6 +9,7 @@ teacher for the embedded simulator, not an SCR client.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -29,14 +30,35 @@ class TrafficExpertConfig:
     """Share of the limit the driver aims at on a free road (its speed loop overshoots a
     little on the way up)."""
     home_lane: int = -1
-    """Lane it returns to after passing (an index into the task's lane offsets); -1: the lane
-    nearest to where it starts."""
+    """Lane it returns to after passing (an index into its lanes); -1: the lane nearest to
+    where it starts."""
+    lanes: tuple[float, ...] | None = None
+    """Lane centres it drives in, fractions of the half width (+ left); None: the task's lanes
+    (those of its scripted opponents). ``(0.0,)`` keeps it on the centre line."""
+    overtake: bool | None = None
+    """Whether it passes slower cars; None: as the task's opponents do."""
+
+    @classmethod
+    def named(cls, name: str, speed_limit_kmh: float) -> TrafficExpertConfig:
+        """The ``traffic`` demonstrator (it passes as the task's opponents do) or the
+        ``follower`` (the same driver kept in its lane: it follows, never passes)."""
+        if name not in ("traffic", "follower"):
+            raise ValueError(f"unknown traffic demonstrator {name!r}; traffic or follower")
+        return cls(speed_limit_kmh=speed_limit_kmh, overtake=None if name == "traffic" else False)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.speed_limit_kmh) and self.speed_limit_kmh > 0):
             raise ValueError(f"speed_limit_kmh must be > 0, got {self.speed_limit_kmh}")
         if not 0.0 < self.speed_share <= 1.0:
             raise ValueError(f"speed_share must be in (0, 1], got {self.speed_share}")
+        if self.lanes is not None and (
+            not self.lanes or any(not -1.0 < f < 1.0 for f in self.lanes)
+        ):
+            raise ValueError(f"lanes must be fractions in (-1, 1), got {self.lanes}")
+        if self.lanes is not None and self.home_lane >= len(self.lanes):
+            raise ValueError(
+                f"home_lane {self.home_lane} is not one of the {len(self.lanes)} lanes"
+            )
 
 
 class TrafficExpert:
@@ -47,6 +69,20 @@ class TrafficExpert:
         self._lane: np.ndarray | None = None
         self._home: np.ndarray | None = None
         self._scratch: np.ndarray | None = None
+        self._traffic: tuple[object, traffic.TrafficConfig] | None = None
+
+    def traffic_config(self, task: DrivingTask) -> traffic.TrafficConfig:
+        """The driver settings it drives with: the task's, with its own lanes and passing."""
+        cfg = self.config
+        if self._traffic is None or self._traffic[0] is not task.traffic_config:
+            changes: dict[str, object] = {}
+            if cfg.lanes is not None:
+                changes["lane_offsets"] = tuple(cfg.lanes)
+            if cfg.overtake is not None:
+                changes["overtake"] = cfg.overtake
+            own = dataclasses.replace(task.traffic_config, **changes)
+            self._traffic = (task.traffic_config, own)
+        return self._traffic[1]
 
     def reset(self, task: DrivingTask, envs: np.ndarray | None = None) -> None:
         """Forget the lanes of ``envs`` (default: all): after an episode starts they drive in
@@ -83,7 +119,7 @@ class TrafficExpert:
         traffic.opponent_actions(
             task.track.table, task.track.length, w.group_start, st[:, car_model.X],
             st[:, car_model.Y], st[:, car_model.YAW], st[:, car_model.VX], w.s, w.t, w.piece,
-            target, lane, task.traffic_config, rows, home_lane=home, learnt=task.learnt_cars,
+            target, lane, self.traffic_config(task), rows, home_lane=home, learnt=task.learnt_cars,
             egos=True,
         )  # fmt: skip
         self._lane[ego] = lane[ego]
@@ -91,7 +127,7 @@ class TrafficExpert:
 
     def _nearest_lane(self, task: DrivingTask, cars: np.ndarray) -> np.ndarray:
         """Index of the lane centre nearest to each car's lateral offset."""
-        offsets = task.traffic_config.lane_offset_array
+        offsets = self.traffic_config(task).lane_offset_array
         half = 0.5 * task.track.width_at(task.world.s[cars] % task.track.length)
         centres = offsets[None, :] * half[:, None]
         return np.argmin(np.abs(centres - task.world.t[cars][:, None]), axis=1).astype(np.int64)

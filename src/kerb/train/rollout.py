@@ -194,9 +194,10 @@ def drive(
     )
 
 
-EXPERTS = ("pcontroller", "traffic")
+EXPERTS = ("pcontroller", "traffic", "follower")
 """The demonstrators ``kerb drive --expert`` drives: the paper's P-controller (SCR sensors
-only) and the traffic driver (:class:`kerb.agents.traffic_expert.TrafficExpert`, privileged)."""
+only), the traffic driver (:class:`kerb.agents.traffic_expert.TrafficExpert`, privileged) and
+the traffic driver kept in its lane (``follower``: it follows, never passes)."""
 
 OPPONENT_SPEED_SHARE = (0.6, 0.8)
 """Opponents' target speeds in a drive, as shares of the speed limit (the traffic target)."""
@@ -241,8 +242,8 @@ def expert_drive(
             "speed_limit_kmh": speed_limit_kmh,
         },
     )
-    if expert == "traffic":
-        driver = TrafficExpert(TrafficExpertConfig(speed_limit_kmh=speed_limit_kmh))
+    if expert in ("traffic", "follower"):
+        driver = TrafficExpert(TrafficExpertConfig.named(expert, speed_limit_kmh))
         driver.reset(env.task)
 
         def controller(_obs: np.ndarray, e: DrivingEnv) -> np.ndarray:

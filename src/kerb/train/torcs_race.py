@@ -1,18 +1,19 @@
-"""A learnt driver among slower SCR cars in real TORCS (``kerb torcs race``).
+"""kerb's car among slower SCR cars in real TORCS (``kerb torcs race``).
 
-One headless TORCS race (:class:`kerb.torcs.bridge.HeadlessRace`) with ``1 + opponents`` SCR
-cars. The learnt car starts last on the grid and is driven by a trained run's policy through
-``kerb/TorcsSCR-v0`` with the run's observations and action layout; each opponent is the
-P-controller demonstrator in its own thread, holding a lane a quarter of the road's width left
-or right of the centre line (the side its grid slot is on) at a speed limit drawn uniformly in
-``opponent_speed_share`` of the run's limit. The P-controllers do not follow one another, so the
-draws are sorted: a car further up the grid is never slower than one behind it, and no
-opponent catches another.
+One headless TORCS race (:class:`kerb.torcs.bridge.HeadlessRace`) with one SCR car per
+opponent and kerb's car, which starts last on the grid. A trained run's policy (``--policy
+DIR``) drives kerb's car through ``kerb/TorcsSCR-v0`` with the run's observations and action
+layout; without one, the P-controller demonstrator does, at the full limit. Each opponent
+(``pcontroller``) is the P-controller in its own thread, holding a lane a quarter of the road's
+width left or right of the centre line (the side its grid slot is on) at a speed limit drawn
+uniformly in ``opponent_speed_share`` of kerb's car's limit. The P-controllers do not follow
+one another, so the draws are sorted: a car further up the grid is never slower than one
+behind it, and no opponent catches another.
 
 TORCS steps in lockstep (it waits for every car's answer), so the race is the same whatever the
 machine's load. Per car the report gives laps, lap times, off-track steps, TORCS's ``damage``
-at the end and the number of its increases (contacts), mean speed and race positions; for the
-learnt car also the closest opponent seen (the SCR opponents sensor) and overtakes (drops of
+at the end and the number of its increases (contacts), mean speed and race positions; for
+kerb's car also the closest opponent seen (the SCR opponents sensor) and overtakes (drops of
 ``racePos``).
 """
 
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -44,16 +46,44 @@ IDLE_EXIT_S = 30.0
 """TORCS quits by itself this long after the last client datagram (no orphan race)."""
 
 
+OPPONENT_DRIVERS = ("pcontroller",)
+"""Opponents ``kerb torcs race`` can field: the P-controller as an SCR client in a lane."""
+DT_S = 0.02
+"""Simulated time per SCR step [s]."""
+
+
+def parse_opponents(text: str) -> tuple[str, ...]:
+    """``--opponents``: comma-separated drivers, each ``NAME`` or ``NAME:COUNT``
+    (``pcontroller:4`` is four P-controllers); ValueError naming a bad item."""
+    out: list[str] = []
+    for item in filter(None, (part.strip() for part in text.split(","))):
+        name, _, count = item.partition(":")
+        if name not in OPPONENT_DRIVERS:
+            raise ValueError(
+                f"unknown opponent {name!r}; opponents: {', '.join(OPPONENT_DRIVERS)} "
+                "(TORCS's own robots are not fielded yet)"
+            )
+        try:
+            k = int(count) if count else 1
+        except ValueError:
+            raise ValueError(f"bad opponent count in {item!r}: write NAME:COUNT") from None
+        if k < 0:
+            raise ValueError(f"bad opponent count in {item!r}: it must be >= 0")
+        out += [name] * k
+    return tuple(out)
+
+
 @dataclass(frozen=True)
 class TorcsRaceConfig:
     """What ``kerb torcs race`` runs."""
 
     track: str = "g-track-1"
     laps: int = 3
-    """Laps the learnt car drives; the TORCS race is one lap longer so it never ends first."""
-    opponents: int = 4
+    """Laps kerb's car drives; the TORCS race is one lap longer so it never ends first."""
+    opponents: tuple[str, ...] = ("pcontroller",) * 4
+    """The opponents' drivers, car 0 (the front of the grid) first."""
     opponent_speed_share: tuple[float, float] = (0.6, 0.8)
-    """Range of the opponents' speed limits, as shares of the learnt car's limit."""
+    """Range of the opponents' speed limits, as shares of kerb's car's limit."""
     seed: int = 0
     """Seeds the opponents' speed draws."""
     port: int = bridge.DEFAULT_PORT
@@ -64,8 +94,14 @@ class TorcsRaceConfig:
     def __post_init__(self) -> None:
         if self.laps < 1:
             raise ValueError(f"laps must be >= 1, got {self.laps}")
-        if not 0 <= self.opponents <= bridge.MAX_CARS - 1:
-            raise ValueError(f"opponents must be in 0..{bridge.MAX_CARS - 1}, got {self.opponents}")
+        if len(self.opponents) > bridge.MAX_CARS - 1:
+            raise ValueError(
+                f"at most {bridge.MAX_CARS - 1} opponents (the bridge has {bridge.MAX_CARS} "
+                f"cars), got {len(self.opponents)}"
+            )
+        bad = [o for o in self.opponents if o not in OPPONENT_DRIVERS]
+        if bad:
+            raise ValueError(f"unknown opponent(s) {bad}; opponents: {', '.join(OPPONENT_DRIVERS)}")
         low, high = self.opponent_speed_share
         if not 0.0 < low <= high <= 1.5:
             raise ValueError(
@@ -80,7 +116,7 @@ class TorcsRaceConfig:
 class CarLog:
     """What one car's sensors said, step by step."""
 
-    name: str
+    driver: str
     lap_times_s: list[float] = field(default_factory=list)
     speeds: list[float] = field(default_factory=list)
     off_track_steps: int = 0
@@ -118,9 +154,12 @@ class CarLog:
     def summary(self) -> dict[str, Any]:
         drops = np.diff(self.race_pos) if len(self.race_pos) > 1 else np.zeros(0)
         return {
-            "name": self.name,
+            "driver": self.driver,
+            "position": self.race_pos[-1] if self.race_pos else None,
             "laps": len(self.lap_times_s),
             "lap_times_s": self.lap_times_s,
+            "best_lap_s": min(self.lap_times_s) if self.lap_times_s else None,
+            "off_track_s": round(self.off_track_steps * DT_S, 2),
             "off_track_steps": self.off_track_steps,
             "damage": self.damage,
             "contacts": self.contacts,
@@ -162,7 +201,8 @@ def opponent_limits_kmh(cfg: TorcsRaceConfig, limit_kmh: float) -> list[float]:
     """The opponents' speed limits [km/h], car 0 (the front of the grid) first: uniform draws
     in ``opponent_speed_share`` of ``limit_kmh``, sorted from fast to slow."""
     low, high = cfg.opponent_speed_share
-    draws = np.random.default_rng(cfg.seed).uniform(low, high, size=cfg.opponents) * limit_kmh
+    n = len(cfg.opponents)
+    draws = np.random.default_rng(cfg.seed).uniform(low, high, size=n) * limit_kmh
     return [round(float(v), 2) for v in sorted(draws, reverse=True)]
 
 
@@ -196,11 +236,15 @@ def _drive_opponent(port: int, limit_kmh: float, log: CarLog, stop: threading.Ev
         env.close()
 
 
-def race_in_torcs(
-    run_dir: str | Path, cfg: TorcsRaceConfig, checkpoint: str | int = "latest"
-) -> dict[str, Any]:
-    """Race a trained run's policy among ``cfg.opponents`` P-controllers in real TORCS (see the
-    module docstring); the report as a JSON-ready dict."""
+Act = Callable[[np.ndarray, Any], np.ndarray]
+"""kerb's car's driver: (observation, the TorcsSCR env) -> action."""
+
+
+def _policy_driver(
+    run_dir: str | Path, checkpoint: str | int, laps: int
+) -> tuple[Act, dict[str, Any], str, dict[str, Any]]:
+    """A run's policy: its act, the TorcsSCR options of its observations and actions, the
+    driver's name and what the report says of the run."""
     agent, train_cfg = load_agent(run_dir, checkpoint)
     if agent.discrete:
         raise ConfigError(
@@ -208,25 +252,53 @@ def race_in_torcs(
         )
     trained = {**env_spec_kwargs(train_cfg.env_id), **train_cfg.env_options}
     options = {k: v for k, v in trained.items() if k in CLIENT_OPTIONS}
-    options.update(max_laps=cfg.laps, max_steps=cfg.laps * EVAL_STEPS_PER_LAP)
-    env = _scr_env(cfg.port + cfg.opponents, **options)  # no socket until reset()
+    options.update(max_laps=laps, max_steps=laps * EVAL_STEPS_PER_LAP)
+    env = _scr_env(bridge.DEFAULT_PORT, **options)  # no socket: only its spaces are read
     try:
         check_observations(agent, env, SCR_ENV_ID)
-    except ConfigError:
+    finally:
         env.close()
-        raise
+    start = getattr(agent, "start_episodes", None)
+    if start is not None:
+        start(np.ones(1, dtype=np.bool_))
+
+    def act(obs: np.ndarray, _env: Any) -> np.ndarray:
+        return agent.act(np.asarray(obs, dtype=np.float32)[None], explore=False)[0]
+
+    about = {"policy": str(run_dir), "checkpoint": checkpoint, "algo": train_cfg.algo,
+             "env_id": train_cfg.env_id}  # fmt: skip
+    return act, options, f"policy {run_dir} ({train_cfg.algo})", about
+
+
+def _pcontroller_driver(laps: int) -> tuple[Act, dict[str, Any], str, dict[str, Any]]:
+    """The P-controller demonstrator at the full limit on the centre line."""
+    pc = PController(PControllerConfig(speed_limit_kmh=DEFAULT_SPEED_LIMIT_KMH))
+    options = {"max_laps": laps, "max_steps": laps * EVAL_STEPS_PER_LAP,
+               "speed_limit_kmh": DEFAULT_SPEED_LIMIT_KMH}  # fmt: skip
+
+    def act(_obs: np.ndarray, env: Any) -> np.ndarray:
+        return pc.act(env.scr_sensors()).astype(np.float32)
+
+    return act, options, "pcontroller", {"policy": None}
+
+
+def race_in_torcs(
+    cfg: TorcsRaceConfig, run_dir: str | Path | None = None, checkpoint: str | int = "auto"
+) -> dict[str, Any]:
+    """Race kerb's car (a run's policy, or the P-controller without ``run_dir``) among
+    ``cfg.opponents`` in real TORCS (see the module docstring); the report as a JSON-ready
+    dict, kerb's car first in ``cars``."""
+    if run_dir is None:
+        act, options, name, about = _pcontroller_driver(cfg.laps)
+    else:
+        act, options, name, about = _policy_driver(run_dir, checkpoint, cfg.laps)
     limit = float(options.get("speed_limit_kmh") or DEFAULT_SPEED_LIMIT_KMH)
     limits = opponent_limits_kmh(cfg, limit)
-    cars = cfg.opponents + 1
-    learnt = CarLog("learnt")
-    logs = [CarLog(f"opponent {i}") for i in range(cfg.opponents)]
+    n = len(cfg.opponents)
+    ego = CarLog(name)
+    logs = [CarLog(driver) for driver in cfg.opponents]
     race = bridge.HeadlessRace(
-        cfg.track,
-        laps=cfg.laps + 1,
-        port=cfg.port,
-        cars=cars,
-        races=1,
-        idle_exit_s=IDLE_EXIT_S,
+        cfg.track, laps=cfg.laps + 1, port=cfg.port, cars=n + 1, races=1, idle_exit_s=IDLE_EXIT_S
     )
     stop = threading.Event()
     t0 = time.perf_counter()
@@ -241,63 +313,59 @@ def race_in_torcs(
                 name=f"kerb-opponent-{i}",
                 daemon=True,
             )
-            for i in range(cfg.opponents)
+            for i in range(n)
         ]
         for t in threads:
             t.start()
+        env = _scr_env(ports[-1], **options)
         try:
-            start = getattr(agent, "start_episodes", None)
-            if start is not None:
-                start(np.ones(1, dtype=np.bool_))
             obs, _ = env.reset()
             base = env.unwrapped
             terminated = truncated = False
             while not (terminated or truncated):
-                learnt.see(base.scr_sensors())
-                action = agent.act(np.asarray(obs, dtype=np.float32)[None], explore=False)[0]
-                obs, _, terminated, truncated, info = env.step(held_at_start(action, base))
+                ego.see(base.scr_sensors())
+                obs, _, terminated, truncated, info = env.step(held_at_start(act(obs, base), base))
                 if time.perf_counter() - t0 > cfg.wall_limit_s:
                     end = f"stopped after the wall limit of {cfg.wall_limit_s:g} s"
                     break
-            learnt.see(base.scr_sensors())
+            ego.see(base.scr_sensors())
             if terminated:
                 end = "off the road" if info.get("off_track") else "terminated"
             elif info.get("scr_event"):
                 end = f"TORCS sent ***{info['scr_event']}***"
             elif info.get("laps", 0) >= cfg.laps:
-                end = f"{cfg.laps} laps"
+                end = f"drove {cfg.laps} lap(s)"
         except Exception as err:  # noqa: BLE001  (reported; the race is stopped below)
-            learnt.error = f"{type(err).__name__}: {err}"
+            ego.error = f"{type(err).__name__}: {err}"
         finally:
             stop.set()
             env.close()  # meta 1: TORCS restarts, and the opponents' clients see it
             for t in threads:
                 t.join(timeout=15.0)
     wall = time.perf_counter() - t0
-    if learnt.error:
+    if ego.error:
         end = "error"
-    cars_out = [learnt.summary(), *(log.summary() for log in logs)]
+    cars_out = [ego.summary(), *(log.summary() for log in logs)]
+    for k, out in enumerate(cars_out):
+        out["kerb_car"] = k == 0
     for out, lim in zip(cars_out[1:], limits, strict=True):
         out["speed_limit_kmh"] = lim
     me = cars_out[0]
     me["nearest_opponent_m"] = (
-        round(learnt.nearest_opponent_m, 2) if np.isfinite(learnt.nearest_opponent_m) else None
+        round(ego.nearest_opponent_m, 2) if np.isfinite(ego.nearest_opponent_m) else None
     )
     return {
-        "run_dir": str(run_dir),
-        "checkpoint": checkpoint,
-        "algo": train_cfg.algo,
-        "env_id": train_cfg.env_id,
+        **about,
         "track": cfg.track,
         "laps_asked": cfg.laps,
-        "opponents": cfg.opponents,
+        "opponents": list(cfg.opponents),
         "opponent_speed_share": list(cfg.opponent_speed_share),
         "speed_limit_kmh": limit,
         "seed": cfg.seed,
         "ports": ports,
         "end": end,
         "every_car_undamaged": all(c["damage"] == 0.0 for c in cars_out),
-        "learnt_laps_done": me["laps"] >= cfg.laps and me["off_track_steps"] == 0,
+        "laps_done_on_the_road": me["laps"] >= cfg.laps and me["off_track_steps"] == 0,
         "cars": cars_out,
         "wall_s": round(wall, 2),
     }

@@ -4,8 +4,9 @@
 * ``kerb torcs install``: build the bridge (fetching the headers if needed) and install it.
 * ``kerb torcs run --track g-track-1 [--port 3001] [--laps L]``: run TORCS headless with the
   bridge until the race ends or Ctrl-C; SCR clients connect to the printed port(s).
-* ``kerb torcs race RUN_DIR [--opponents 4] [--laps 3]``: a trained run's policy races among
-  slower P-controller SCR cars in real TORCS (:mod:`kerb.train.torcs_race`).
+* ``kerb torcs race [--policy DIR] [--opponents pcontroller:4] [--laps 3]``: a trained run's
+  policy (or the P-controller) races among slower SCR cars in real TORCS
+  (:mod:`kerb.train.torcs_race`).
 """
 
 from __future__ import annotations
@@ -186,36 +187,36 @@ def cmd_torcs_run(args: argparse.Namespace) -> int:
 
 
 def cmd_torcs_race(args: argparse.Namespace) -> int:
-    from kerb.train.torcs_race import TorcsRaceConfig, race_in_torcs
+    from kerb.train.torcs_race import TorcsRaceConfig, parse_opponents, race_in_torcs
 
     try:
         cfg = TorcsRaceConfig(
             track=args.track,
             laps=args.laps,
-            opponents=args.opponents,
+            opponents=parse_opponents(args.opponents),
             opponent_speed_share=tuple(args.opponent_speed),
             seed=args.seed,
             port=args.port,
             wall_limit_s=args.wall_limit,
         )
-        report = race_in_torcs(args.run_dir, cfg, checkpoint=args.checkpoint)
+        report = race_in_torcs(cfg, args.policy, checkpoint=args.checkpoint)
     except (bridge.TorcsError, ValueError) as err:
         return _fail(err)
     if args.json:
         print_json(report)
         return 0
     print(
-        f"kerb torcs race: {report['algo']} policy of {report['run_dir']} on {report['track']} "
-        f"among {report['opponents']} P-controller(s): {report['end']} in {report['wall_s']} s"
+        f"kerb torcs race: {report['track']}, {len(report['opponents'])} opponent(s): "
+        f"{report['end']} in {report['wall_s']} s"
     )
     for car in report["cars"]:
         limit = f", limit {car['speed_limit_kmh']} km/h" if "speed_limit_kmh" in car else ""
         print(
-            f"  {car['name']}: {car['laps']} lap(s) {car['lap_times_s']}, "
+            f"  P{car['position']} {car['driver']}{' (kerb car)' if car['kerb_car'] else ''}: "
+            f"{car['laps']} lap(s) {car['lap_times_s']}, "
             f"{car['mean_speed_kmh']} km/h{limit}, damage {car['damage']:g} "
-            f"({car['contacts']} contact(s)), {car['off_track_steps']} step(s) off the road, "
-            f"position {car['race_pos_start']} -> {car['race_pos_end']}"
-            + (f", error: {car['error']}" if car["error"] else "")
+            f"({car['contacts']} contact(s)), {car['off_track_s']} s off the road, "
+            f"from P{car['race_pos_start']}" + (f", error: {car['error']}" if car["error"] else "")
         )
     return 0
 
@@ -265,13 +266,19 @@ def add_torcs_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
     run.set_defaults(func=cmd_torcs_run)
 
     race = tsub.add_parser(
-        "race", help="a trained policy races among slower P-controller cars in real TORCS"
+        "race", help="a trained policy (or the P-controller) races among slower cars in TORCS"
     )
-    race.add_argument("run_dir", type=Path, help="a kerb train run directory")
-    race.add_argument("--checkpoint", default="latest", help="latest, best or a step")
+    race.add_argument(
+        "--policy", type=Path, default=None, help="a kerb train run (default: the P-controller)"
+    )
+    race.add_argument("--checkpoint", default="auto", help="auto, latest, best or a step")
     race.add_argument("--track", default="g-track-1", help="an installed TORCS track")
-    race.add_argument("--laps", type=int, default=3, help="laps the learnt car drives")
-    race.add_argument("--opponents", type=int, default=4, help="P-controller cars ahead of it")
+    race.add_argument("--laps", type=int, default=3, help="laps kerb's car drives")
+    race.add_argument(
+        "--opponents",
+        default="pcontroller:4",
+        help="drivers ahead on the grid, NAME or NAME:COUNT, comma-separated (pcontroller)",
+    )
     race.add_argument(
         "--opponent-speed",
         type=float,
