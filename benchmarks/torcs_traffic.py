@@ -1,9 +1,10 @@
 """The learnt traffic driver in real TORCS among 4 slower SCR cars.
 
 For each seed: ``kerb train --env kerb/Traffic-v0 --out DIR --seed S`` (the tuned default and
-nothing else, trained only in kerb's simulator), then ``kerb torcs race DIR --laps 3
---opponents 4 --seed S --json`` on g-track-1: the learnt car starts last on the grid behind 4
-P-controllers holding lanes at +-W/4 with speed limits drawn in 60-80% of its 90 km/h limit.
+nothing else, trained only in kerb's simulator), then ``kerb torcs race --policy DIR --laps 3
+--opponents pcontroller:4 --seed S --json`` on g-track-1: the learnt car starts last on the
+grid behind 4 P-controllers holding lanes at +-W/4 with speed limits drawn in 60-80% of its
+90 km/h limit.
 The target of the traffic issue: 3 laps, never off the road, TORCS's damage at 0 for every car.
 Writes ``benchmarks/results/torcs_traffic_seeds<a>-<b>.json``.
 
@@ -32,15 +33,16 @@ def one_seed(seed: int, root: Path, port: int) -> dict[str, Any]:
         if not (out / "checkpoints" / "latest").is_file():
             kerb_cli("train", "--env", ENV_ID, "--out", str(out), "--seed", str(seed),
                      "--no-progress", "--json")  # fmt: skip
-        race = kerb_cli("torcs", "race", str(out), "--track", TRACK, "--laps", "3",
-                        "--opponents", "4", "--seed", str(seed), "--port", str(port),
+        race = kerb_cli("torcs", "race", "--policy", str(out), "--track", TRACK, "--laps", "3",
+                        "--opponents", "pcontroller:4", "--seed", str(seed), "--port", str(port),
                         "--json")  # fmt: skip
     learnt = race["cars"][0]
     return {
         "seed": seed,
         "commands": [
             f"kerb train --env {ENV_ID} --out DIR --seed {seed}",
-            f"kerb torcs race DIR --track {TRACK} --laps 3 --opponents 4 --seed {seed} --json",
+            f"kerb torcs race --policy DIR --track {TRACK} --laps 3 --opponents pcontroller:4 "
+            f"--seed {seed} --json",
         ],
         "wall_time_s": wall.wall_time_s,
         "race": race,
@@ -79,6 +81,7 @@ def main() -> None:
         "seeds_met": sum(r["met"] for r in runs),
         "seeds": len(runs),
         "cars_damaged": sum(c["damage"] > 0 for c in cars),
+        "learnt_laps": [r["race"]["cars"][0]["laps"] for r in runs],
         "learnt_overtakes": [r["race"]["cars"][0]["overtakes"] for r in runs],
         "learnt_mean_speed_kmh": [r["race"]["cars"][0]["mean_speed_kmh"] for r in runs],
         "learnt_nearest_opponent_m": [r["race"]["cars"][0]["nearest_opponent_m"] for r in runs],
