@@ -304,6 +304,60 @@ def evaluate(
     return out
 
 
+class DemonstratorPolicy:
+    """A demonstrator (:data:`kerb.train.rollout.EXPERTS`) behind the policy interface
+    :func:`evaluate` drives; :meth:`bind` gives it the one env it reads (sensors or task)."""
+
+    discrete = False
+    obs_shape = None
+
+    def __init__(self, expert: str, speed_limit_kmh: float) -> None:
+        from kerb.train.rollout import demonstrator
+
+        self.expert = expert
+        self._act = demonstrator(expert, speed_limit_kmh)
+        self._env: Any = None
+
+    def bind(self, env: gym.Env) -> DemonstratorPolicy:
+        self._env = env.unwrapped
+        return self
+
+    def act(self, obs: np.ndarray, explore: bool = False) -> np.ndarray:  # noqa: ARG002
+        if self._env is None:
+            raise RuntimeError("bind(env) the demonstrator before it acts")
+        return np.asarray(self._act(obs[0], self._env), dtype=np.float32)[None]
+
+
+def evaluate_demonstrator(
+    expert: str,
+    env_id: str,
+    track: str,
+    episodes: int = 1,
+    seed: int = 0,
+    max_laps: int = 3,
+    *,
+    env_kwargs: Mapping[str, Any] | None = None,
+    max_steps: int | None = None,
+) -> dict[str, Any]:
+    """:func:`evaluate` of demonstrator ``expert`` at the env's speed limit (90 km/h without
+    one) in the evaluation env of ``env_id`` with ``env_kwargs``: the same episodes and metrics
+    as a trained policy's."""
+    from kerb.agents.demos import DEFAULT_SPEED_LIMIT_KMH
+
+    if is_many_car(env_id, env_kwargs):
+        raise ConfigError(f"a demonstrator is evaluated on a one-car env, not {env_id}")
+    kwargs = dict(env_kwargs or {})
+    limit = float(kwargs.get("speed_limit_kmh") or DEFAULT_SPEED_LIMIT_KMH)
+    policy = DemonstratorPolicy(expert, limit)
+    env = make_eval_env(env_id, env_kwargs=kwargs, track=track, max_laps=max_laps, agent=policy,
+                        max_steps=max_steps)  # fmt: skip
+    try:
+        out = evaluate(policy.bind(env), env_id, track, episodes, seed, max_laps, env=env)
+    finally:
+        env.close()
+    return {**out, "expert": expert}
+
+
 def render_episode(
     run_dir: str | Path,
     out: str | Path,

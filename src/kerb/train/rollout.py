@@ -203,6 +203,28 @@ OPPONENT_SPEED_SHARE = (0.6, 0.8)
 """Opponents' target speeds in a drive, as shares of the speed limit (the traffic target)."""
 
 
+def demonstrator(expert: str, speed_limit_kmh: float) -> Controller:
+    """The controller of demonstrator ``expert`` (:data:`EXPERTS`) at ``speed_limit_kmh``:
+    (observation, env) -> the env's action, in its layout (the P-controller reads the env's SCR
+    sensors, the traffic drivers its task)."""
+    from kerb.agents.demos import expert_to_env_actions
+    from kerb.agents.experts import PController, PControllerConfig
+    from kerb.agents.traffic_expert import TrafficExpert, TrafficExpertConfig
+
+    if expert not in EXPERTS:
+        raise ValueError(f"unknown expert {expert!r}; the experts: {', '.join(EXPERTS)}")
+    if expert in ("traffic", "follower"):
+        driver = TrafficExpert(TrafficExpertConfig.named(expert, speed_limit_kmh))
+        return lambda _obs, e: driver.act(e.task)[0]
+    p_controller = PController(PControllerConfig(speed_limit_kmh=speed_limit_kmh))
+
+    def p_control(_obs: np.ndarray, e: DrivingEnv) -> np.ndarray:
+        rows = p_controller.act(e.scr_sensors()[None])
+        return expert_to_env_actions(rows, pedal=bool(e.task.config.pedal))[0]
+
+    return p_control
+
+
 def expert_drive(
     track: str,
     laps: int,
@@ -218,8 +240,6 @@ def expert_drive(
     ``track`` in env ``env_id``; (summary, record). Among opponents (an env with
     ``num_opponents``) their target speeds are drawn in ``opponent_speed_kmh`` [km/h], by
     default :data:`OPPONENT_SPEED_SHARE` of the limit."""
-    from kerb.agents.experts import PController, PControllerConfig
-    from kerb.agents.traffic_expert import TrafficExpert, TrafficExpertConfig
     from kerb.train.config import env_spec_kwargs
 
     if expert not in EXPERTS:
@@ -242,18 +262,7 @@ def expert_drive(
             "speed_limit_kmh": speed_limit_kmh,
         },
     )
-    if expert in ("traffic", "follower"):
-        driver = TrafficExpert(TrafficExpertConfig.named(expert, speed_limit_kmh))
-        driver.reset(env.task)
-
-        def controller(_obs: np.ndarray, e: DrivingEnv) -> np.ndarray:
-            return driver.act(e.task)[0]
-    else:
-        p_controller = PController(PControllerConfig(speed_limit_kmh=speed_limit_kmh))
-
-        def controller(_obs: np.ndarray, e: DrivingEnv) -> np.ndarray:
-            return p_controller.act(e.scr_sensors())
-
+    controller = demonstrator(expert, speed_limit_kmh)
     record = drive(
         env,
         controller,

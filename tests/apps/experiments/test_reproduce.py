@@ -10,12 +10,19 @@ import numpy as np
 import pytest
 
 from kerb.apps.cli import main
-from kerb.apps.experiments.jobs import EvalSpec, ExperimentError, JobSpec, run_unit
+from kerb.apps.experiments.jobs import (
+    DEMONSTRATOR,
+    EvalSpec,
+    ExperimentError,
+    JobSpec,
+    run_unit,
+)
 from kerb.apps.experiments.paper_cells import CELLS, LAPS, cells_named, paper_jobs
 from kerb.apps.experiments.report import score_matrix
 from kerb.apps.experiments.runner import plan_units, reproduce, unit_dir
 from kerb.apps.experiments.stats import iqm
 from kerb.train.config import make_train_config
+from kerb.train.rollout import EXPERTS
 
 TRACKS = ("test",)
 
@@ -51,6 +58,9 @@ def test_every_cell_names_jobs_with_valid_train_configs() -> None:
         for cell in CELLS:
             for arm in cell.arms:
                 job = jobs[arm]
+                if job.algo == DEMONSTRATOR:
+                    assert job.expert in EXPERTS and job.steps == 0
+                    continue
                 fields = {**dict(job.train), "steps": job.steps, "seed": 0}
                 make_train_config(job.algo, job.env_id, fields, dict(job.env_kwargs))
     full = paper_jobs("full", TRACKS)
@@ -82,6 +92,27 @@ def test_a_finished_unit_is_read_back_and_a_changed_job_is_refused(tmp_path: Pat
     assert metrics.stat().st_mtime_ns == stamp  # not trained again
     with pytest.raises(ExperimentError, match="another job"):
         run_unit(tiny_job(steps=500), 0, tmp_path / "u")
+
+
+def test_a_demonstrator_unit_trains_nothing_and_is_judged_like_a_policy(tmp_path: Path) -> None:
+    """The traffic demonstrator among 2 slower cars on a lap of ``test``: no run directory,
+    no training steps, the evaluation's metrics, the same for the same seed."""
+    env = (("num_opponents", 2), ("opponent_speed_kmh", (54.0, 72.0)), ("pedal", True),
+           ("speed_limit_kmh", 90.0))  # fmt: skip
+    job = JobSpec(
+        name="demo", algo=DEMONSTRATOR, env_id="kerb/Traffic-v0", steps=0, env_kwargs=env,
+        agent_overrides=(("expert", "traffic"),),
+        evaluation=EvalSpec("kerb/Traffic-v0", TRACKS, max_laps=1, checkpoint="latest"),
+    )  # fmt: skip
+    first = run_unit(job, 0, tmp_path / "u0")
+    assert first["train"]["steps"] == 0 and not (tmp_path / "u0" / "run").exists()
+    assert first["command"].startswith("kerb drive --expert traffic --env kerb/Traffic-v0")
+    ev = first["eval"]["test"]
+    assert ev["laps_mean"] == 1.0 and ev["off_track_rate"] == 0.0
+    assert ev["collision_events"] == 0 and ev["distance_km"] > 1.0
+    assert run_unit(job, 0, tmp_path / "u0") == first
+    again = run_unit(job, 0, tmp_path / "u0b")  # same seed, same traffic, same drive
+    assert again["eval"] == first["eval"]
 
 
 def test_reproduce_writes_the_report_from_the_units_and_resumes(tmp_path: Path) -> None:

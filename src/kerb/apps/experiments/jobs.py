@@ -46,6 +46,11 @@ EVAL_KEYS = (
 """What a unit keeps of :func:`kerb.train.evaluate.evaluate` per held-out track."""
 
 
+DEMONSTRATOR = "demonstrator"
+"""The ``algo`` of a job that trains nothing: it evaluates the demonstrator named by its
+``expert`` agent override (:data:`kerb.train.rollout.EXPERTS`) as a policy."""
+
+
 class ExperimentError(KerbError, ValueError):
     """An experiment directory that does not fit the experiment asked for, or a failed unit."""
 
@@ -105,8 +110,16 @@ class JobSpec:
     def title(self) -> str:
         return self.label or self.name
 
+    @property
+    def expert(self) -> str | None:
+        """The demonstrator a :data:`DEMONSTRATOR` job evaluates (None for a training job)."""
+        return dict(self.agent_overrides).get("expert") if self.algo == DEMONSTRATOR else None
+
     def command(self, seed: int, out: str) -> str:
-        """The ``kerb train`` command line that trains this job's ``seed`` alone."""
+        """The ``kerb train`` command line that trains this job's ``seed`` alone (for a
+        demonstrator, the ``kerb drive`` that drives it)."""
+        if self.algo == DEMONSTRATOR:
+            return f"kerb drive --expert {self.expert} --env {self.env_id} --track T --json"
         parts = ["kerb train", f"--algo {self.algo}", f"--env {self.env_id}"]
         parts += [f"--steps {self.steps}", f"--seed {seed}", f"--out {out}"]
         parts += [f"{k}={_cli_value(v)}" for k, v in self.train]
@@ -181,6 +194,8 @@ def run_unit(spec: JobSpec, seed: int, directory: str | Path) -> dict[str, Any]:
     plain = spec.to_plain()
     unit.mkdir(parents=True, exist_ok=True)
     atomic_write_text(unit / SPEC_FILE, json.dumps({"spec": plain, "seed": seed}, indent=2))
+    if spec.algo == DEMONSTRATOR:
+        return _demonstrator_unit(spec, seed, unit)
     run_dir = unit / RUN_DIR
     t0 = time.perf_counter()
     started = (run_dir / CONFIG_FILE).exists()
@@ -207,6 +222,39 @@ def run_unit(spec: JobSpec, seed: int, directory: str | Path) -> dict[str, Any]:
     if spec.evaluation is not None:
         result["eval"] = evaluate_unit(run_dir, spec.evaluation)
     result["unit_wall_time_s"] = round(time.perf_counter() - t0, 1)
+    atomic_write_text(unit / RESULT_FILE, json.dumps(result, indent=2))
+    return result
+
+
+def _demonstrator_unit(spec: JobSpec, seed: int, unit: Path) -> dict[str, Any]:
+    """A demonstrator job's unit: no training, its evaluation under seed ``seed``."""
+    from kerb.train.evaluate import evaluate_demonstrator
+
+    if spec.expert is None or spec.evaluation is None:
+        raise ExperimentError(
+            f"job {spec.name!r}: a demonstrator needs an expert and an evaluation"
+        )
+    t0 = time.perf_counter()
+    ev = spec.evaluation
+    evals = {}
+    for track in ev.tracks:
+        res = evaluate_demonstrator(
+            spec.expert, ev.env_id, track, ev.episodes, seed=seed * 1000, max_laps=ev.max_laps,
+            env_kwargs=dict(spec.env_kwargs if ev.env_kwargs is None else ev.env_kwargs),
+            max_steps=ev.max_steps,
+        )  # fmt: skip
+        evals[track] = {k: res[k] for k in EVAL_KEYS if k in res}
+        evals[track]["checkpoint_step"] = None
+    result = {
+        "job": spec.name,
+        "seed": seed,
+        "spec": spec.to_plain(),
+        "command": spec.command(seed, ""),
+        "train": {"steps": 0, "wall_time_s": 0.0, "steps_per_s": None},
+        "resumed": False,
+        "eval": evals,
+        "unit_wall_time_s": round(time.perf_counter() - t0, 1),
+    }
     atomic_write_text(unit / RESULT_FILE, json.dumps(result, indent=2))
     return result
 

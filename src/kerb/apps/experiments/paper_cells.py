@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from kerb.apps import defaults
-from kerb.apps.experiments.jobs import EvalSpec, JobSpec, sorted_items
+from kerb.apps.experiments.jobs import DEMONSTRATOR, EvalSpec, JobSpec, sorted_items
 from kerb.apps.protocol import TRAINING_ENV, VALIDATION_TRACK
 from kerb.errors import ConfigError
 
@@ -20,6 +20,9 @@ LANE = "kerb/LaneKeeping-v0"
 FLICKER = "kerb/LaneKeepingFlicker-v0"
 PIXELS = "kerb/LaneKeepingPixels-v0"
 TRAFFIC = "kerb/Traffic-v0"
+MULTICAR = "kerb/MultiCar-v0"
+OPPONENT_SPEED_KMH = (54.0, 72.0)
+"""The opponents' target speeds of the traffic cell: 60-80% of the limit (issue 15's)."""
 SPEED_LIMIT_KMH = 90.0
 TIERS = ("full", "quick")
 
@@ -115,10 +118,10 @@ CELLS: tuple[Cell, ...] = (
     ),
     Cell(
         "traffic",
-        "7. Interaction with other vehicles: DDAC on kerb/Traffic-v0",
+        "7. Interaction with other vehicles: a learnt driver among 5 slower cars, and self-play",
         "The framework extends to driving among other cars (the paper's future work).",
-        ("ddac_traffic",),
-        (COLL, CONTACT, LAPS, OFF),
+        ("dagger_traffic", "ddac_traffic", "traffic_demonstrator", "selfplay"),
+        (COLL, LAPS, OFF, SPEED, CONTACT),
     ),
 )
 CELL_KEYS = tuple(c.key for c in CELLS)

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from kerb.apps.experiments.jobs import RUN_DIR, JobSpec, Unit, unit_dir
+from kerb.apps.experiments.jobs import DEMONSTRATOR, RUN_DIR, JobSpec, Unit, unit_dir
 from kerb.apps.experiments.paper_cells import CELLS, SPEED_LIMIT_KMH, Cell, Metric
 from kerb.apps.experiments.stats import aggregate, compare, probability_of_improvement
 from kerb.fileio import atomic_write_text
@@ -240,7 +240,10 @@ def _curves(
 ) -> str | None:
     from kerb.train.plot import plot_curves
 
-    units = [(j, s) for (j, s) in sorted(results) if j in cell.arms]
+    # A demonstrator trains nothing: it has no curve.
+    units = [
+        (j, s) for (j, s) in sorted(results) if j in cell.arms and jobs[j].algo != DEMONSTRATOR
+    ]
     if not units:
         return None
     dirs = [unit_dir(out, j, s) / RUN_DIR for j, s in units]
