@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kerb.agents.experts import PController, PControllerConfig
 from kerb.envs.core import DrivingTask
 from kerb.sim import car as car_model
 from kerb.sim import traffic
@@ -37,14 +38,21 @@ class TrafficExpertConfig:
     (those of its scripted opponents). ``(0.0,)`` keeps it on the centre line."""
     overtake: bool | None = None
     """Whether it passes slower cars; None: as the task's opponents do."""
+    ray_speed_cap: bool = False
+    """Also keep to the P-controller's speed plan from the front rangefinders: never more
+    throttle nor less brake than the P-controller would give (a speed choice a student that
+    reads only SCR sensors can see; the grip-based plan reads the track's curvature)."""
 
     @classmethod
     def named(cls, name: str, speed_limit_kmh: float) -> TrafficExpertConfig:
         """The ``traffic`` demonstrator (it passes as the task's opponents do) or the
-        ``follower`` (the same driver kept in its lane: it follows, never passes)."""
+        ``follower`` (the same driver kept in its lane, following, never passing, and no
+        faster than the P-controller's speed plan)."""
         if name not in ("traffic", "follower"):
             raise ValueError(f"unknown traffic demonstrator {name!r}; traffic or follower")
-        return cls(speed_limit_kmh=speed_limit_kmh, overtake=None if name == "traffic" else False)
+        if name == "traffic":
+            return cls(speed_limit_kmh=speed_limit_kmh)
+        return cls(speed_limit_kmh=speed_limit_kmh, overtake=False, ray_speed_cap=True)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.speed_limit_kmh) and self.speed_limit_kmh > 0):
@@ -70,6 +78,7 @@ class TrafficExpert:
         self._home: np.ndarray | None = None
         self._scratch: np.ndarray | None = None
         self._traffic: tuple[object, traffic.TrafficConfig] | None = None
+        self._ray_plan = PController(PControllerConfig(speed_limit_kmh=self.config.speed_limit_kmh))
 
     def traffic_config(self, task: DrivingTask) -> traffic.TrafficConfig:
         """The driver settings it drives with: the task's, with its own lanes and passing."""
@@ -123,6 +132,10 @@ class TrafficExpert:
             egos=True,
         )  # fmt: skip
         self._lane[ego] = lane[ego]
+        if self.config.ray_speed_cap:
+            capped = self._ray_plan.act(w.sensors[ego])
+            rows[ego, car_model.A_ACCEL] = np.minimum(rows[ego, car_model.A_ACCEL], capped[:, 1])
+            rows[ego, car_model.A_BRAKE] = np.maximum(rows[ego, car_model.A_BRAKE], capped[:, 2])
         return env_actions(task, rows[ego])
 
     def _nearest_lane(self, task: DrivingTask, cars: np.ndarray) -> np.ndarray:

@@ -140,6 +140,8 @@ def _cli_value(value: Any) -> str:
         return str(value).lower()
     if isinstance(value, dict):
         return "'" + json.dumps(value, separators=(",", ":")) + "'"
+    if isinstance(value, list | tuple):
+        return json.dumps(list(value), separators=(",", ":"))
     return str(value)
 
 

@@ -8,6 +8,8 @@ policies are not expected to drive.
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from dataclasses import dataclass
 from typing import Any
 
@@ -334,18 +336,87 @@ def paper_jobs(tier: str, tracks: tuple[str, ...]) -> dict[str, JobSpec]:
             label="glimpses (DARQN, RAM)",
             profile=True,
         ),
-        job(
-            "ddac_traffic",
-            "ddac",
-            TRAFFIC,
-            b.ddac,
-            _env(),
-            quick,
-            b.traffic_episodes,
-            label="DDAC among 5 cars",
-        ),
+        *traffic_jobs(tier, lambda env_id, keep: ev(env_id, b.traffic_episodes, keep)),
     ]
     return {j.name: j for j in jobs}
+
+
+def _agent_items(agent: dict[str, Any]) -> tuple[tuple[str, str], ...]:
+    """A tuned default's agent settings as ``key=value`` override strings."""
+
+    def text(v: Any) -> str:
+        return json.dumps(v, separators=(",", ":")) if isinstance(v, list | dict) else str(v)
+
+    return tuple(sorted((k, text(v)) for k, v in agent.items()))
+
+
+def _tuned_job(
+    name: str, algo: str, env_id: str, tier: str, evaluation: EvalSpec, label: str
+) -> JobSpec:
+    """The tuned default of (``algo``, ``env_id``) as a job: what ``kerb train --algo ALGO
+    --env ENV_ID`` trains; at the quick tier with a tiny budget (a smoke test)."""
+    tuned = defaults.tuned(algo, env_id)
+    if tuned is None:
+        raise ConfigError(f"no tuned default of {algo} on {env_id}")
+    steps = tuned.steps
+    train = dict(tuned.train)
+    agent = dict(tuned.agent)
+    if tier == "quick":
+        train.update(eval_every=0, keep_best=False)
+        if algo in ("dagger", "bc"):
+            agent.update(rounds=2, round_steps=1200)
+            steps = 2400
+        else:
+            train["num_envs"] = min(int(train.get("num_envs", 8)), 64)
+            steps = 2400 if algo != "ppo" else 64 * 16 * 2
+            if algo in ("dqn", "ddac"):
+                agent.update(learning_starts=400, batch_size=32)
+    return JobSpec(
+        name=name,
+        algo=algo,
+        env_id=env_id,
+        steps=steps,
+        env_kwargs=sorted_items(tuned.env),
+        agent_overrides=_agent_items(agent),
+        train=sorted_items(train),
+        evaluation=dataclasses.replace(
+            evaluation, checkpoint="best" if train.get("keep_best") else "latest"
+        ),
+        label=label,
+    )
+
+
+def traffic_jobs(tier: str, evaluation: Any) -> list[JobSpec]:
+    """The traffic cell's arms, each the tuned default of its (algorithm, env) among
+    opponents at 60-80% of the limit: DAgger and DDAC single drivers on kerb/Traffic-v0, the
+    traffic demonstrator (no training), and self-play on kerb/MultiCar-v0 (its recommended
+    algorithm). ``evaluation(env_id, keep_best)`` is the cell's :class:`EvalSpec`."""
+    selfplay_algo = defaults.recommended(MULTICAR)
+    single = evaluation(TRAFFIC, False)
+    dagger = _tuned_job("dagger_traffic", "dagger", TRAFFIC, tier, single, "DAgger among 5 cars")
+    env = {k: v for k, v in dagger.env_kwargs if k not in ("track", "new_track_every")}
+    return [
+        dagger,
+        _tuned_job("ddac_traffic", "ddac", TRAFFIC, tier, single, "DDAC among 5 cars"),
+        JobSpec(
+            name="traffic_demonstrator",
+            algo=DEMONSTRATOR,
+            env_id=TRAFFIC,
+            steps=0,
+            env_kwargs=sorted_items(env),
+            agent_overrides=(("expert", "traffic"),),
+            evaluation=single,
+            label="traffic demonstrator",
+        ),
+        _tuned_job(
+            "selfplay",
+            selfplay_algo,
+            MULTICAR,
+            tier,
+            evaluation(MULTICAR, False),
+            f"self-play, 8 cars ({selfplay_algo})",
+        ),  # fmt: skip
+    ]
 
 
 def cells_named(keys: tuple[str, ...] | None) -> tuple[Cell, ...]:
