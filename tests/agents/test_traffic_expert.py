@@ -146,3 +146,30 @@ def test_the_follower_keeps_its_lane_and_queues_instead_of_passing() -> None:
 def test_bad_lanes_are_named(kwargs: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         TrafficExpertConfig(**kwargs)
+
+
+def test_the_follower_keeps_its_longer_headway_and_the_p_controllers_speed_cap() -> None:
+    """Behind a slow car in its lane the follower settles at its own IDM gap (5 m + 1.5 s),
+    never passes, and never throttles more nor brakes less than the P-controller would."""
+    from kerb.agents.experts import PController, PControllerConfig
+    from kerb.agents.traffic_expert import FOLLOWER_MIN_GAP_M, FOLLOWER_TIME_GAP_S
+
+    env, _ = _oval_with([(80.0, 1)])
+    follower = TrafficExpert(TrafficExpertConfig.named("follower", 90.0))
+    pc = PController(PControllerConfig(speed_limit_kmh=90.0))
+    task = env.task
+    w = task.world
+    tally = TrafficTally(task)
+    gaps = []
+    for _ in range(2000):  # 40 s
+        action = follower.act(task)[0]
+        _, pc_accel, pc_brake = pc.act(env.scr_sensors())
+        assert action[1] <= pc_accel + 1e-9 and action[2] >= pc_brake - 1e-9
+        _, _, _, _, info = env.step(action)
+        tally.update()
+        assert not info["collision"]
+        gaps.append(w.s[1] - w.s[0] - task.traffic_config.car_length)
+    v_lead = SLOW_KMH / 3.6
+    gap = FOLLOWER_MIN_GAP_M + v_lead * FOLLOWER_TIME_GAP_S
+    assert tally.overtakes == 0 and abs(info["speed_kmh"] - SLOW_KMH) < 4.0
+    assert min(gaps) > gap and gaps[-1] < 1.5 * gap

@@ -34,6 +34,23 @@ def test_grid_is_two_columns_and_the_opponents_sensor_sees_the_car_ahead() -> No
     assert seen.min() == pytest.approx(np.hypot(8.0, 7.5), abs=0.05)
 
 
+def test_a_single_file_grid_is_on_the_centre_line_grid_gap_apart() -> None:
+    env = MultiCarParallelEnv(4, track="oval", grid="single_file")
+    env.reset(seed=0)
+    w = env.task.world
+    behind = (-w.s[:4]) % env.task.track.length
+    np.testing.assert_allclose(behind, [0.0, 16.0, 32.0, 48.0], atol=1e-6)
+    np.testing.assert_allclose(w.t[:4], 0.0, atol=1e-9)
+    # car_1 sees car_0 straight ahead (sector 18 holds bearing 0) and car_2 straight behind
+    # (sector 0 holds 180 degrees), 16 m centre to centre.
+    seen = w.sensors[1, SLICES["opponents"]]
+    assert seen[18] == pytest.approx(16.0, abs=0.05)
+    assert seen[0] == pytest.approx(16.0, abs=0.05)
+    assert np.sum(seen < 199.0) == 2
+    with pytest.raises(ValueError, match="grid must be one of two_columns, single_file"):
+        MultiCarParallelEnv(4, track="oval", grid="diamond")
+
+
 def _steer_off(env: MultiCarParallelEnv, steps: int) -> tuple[list, list]:
     """car_0 at full left lock and full throttle, the others braking; the step outputs."""
     outs = []

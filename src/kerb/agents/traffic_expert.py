@@ -20,6 +20,15 @@ from kerb.envs.core import DrivingTask
 from kerb.sim import car as car_model
 from kerb.sim import traffic
 
+FOLLOWER_TIME_GAP_S = 1.5
+"""The follower's time headway [s]: half as much again as the opponents', room for a
+student's errors."""
+FOLLOWER_MIN_GAP_M = 5.0
+"""The follower's standstill gap [m] (the opponents keep 3)."""
+FOLLOWER_LANES = (0.5, 0.0, -0.5)
+"""The follower's lanes among learnt cars only: the opponents' two and the centre line, so it
+keeps the one it starts in (cars in single file start on the centre line)."""
+
 
 @dataclass(frozen=True)
 class TrafficExpertConfig:
@@ -34,10 +43,15 @@ class TrafficExpertConfig:
     """Lane it returns to after passing (an index into its lanes); -1: the lane nearest to
     where it starts."""
     lanes: tuple[float, ...] | None = None
-    """Lane centres it drives in, fractions of the half width (+ left); None: the task's lanes
-    (those of its scripted opponents). ``(0.0,)`` keeps it on the centre line."""
+    """Lane centres it drives in, fractions of the half width (+ left), where every car is
+    an ego car; None, or a task with scripted opponents (whose lanes index the task's): the
+    task's lanes. ``(0.0,)`` keeps it on the centre line."""
     overtake: bool | None = None
     """Whether it passes slower cars; None: as the task's opponents do."""
+    time_gap_s: float | None = None
+    """Time headway it keeps to the car ahead [s]; None: the task's opponents' (1 s)."""
+    min_gap_m: float | None = None
+    """Bumper-to-bumper gap it keeps at a standstill [m]; None: the opponents' (3 m)."""
     ray_speed_cap: bool = False
     """Also keep to the P-controller's speed plan from the front rangefinders: never more
     throttle nor less brake than the P-controller would give (a speed choice a student that
@@ -46,13 +60,16 @@ class TrafficExpertConfig:
     @classmethod
     def named(cls, name: str, speed_limit_kmh: float) -> TrafficExpertConfig:
         """The ``traffic`` demonstrator (it passes as the task's opponents do) or the
-        ``follower`` (the same driver kept in its lane, following, never passing, and no
-        faster than the P-controller's speed plan)."""
+        ``follower`` (the same driver kept in the lane it starts in, following at a longer
+        headway, never passing, and no faster than the P-controller's speed plan)."""
         if name not in ("traffic", "follower"):
             raise ValueError(f"unknown traffic demonstrator {name!r}; traffic or follower")
         if name == "traffic":
             return cls(speed_limit_kmh=speed_limit_kmh)
-        return cls(speed_limit_kmh=speed_limit_kmh, overtake=False, ray_speed_cap=True)
+        return cls(
+            speed_limit_kmh=speed_limit_kmh, lanes=FOLLOWER_LANES, overtake=False,
+            ray_speed_cap=True, time_gap_s=FOLLOWER_TIME_GAP_S, min_gap_m=FOLLOWER_MIN_GAP_M,
+        )  # fmt: skip
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.speed_limit_kmh) and self.speed_limit_kmh > 0):
@@ -85,10 +102,14 @@ class TrafficExpert:
         cfg = self.config
         if self._traffic is None or self._traffic[0] is not task.traffic_config:
             changes: dict[str, object] = {}
-            if cfg.lanes is not None:
+            if cfg.lanes is not None and task.config.num_opponents == 0:
                 changes["lane_offsets"] = tuple(cfg.lanes)
             if cfg.overtake is not None:
                 changes["overtake"] = cfg.overtake
+            if cfg.time_gap_s is not None:
+                changes["time_gap"] = cfg.time_gap_s
+            if cfg.min_gap_m is not None:
+                changes["min_gap"] = cfg.min_gap_m
             own = dataclasses.replace(task.traffic_config, **changes)
             self._traffic = (task.traffic_config, own)
         return self._traffic[1]

@@ -23,6 +23,9 @@ from kerb.sim.scr_fields import COL
 from kerb.sim.track import Track
 from kerb.sim.world import World, WorldConfig
 
+GRIDS = ("two_columns", "single_file")
+"""Start layouts of a group with several learnt cars (``TaskConfig.grid``)."""
+
 
 @dataclass(frozen=True)
 class TaskConfig:
@@ -73,11 +76,15 @@ class TaskConfig:
     opponent_speed_kmh: tuple[float, float] = (60.0, 140.0)
     """Range of the opponents' target speeds, each drawn uniformly in it per spawn [km/h]."""
     terminate_on_collision: bool = False
+    """Terminate when the ego car touches another car."""
     terminate_on_stall: bool = False
     """End an episode as terminated, not truncated, when the car gains less than
     ``min_progress_m`` in ``no_progress_steps`` steps (the ``stalled`` reward term marks that
     step): standing or crawling is then a failure, as leaving the road is."""
-    """Terminate when the ego car touches another car."""
+    grid: str = "two_columns"
+    """Start layout of a group with several learnt cars: ``two_columns`` (staggered in the
+    lanes at +-W/4, GRID_GAP apart in each) or ``single_file`` (on the centre line, GRID_GAP
+    apart)."""
     new_track_every: int = 0
     """With ``track="random"`` in a vector env: draw a new procedural track every this many
     vector steps, ending the running episodes as truncated (0: one track per seeded reset)."""
@@ -109,6 +116,8 @@ class TaskConfig:
             raise ValueError(f"render_view must be 'chase' or 'scene', got {self.render_view!r}")
         if self.start not in ("random", "start_line"):
             raise ValueError(f"start must be 'random' or 'start_line', got {self.start!r}")
+        if self.grid not in GRIDS:
+            raise ValueError(f"grid must be one of {', '.join(GRIDS)}, got {self.grid!r}")
         if not 0.0 <= self.flicker_p < 1.0:
             raise ValueError(f"flicker_p must be in [0, 1), got {self.flicker_p}")
         if self.new_track_every < 0:
@@ -356,11 +365,11 @@ class DrivingTask:
     def _reset_cars(self, envs: np.ndarray) -> None:
         """New episodes for learnt cars ``envs`` of groups with several. A group whose every
         learnt car restarts is laid out afresh on a grid: two columns (the lanes, +-W/4)
-        GRID_GAP apart along s, the learnt cars first, then the scripted ones, behind the
-        start line (``start="start_line"``) or behind a random point; learnt cars start at up
-        to ``initial_speed_kmh``, scripted ones stand. A car that restarts alone (its group
-        drives on) is put back at the centre of the road where no car of its group is within
-        RESPAWN_CLEAR along s, standing."""
+        GRID_GAP apart along s, or one on the centre line (``grid``), the learnt cars first,
+        then the scripted ones, behind the start line (``start="start_line"``) or behind a
+        random point; learnt cars start at up to ``initial_speed_kmh``, scripted ones stand.
+        A car that restarts alone (its group drives on) is put back at the centre of the
+        road where no car of its group is within RESPAWN_CLEAR along s, standing."""
         cfg = self.config
         lc, cpg = self.learnt_cars, self.cars_per_group
         group_of = envs // lc
@@ -375,9 +384,13 @@ class DrivingTask:
                 else np.zeros(whole.size)
             )
             slot = np.arange(cpg)
-            ds = -(slot // 2) * GRID_GAP - (slot % 2) * 0.5 * GRID_GAP
+            if cfg.grid == "single_file":
+                ds = -slot * GRID_GAP
+                side = np.zeros(cpg)
+            else:
+                ds = -(slot // 2) * GRID_GAP - (slot % 2) * 0.5 * GRID_GAP
+                side = np.where(slot % 2 == 0, 0.5, -0.5)
             s = (base[:, None] + ds[None, :]) % length
-            side = np.where(slot % 2 == 0, 0.5, -0.5)
             t = side[None, :] * 0.5 * self.track.width_at(s.ravel()).reshape(s.shape)
             speed = np.zeros(s.shape)
             speed[:, :lc] = self.rng.uniform(0.0, cfg.initial_speed_kmh / 3.6, (whole.size, lc))
