@@ -1,14 +1,14 @@
 """Self-play on kerb/MultiCar-v0: one shared policy trained at the wheel of 8 cars per track,
 then evaluated with all 8 cars together on each held-out track.
 
-For each seed: ``kerb train --env kerb/MultiCar-v0 --out DIR --seed S`` (the tuned default:
-PPO over 1,024 groups of 8 cars), then ``kerb eval DIR --track T --json`` (the 8 cars on the
-start grid, 3 laps, cars that leave the road removed). The target of the traffic issue: every
-car 3 laps, none off the road, at most 0.1 contacts per km over all cars, 5 of 5 seeds, at
-most 30 minutes of training per seed. Writes
-``benchmarks/results/multicar_selfplay_seeds<a>-<b>.json``.
+For each seed: ``kerb train --env kerb/MultiCar-v0 --out DIR --seed S`` (the tuned default of
+the recommended algorithm, or ``--algo A``'s), then ``kerb eval DIR --track T --json`` (the 8
+cars on the start grid, 3 laps, cars that leave the road removed). The target of the traffic
+issue: every car 3 laps, none off the road, at most 0.1 contacts per km over all cars, 5 of 5
+seeds, at most 30 minutes of training per seed. Writes
+``benchmarks/results/multicar_selfplay_<algo>_seeds<a>-<b>.json``.
 
-Run: ``.venv/bin/python benchmarks/multicar_selfplay.py [--seeds 5]``.
+Run: ``.venv/bin/python benchmarks/multicar_selfplay.py [--seeds 5] [--algo A]``.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from typing import Any
 
 from ppo_time_to_drive import eval_held_out, kerb_cli, write_result
 
+from kerb.apps import defaults
 from kerb.apps.protocol import held_out_tracks
 from kerb.apps.provenance import Timer, finish, provenance
 
@@ -31,15 +32,15 @@ KEYS = (
 )  # fmt: skip
 
 
-def one_seed(seed: int, root: Path) -> dict[str, Any]:
+def one_seed(seed: int, root: Path, algo: str) -> dict[str, Any]:
     out = root / f"seed{seed}"
     with Timer() as wall:
-        summary = kerb_cli("train", "--env", ENV_ID, "--out", str(out), "--seed", str(seed),
-                           "--no-progress", "--json")  # fmt: skip
+        summary = kerb_cli("train", "--algo", algo, "--env", ENV_ID, "--out", str(out),
+                           "--seed", str(seed), "--no-progress", "--json")  # fmt: skip
     evals = eval_held_out(out, KEYS)
     return {
         "seed": seed,
-        "command": f"kerb train --env {ENV_ID} --out DIR --seed {seed}",
+        "command": f"kerb train --algo {algo} --env {ENV_ID} --out DIR --seed {seed}",
         "wall_time_s": wall.wall_time_s,
         "train_wall_time_s": summary["wall_time_s"],
         "steps": summary["steps"],
@@ -53,12 +54,14 @@ def one_seed(seed: int, root: Path) -> dict[str, Any]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--algo", default=None, help="default: the recommended algorithm")
     args = parser.parse_args()
+    algo = args.algo or defaults.recommended(ENV_ID)
     prov = provenance()
     runs = []
     with tempfile.TemporaryDirectory(prefix="kerb-multicar-") as tmp:
         for seed in range(args.seeds):
-            runs.append(one_seed(seed, Path(tmp)))
+            runs.append(one_seed(seed, Path(tmp), algo))
             r = runs[-1]
             print(f"seed {seed}: {r['steps']:,} steps in {r['train_wall_time_s']:.0f} s; " +
                   "; ".join(f"{t} {e['cars_lapping']} of {e['cars']} cars lap, "
@@ -70,6 +73,7 @@ def main() -> None:
     result = {
         "benchmark": "multicar_selfplay",
         "env_id": ENV_ID,
+        "algo": algo,
         "tracks": list(held_out_tracks()),
         "target": "every car 3 laps of both held-out tracks, none off the road, <= 0.1 contacts "
         "per km over all cars, every seed, <= 30 min of training per seed",
@@ -83,7 +87,7 @@ def main() -> None:
         "runs": runs,
         "provenance": finish(prov),
     }
-    write_result(f"multicar_selfplay_seeds0-{args.seeds - 1}.json", result)
+    write_result(f"multicar_selfplay_{algo}_seeds0-{args.seeds - 1}.json", result)
 
 
 if __name__ == "__main__":

@@ -173,3 +173,32 @@ def test_the_follower_keeps_its_longer_headway_and_the_p_controllers_speed_cap()
     gap = FOLLOWER_MIN_GAP_M + v_lead * FOLLOWER_TIME_GAP_S
     assert tally.overtakes == 0 and abs(info["speed_kmh"] - SLOW_KMH) < 4.0
     assert min(gaps) > gap and gaps[-1] < 1.5 * gap
+
+
+def test_the_convoy_drives_eight_cars_in_single_file_round_test_without_contact() -> None:
+    """``convoy`` at the wheel of all 8 cars of kerb/MultiCar-v0 from a single-file grid on
+    ``test``: every car a lap on the road, no contact, on the centre line."""
+    from kerb.envs.parallel_env import MultiCarParallelEnv
+
+    env = MultiCarParallelEnv(
+        8, track="test", start="start_line", grid="single_file", pedal=True, max_laps=1,
+        speed_limit_kmh=90.0, off_track="remove",
+    )  # fmt: skip
+    convoy = TrafficExpert(TrafficExpertConfig.named("convoy", 90.0))
+    env.reset(seed=0)
+    last: dict = {}
+    while env.agents:
+        acts = convoy.act(env.task)
+        _, _, _, _, infos = env.step({a: acts[env.agent_index[a]] for a in env.agents})
+        for a, info in infos.items():
+            assert not info["collision"] and not info["off_track"]
+            assert abs(info["track_pos"]) < 0.25
+            last[a] = info
+    assert len(last) == 8 and all(info["laps"] == 1 for info in last.values())
+
+
+def test_without_a_curve_plan_the_p_controllers_cap_is_needed() -> None:
+    with pytest.raises(ValueError, match="ray_speed_cap"):
+        TrafficExpertConfig(curve_plan=False)
+    with pytest.raises(ValueError, match="unknown traffic demonstrator"):
+        TrafficExpertConfig.named("racer", 90.0)

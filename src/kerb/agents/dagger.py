@@ -39,10 +39,11 @@ from kerb.agents.imitation import (
 from kerb.errors import ConfigError
 from kerb.nets.mlp import mlp_actor
 
-EXPERTS = ("pcontroller", "traffic", "follower")
+EXPERTS = ("pcontroller", "traffic", "follower", "convoy")
 """Demonstrators ``--expert`` accepts: the paper's P-controller (SCR sensors), the traffic
 driver (:class:`kerb.agents.traffic_expert.TrafficExpert`: privileged simulator state) and
-the traffic driver kept in its lane (``follower``: it follows, never passes)."""
+the traffic driver kept in its lane (``follower``: it follows, never passes) and on the centre
+line (``convoy``, for cars in single file); see :meth:`TrafficExpertConfig.named`."""
 SCHEDULES = ("linear", "exponential", "expert")
 
 
@@ -134,7 +135,7 @@ def expert_source(name: str, venv: object) -> Callable[[], np.ndarray]:
     task_config = venv.task.config
     limit = task_config.speed_limit_kmh
     limit = limit if limit and math.isfinite(limit) else DEFAULT_SPEED_LIMIT_KMH
-    if name in ("traffic", "follower"):
+    if name != "pcontroller":
         if len(venv.tasks) != 1:
             raise ConfigError(f"the {name} expert drives a vector env over one track: set "
                               "env.tracks_at_once=1")  # fmt: skip

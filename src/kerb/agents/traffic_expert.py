@@ -25,6 +25,10 @@ FOLLOWER_TIME_GAP_S = 1.5
 student's errors."""
 FOLLOWER_MIN_GAP_M = 5.0
 """The follower's standstill gap [m] (the opponents keep 3)."""
+NAMED = ("traffic", "follower", "convoy")
+"""The demonstrators :meth:`TrafficExpertConfig.named` builds."""
+NO_CURVE_PLAN_MU = 100.0
+"""The grip the driver trusts with ``curve_plan=False``: so much that no curve limits it."""
 FOLLOWER_LANES = (0.5, 0.0, -0.5)
 """The follower's lanes among learnt cars only: the opponents' two and the centre line, so it
 keeps the one it starts in (cars in single file start on the centre line)."""
@@ -52,6 +56,10 @@ class TrafficExpertConfig:
     """Time headway it keeps to the car ahead [s]; None: the task's opponents' (1 s)."""
     min_gap_m: float | None = None
     """Bumper-to-bumper gap it keeps at a standstill [m]; None: the opponents' (3 m)."""
+    curve_plan: bool = True
+    """Plan the speed for the curves ahead from the track's curvature and the tyres' grip;
+    False leaves the curves to the P-controller's cap (``ray_speed_cap``), for cars on the
+    centre line, where that plan is the one the P-controller laps every track with."""
     ray_speed_cap: bool = False
     """Also keep to the P-controller's speed plan from the front rangefinders: never more
     throttle nor less brake than the P-controller would give (a speed choice a student that
@@ -59,17 +67,22 @@ class TrafficExpertConfig:
 
     @classmethod
     def named(cls, name: str, speed_limit_kmh: float) -> TrafficExpertConfig:
-        """The ``traffic`` demonstrator (it passes as the task's opponents do) or the
-        ``follower`` (the same driver kept in the lane it starts in, following at a longer
-        headway, never passing, and no faster than the P-controller's speed plan)."""
-        if name not in ("traffic", "follower"):
-            raise ValueError(f"unknown traffic demonstrator {name!r}; traffic or follower")
+        """A named demonstrator (:data:`NAMED`) at ``speed_limit_kmh``: ``traffic`` passes as
+        the task's opponents do; ``follower`` keeps the lane it starts in, follows at a longer
+        headway and never passes, no faster than the P-controller's speed plan; ``convoy``
+        is the follower on the centre line, its curves left to the P-controller's plan (for
+        cars that start in single file)."""
+        if name not in NAMED:
+            raise ValueError(f"unknown traffic demonstrator {name!r}; one of {', '.join(NAMED)}")
         if name == "traffic":
             return cls(speed_limit_kmh=speed_limit_kmh)
-        return cls(
+        follower = cls(
             speed_limit_kmh=speed_limit_kmh, lanes=FOLLOWER_LANES, overtake=False,
             ray_speed_cap=True, time_gap_s=FOLLOWER_TIME_GAP_S, min_gap_m=FOLLOWER_MIN_GAP_M,
         )  # fmt: skip
+        if name == "follower":
+            return follower
+        return dataclasses.replace(follower, lanes=(0.0,), curve_plan=False)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.speed_limit_kmh) and self.speed_limit_kmh > 0):
@@ -80,6 +93,9 @@ class TrafficExpertConfig:
             not self.lanes or any(not -1.0 < f < 1.0 for f in self.lanes)
         ):
             raise ValueError(f"lanes must be fractions in (-1, 1), got {self.lanes}")
+        if not (self.curve_plan or self.ray_speed_cap):
+            raise ValueError("curve_plan=False needs ray_speed_cap=True: something must slow "
+                             "it for the curves")  # fmt: skip
         if self.lanes is not None and self.home_lane >= len(self.lanes):
             raise ValueError(
                 f"home_lane {self.home_lane} is not one of the {len(self.lanes)} lanes"
@@ -110,6 +126,8 @@ class TrafficExpert:
                 changes["time_gap"] = cfg.time_gap_s
             if cfg.min_gap_m is not None:
                 changes["min_gap"] = cfg.min_gap_m
+            if not cfg.curve_plan:
+                changes["mu_safe"] = NO_CURVE_PLAN_MU
             own = dataclasses.replace(task.traffic_config, **changes)
             self._traffic = (task.traffic_config, own)
         return self._traffic[1]

@@ -194,10 +194,11 @@ def drive(
     )
 
 
-EXPERTS = ("pcontroller", "traffic", "follower")
+EXPERTS = ("pcontroller", "traffic", "follower", "convoy")
 """The demonstrators ``kerb drive --expert`` drives: the paper's P-controller (SCR sensors
 only), the traffic driver (:class:`kerb.agents.traffic_expert.TrafficExpert`, privileged) and
-the traffic driver kept in its lane (``follower``: it follows, never passes)."""
+the traffic driver kept in its lane (``follower``: it follows, never passes) and on the centre
+line (``convoy``, for cars in single file); see :meth:`TrafficExpertConfig.named`."""
 
 OPPONENT_SPEED_SHARE = (0.6, 0.8)
 """Opponents' target speeds in a drive, as shares of the speed limit (the traffic target)."""
@@ -213,7 +214,7 @@ def demonstrator(expert: str, speed_limit_kmh: float) -> Controller:
 
     if expert not in EXPERTS:
         raise ValueError(f"unknown expert {expert!r}; the experts: {', '.join(EXPERTS)}")
-    if expert in ("traffic", "follower"):
+    if expert != "pcontroller":
         driver = TrafficExpert(TrafficExpertConfig.named(expert, speed_limit_kmh))
         return lambda _obs, e: driver.act(e.task)[0]
     p_controller = PController(PControllerConfig(speed_limit_kmh=speed_limit_kmh))

@@ -82,7 +82,8 @@ def cmd_tracks_show(args: argparse.Namespace) -> int:
 def cmd_drive(args: argparse.Namespace) -> int:
     if args.expert is None:
         print(
-            "kerb drive: name a demonstrator with --expert (pcontroller, traffic, follower); "
+            "kerb drive: name a demonstrator with --expert (pcontroller, traffic, follower, "
+            "convoy); "
             "trained policies: kerb eval DIR",
             file=sys.stderr,
         )
@@ -499,10 +500,10 @@ def build_parser() -> argparse.ArgumentParser:
         nargs="?",
         const="pcontroller",
         default=None,
-        choices=("pcontroller", "traffic", "follower"),  # kerb.train.rollout.EXPERTS
+        choices=("pcontroller", "traffic", "follower", "convoy"),  # kerb.train.rollout.EXPERTS
         help="the demonstrator: pcontroller (SCR sensors only, the default), traffic "
-        "(follows and overtakes, reads the simulator's state) or follower (the same, kept in "
-        "its lane)",
+        "(follows and overtakes, reads the simulator's state), follower (the same, kept in "
+        "its lane) or convoy (the follower on the centre line)",
     )
     drv.add_argument("--env", default="kerb/LaneKeeping-v0", help="env id, e.g. kerb/Traffic-v0")
     drv.add_argument(
