@@ -1,9 +1,29 @@
 # Tuned defaults of `kerb train --env kerb/MultiCar-v0` (see LaneKeeping-v0.yaml for the
-# layout): self-play, one shared policy at the wheel of every learnt car, 8 cars per track,
-# every car a sub-environment (num_envs = groups x 8). Lane keeping's PPO default otherwise;
-# not yet shown to drive 8 cars together without contact (issue 15).
-recommended: ppo
+# layout): one shared policy at the wheel of every learnt car, 8 cars per track, every car a
+# sub-environment (num_envs = groups x 8). The recommended driver is DAgger from the convoy
+# demonstrator (the traffic driver on the centre line: IDM following at 1.5 s + 5 m, never
+# passing, its curves left to the P-controller's speed plan), the student at the wheel of all
+# 8 cars of 2 groups starting in single file. PPO is lane keeping's PPO default over 1,024
+# groups (self-play from scratch; it does not drive 8 cars together without contact yet).
+recommended: dagger
 algos:
+  dagger:
+    steps: 360000
+    train: {num_envs: 16, eval_every: 0, keep_best: false}
+    env:
+      track: random
+      new_track_every: 500
+      tracks_at_once: 1
+      start: random
+      grid: single_file
+      pedal: true
+      speed_limit_kmh: 90.0
+    agent:
+      expert: convoy
+      rounds: 12
+      round_steps: 30000
+      regression: {hidden: [128, 128]}
+    evidence: benchmarks/results/multicar_selfplay_dagger_seeds0-4.json
   ppo:
     steps: 12000000
     train:
