@@ -78,6 +78,7 @@ from kerb.fileio import atomic_write_text  # noqa: E402
 from kerb.sim.layouts import resolve_track  # noqa: E402
 from kerb.sim.scr_fields import COL, SLICES  # noqa: E402
 from kerb.torcs import bridge  # noqa: E402
+from kerb.train.torcs_race import held_at_start, scr_env  # noqa: E402
 
 SPEED_LIMIT_KMH = 90.0
 DEFAULT_TRACKS = ("g-track-1", "aalborg", "e-track-2")
@@ -143,41 +144,15 @@ def _race(track: str, laps: int, port: int) -> bridge.HeadlessRace:
     )
 
 
-def _scr_env(port: int, **options: Any) -> gym.Env:
-    return gym.make(
-        SCR_ENV_ID,
-        port=port,
-        connect_timeout_s=30.0,
-        reply_timeout_s=10.0,
-        disable_env_checker=True,
-        **options,
-    )
-
-
 def _expert() -> PController:
     return PController(PControllerConfig(speed_limit_kmh=SPEED_LIMIT_KMH))
 
 
-def hold_until_start(
-    act: Callable[[np.ndarray, Any], np.ndarray],
-) -> Callable[[np.ndarray, Any], np.ndarray]:
-    """Wait for the race start: while ``curLapTime`` < 0 (TORCS's 0.98 s on the grid, the car
-    held in neutral) send no throttle and full brake instead of ``act``'s action. Without it a
-    controller that asks for throttle there revs the engine in neutral, and kerb/TorcsSCR-v0's
-    client-side gearbox (which shifts on the rpm sensor alone) upshifts to 3rd before the start
-    (see ``transfer.without_start_hold``)."""
-
-    def held(obs: np.ndarray, base: Any) -> np.ndarray:
-        if base.scr_sensors()[COL["curLapTime"]] < 0.0:
-            a = np.zeros(base.action_space.shape, dtype=np.float32)
-            if base.config.pedal:
-                a[1] = -1.0
-            else:
-                a[2] = 1.0
-            return a
-        return act(obs, base)
-
-    return held
+hold_until_start = held_at_start
+"""Wait for the race start (:func:`kerb.train.torcs_race.held_at_start`). Without it a
+controller that asks for throttle on the grid revs the engine in neutral, and
+kerb/TorcsSCR-v0's client-side gearbox (which shifts on the rpm sensor alone) upshifts to 3rd
+before the start (see ``transfer.without_start_hold``)."""
 
 
 def _run_episode(
@@ -295,7 +270,7 @@ def expert_in_torcs(track: str, laps: int, port: int) -> dict[str, Any]:
     the env's ``max_laps`` ends the episode rather than TORCS's end of race)."""
     expert = _expert()
     with _race(track, laps + 1, port) as race:
-        env = _scr_env(race.ports[0], max_laps=laps, max_steps=60000, speed_limit_kmh=90.0)
+        env = scr_env(race.ports[0], max_laps=laps, max_steps=60000, speed_limit_kmh=90.0)
         try:
             ep = _run_episode(
                 env, hold_until_start(lambda _o, e: expert.act(e.scr_sensors())), deadline_s=240.0
@@ -527,7 +502,7 @@ def throughput(steps: int, port: int, seconds: float) -> dict[str, Any]:
     def kerb_server() -> dict[str, Any]:
         p = _free_port_base(port)
         with _kerb_serve(track, p):
-            env = _scr_env(p, max_laps=None, max_steps=10**9, speed_limit_kmh=SPEED_LIMIT_KMH)
+            env = scr_env(p, max_laps=None, max_steps=10**9, speed_limit_kmh=SPEED_LIMIT_KMH)
             try:
                 return {**_expert_steps(env, steps), "server": "kerb serve (subprocess)"}
             finally:
@@ -535,7 +510,7 @@ def throughput(steps: int, port: int, seconds: float) -> dict[str, Any]:
 
     def real_torcs() -> dict[str, Any]:
         with _race(track, 20, port) as race:
-            env = _scr_env(
+            env = scr_env(
                 race.ports[0], max_laps=None, max_steps=10**9, speed_limit_kmh=SPEED_LIMIT_KMH
             )
             try:
@@ -640,7 +615,7 @@ def transfer(
 
     def torcs_episode(act: Callable[[np.ndarray, Any], np.ndarray], keep: int = 0) -> tuple:
         with _race(track, laps + 1, port) as race:
-            env = _scr_env(race.ports[0], **scr_options)
+            env = scr_env(race.ports[0], **scr_options)
             try:
                 shape = tuple(env.observation_space.shape)
                 if shape != tuple(getattr(agent, "obs_shape", shape)):
@@ -921,7 +896,7 @@ def full_throttle(port: int, seconds: float = 8.0) -> dict[str, Any]:
     finally:
         env.close()
     with _race(track, 1, port) as race:
-        env = _scr_env(
+        env = scr_env(
             race.ports[0],
             pedal=True,
             max_laps=None,

@@ -173,7 +173,12 @@ class CarLog:
         }
 
 
-def _scr_env(port: int, **options: Any) -> gym.Env:
+Act = Callable[[np.ndarray, Any], np.ndarray]
+"""A driver: (observation, the TorcsSCR env) -> action."""
+
+
+def scr_env(port: int, **options: Any) -> gym.Env:
+    """``kerb/TorcsSCR-v0`` on ``port`` with ``options``: 30 s to connect, 10 s per reply."""
     return gym.make(
         SCR_ENV_ID,
         port=port,
@@ -184,16 +189,21 @@ def _scr_env(port: int, **options: Any) -> gym.Env:
     )
 
 
-def held_at_start(action: np.ndarray, base: Any) -> np.ndarray:
-    """``action``, or no throttle and full brake while ``curLapTime`` < 0 (TORCS holds the cars
-    on the grid for 0.98 s in neutral; throttle there only revs the engine)."""
-    if base.scr_sensors()[COL["curLapTime"]] >= 0.0:
-        return action
-    held = np.zeros(base.action_space.shape, dtype=np.float32)
-    if base.config.pedal:
-        held[1] = -1.0
-    else:
-        held[2] = 1.0
+def held_at_start(act: Act) -> Act:
+    """``act``, except while ``curLapTime`` < 0: then no throttle and full brake, without
+    asking ``act`` (TORCS holds the cars on the grid for 0.98 s in neutral; throttle there only
+    revs the engine, and a recurrent policy would remember the wait)."""
+
+    def held(obs: np.ndarray, base: Any) -> np.ndarray:
+        if base.scr_sensors()[COL["curLapTime"]] >= 0.0:
+            return act(obs, base)
+        hold = np.zeros(base.action_space.shape, dtype=np.float32)
+        if base.config.pedal:
+            hold[1] = -1.0
+        else:
+            hold[2] = 1.0
+        return hold
+
     return held
 
 
@@ -208,7 +218,7 @@ def opponent_limits_kmh(cfg: TorcsRaceConfig, limit_kmh: float) -> list[float]:
 
 def _drive_opponent(port: int, limit_kmh: float, log: CarLog, stop: threading.Event) -> None:
     """Thread body: one P-controller car in its lane until the race restarts or ends."""
-    env = _scr_env(
+    env = scr_env(
         port,
         max_steps=10**9,
         no_progress_steps=10**9,
@@ -222,22 +232,17 @@ def _drive_opponent(port: int, limit_kmh: float, log: CarLog, stop: threading.Ev
         pc = PController(
             PControllerConfig(speed_limit_kmh=limit_kmh, track_pos_target=side * LANE_TRACK_POS)
         )
+        act = held_at_start(lambda _obs, e: pc.act(e.scr_sensors()).astype(np.float32))
+        obs = None
         while not stop.is_set():
-            row = base.scr_sensors()
-            log.see(row)
-            steer, accel, brake = pc.act(row)
-            action = held_at_start(np.array([steer, accel, brake], dtype=np.float32), base)
-            _, _, _, _, info = env.step(action)
+            log.see(base.scr_sensors())
+            obs, _, _, _, info = env.step(act(obs, base))
             if "scr_event" in info:
                 break
     except Exception as err:  # noqa: BLE001  (reported in the car's summary)
         log.error = f"{type(err).__name__}: {err}"
     finally:
         env.close()
-
-
-Act = Callable[[np.ndarray, Any], np.ndarray]
-"""kerb's car's driver: (observation, the TorcsSCR env) -> action."""
 
 
 def _policy_driver(
@@ -253,7 +258,7 @@ def _policy_driver(
     trained = {**env_spec_kwargs(train_cfg.env_id), **train_cfg.env_options}
     options = {k: v for k, v in trained.items() if k in CLIENT_OPTIONS}
     options.update(max_laps=laps, max_steps=laps * EVAL_STEPS_PER_LAP)
-    env = _scr_env(bridge.DEFAULT_PORT, **options)  # no socket: only its spaces are read
+    env = scr_env(bridge.DEFAULT_PORT, **options)  # no socket: only its spaces are read
     try:
         check_observations(agent, env, SCR_ENV_ID)
     finally:
@@ -289,9 +294,10 @@ def race_in_torcs(
     ``cfg.opponents`` in real TORCS (see the module docstring); the report as a JSON-ready
     dict, kerb's car first in ``cars``."""
     if run_dir is None:
-        act, options, name, about = _pcontroller_driver(cfg.laps)
+        drive, options, name, about = _pcontroller_driver(cfg.laps)
     else:
-        act, options, name, about = _policy_driver(run_dir, checkpoint, cfg.laps)
+        drive, options, name, about = _policy_driver(run_dir, checkpoint, cfg.laps)
+    act = held_at_start(drive)
     limit = float(options.get("speed_limit_kmh") or DEFAULT_SPEED_LIMIT_KMH)
     limits = opponent_limits_kmh(cfg, limit)
     n = len(cfg.opponents)
@@ -317,14 +323,14 @@ def race_in_torcs(
         ]
         for t in threads:
             t.start()
-        env = _scr_env(ports[-1], **options)
+        env = scr_env(ports[-1], **options)
         try:
             obs, _ = env.reset()
             base = env.unwrapped
             terminated = truncated = False
             while not (terminated or truncated):
                 ego.see(base.scr_sensors())
-                obs, _, terminated, truncated, info = env.step(held_at_start(act(obs, base), base))
+                obs, _, terminated, truncated, info = env.step(act(obs, base))
                 if time.perf_counter() - t0 > cfg.wall_limit_s:
                     end = f"stopped after the wall limit of {cfg.wall_limit_s:g} s"
                     break
