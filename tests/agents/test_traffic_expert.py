@@ -202,3 +202,27 @@ def test_without_a_curve_plan_the_p_controllers_cap_is_needed() -> None:
         TrafficExpertConfig(curve_plan=False)
     with pytest.raises(ValueError, match="unknown traffic demonstrator"):
         TrafficExpertConfig.named("racer", 90.0)
+
+
+def test_the_followers_speed_cap_reads_the_tasks_own_rangefinders() -> None:
+    """With straight ahead as the first of 19 rays (the rest 30-90 degrees aside) the follower
+    caps its pedals by the P-controller over those angles: on the oval's 600 m straight it
+    passes 60 km/h, where reading the default angles' front rays (sideways here) would hold it
+    at the P-controller's 40 km/h floor."""
+    from kerb.agents.experts import PController, PControllerConfig
+
+    angles = (0.0, *[sign * a for a in (30, 40, 50, 60, 70, 75, 80, 85, 90) for sign in (1, -1)])
+    env = DrivingEnv(
+        track="oval", start="start_line", speed_limit_kmh=90.0, track_angles_deg=angles
+    )
+    env.reset(seed=0)
+    follower = TrafficExpert(TrafficExpertConfig.named("follower", 90.0))
+    pc = PController(PControllerConfig(speed_limit_kmh=90.0), track_angles_deg=angles)
+    speeds = []
+    for _ in range(600):  # 12 s
+        action = follower.act(env.task)[0]
+        _, pc_accel, pc_brake = pc.act(env.scr_sensors())
+        assert action[1] <= pc_accel + 1e-9 and action[2] >= pc_brake - 1e-9
+        _, _, _, _, info = env.step(action)
+        speeds.append(info["speed_kmh"])
+    assert max(speeds) > 60.0

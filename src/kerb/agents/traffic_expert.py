@@ -111,7 +111,7 @@ class TrafficExpert:
         self._home: np.ndarray | None = None
         self._scratch: np.ndarray | None = None
         self._traffic: tuple[object, traffic.TrafficConfig] | None = None
-        self._ray_plan = PController(PControllerConfig(speed_limit_kmh=self.config.speed_limit_kmh))
+        self._ray_plan: tuple[object, PController] | None = None
 
     def traffic_config(self, task: DrivingTask) -> traffic.TrafficConfig:
         """The driver settings it drives with: the task's, with its own lanes and passing."""
@@ -172,10 +172,18 @@ class TrafficExpert:
         )  # fmt: skip
         self._lane[ego] = lane[ego]
         if self.config.ray_speed_cap:
-            capped = self._ray_plan.act(w.sensors[ego])
+            capped = self._ray_planner(task).act(w.sensors[ego])
             rows[ego, car_model.A_ACCEL] = np.minimum(rows[ego, car_model.A_ACCEL], capped[:, 1])
             rows[ego, car_model.A_BRAKE] = np.maximum(rows[ego, car_model.A_BRAKE], capped[:, 2])
         return env_actions(task, rows[ego])
+
+    def _ray_planner(self, task: DrivingTask) -> PController:
+        """The P-controller's speed plan over the task's own rangefinder angles."""
+        angles = task.config.track_angles_deg
+        if self._ray_plan is None or self._ray_plan[0] != angles:
+            limit = PControllerConfig(speed_limit_kmh=self.config.speed_limit_kmh)
+            self._ray_plan = (angles, PController(limit, track_angles_deg=angles))
+        return self._ray_plan[1]
 
     def _nearest_lane(self, task: DrivingTask, cars: np.ndarray) -> np.ndarray:
         """Index of the lane centre nearest to each car's lateral offset."""
