@@ -3,7 +3,9 @@
 # sub-environment (num_envs = groups x 8). The recommended driver is DAgger from the convoy
 # demonstrator (the traffic driver on the centre line: IDM following at 1.5 s + 5 m, never
 # passing, its curves left to the P-controller's speed plan), the student at the wheel of all
-# 8 cars of 2 groups starting in single file. PPO is lane keeping's PPO default over 1,024
+# 8 cars of 2 groups starting in single file, 40 s per track and episode (with 10 s episodes
+# from standstill the labels never went past 89 km/h and a student that overshot on a long
+# straight had never been told to brake there). PPO is lane keeping's PPO default over 1,024
 # groups (self-play from scratch; it does not drive 8 cars together without contact yet).
 # Evidence: 4 of 5 seeds drive all 8 cars 3 laps of both held-out tracks, 0 contacts.
 recommended: dagger
@@ -13,7 +15,7 @@ algos:
     train: {num_envs: 16, eval_every: 0, keep_best: false}
     env:
       track: random
-      new_track_every: 500
+      new_track_every: 2000
       tracks_at_once: 1
       start: random
       grid: single_file
