@@ -227,3 +227,21 @@ def test_constant_arms_print_no_welch_p() -> None:
     lines, data = _metric_section(cell, JERK, jobs, results, list(range(3)), TRACKS)
     p = data["comparison"]["welch_p_value"]
     assert 0.0 < p < 1.0 and f"Welch p = {p:.2g};" in "\n".join(lines)
+
+
+def test_a_drive_that_stood_still_is_a_named_failure_not_a_zero_rate() -> None:
+    """A seed whose drive made no distance has no contacts-per-km rate: the report names it
+    as a failed drive and keeps it out of the statistics, instead of averaging in a 0."""
+    from kerb.apps.experiments.paper_cells import COLL, Cell
+    from kerb.apps.experiments.report import _metric_section
+
+    jobs = {"a": tiny_job(), "b": tiny_job()}
+    cell = Cell("c", "c", "claim", ("a", "b"), (COLL,))
+    results = {("a", s): {"eval": {"test": {"collision_events_per_km": 0.5 * s}}} for s in range(3)}
+    results |= {("b", s): {"eval": {"test": {"collision_events_per_km": 1.0}}} for s in range(3)}
+    results[("a", 1)] = {"eval": {"test": {"collision_events_per_km": None}}}
+    lines, data = _metric_section(cell, COLL, jobs, results, list(range(3)), TRACKS)
+    text = "\n".join(lines)
+    assert "counts as a failure, not as 0" in text
+    assert data["dropped_seeds"] == [f"{jobs['a'].title}: seed 1"]
+    assert data["a"]["per_run"] == [0.0, 1.0]

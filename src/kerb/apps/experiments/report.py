@@ -138,7 +138,8 @@ def _metric_section(
             lines.append(f"| {jobs[arm].title} | {len(finite)} | n/a | n/a | {values} |")
     if dropped:
         data["dropped_seeds"] = dropped
-        lines += ["", "Left out where the metric is undefined (no distance driven): "
+        lines += ["", "Failed drives, left out of the statistics: a drive that stood still "
+                  "(no distance driven) has no rate and counts as a failure, not as 0: "
                   + "; ".join(dropped) + "."]  # fmt: skip
     if len(cell.arms) >= 2:
         a, b = cell.arms[:2]
