@@ -40,6 +40,7 @@ from kerb.apps.experiments.jobs import (
     unit_dir,
 )
 from kerb.apps.experiments.paper_cells import Cell, cells_named, paper_jobs
+from kerb.apps.experiments.ray_cluster import joined
 from kerb.errors import ConfigError
 from kerb.fileio import atomic_write_text
 from kerb.procs import descendants_guarded, die_with_parent
@@ -264,22 +265,9 @@ def _run_local(
 def _run_ray(
     address: str, jobs: dict[str, JobSpec], pending: list[Unit], out: Path, log: Callable
 ) -> dict[str, str]:
-    try:
-        import ray
-    except ImportError:
-        raise ExperimentError(
-            "--ray needs the ray package: pip install 'kerb[ray]' (or ray) on every node"
-        ) from None
-    started = not ray.is_initialized()
     # A local cluster's agents outlive a killed driver: the guard ends them too.
-    with descendants_guarded():
-        if started:
-            ray.init(address=address, log_to_driver=False)
-        try:
-            return _gather_ray(ray, jobs, pending, out, log)
-        finally:
-            if started:
-                ray.shutdown()
+    with descendants_guarded(), joined(address, log) as ray:
+        return _gather_ray(ray, jobs, pending, out, log)
 
 
 def _gather_ray(
