@@ -7,7 +7,7 @@
 # from standstill the labels never went past 89 km/h and a student that overshot on a long
 # straight had never been told to brake there). PPO is lane keeping's PPO default over 1,024
 # groups (self-play from scratch; it does not drive 8 cars together without contact yet).
-# Evidence: 4 of 5 seeds drive all 8 cars 3 laps of both held-out tracks, 0 contacts.
+# Evidence: 5 of 5 seeds drive all 8 cars 3 laps of both held-out tracks, 4 contacts in 635 km.
 recommended: dagger
 algos:
   dagger:
