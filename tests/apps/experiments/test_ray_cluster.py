@@ -2,8 +2,10 @@
 token authentication on as Ray 2.60 has it): it joins with the head's token, and a dead
 address or a refused client ends in one line that says what to set."""
 
+import json
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -106,26 +108,54 @@ def ray_head(tmp_path: Path) -> tuple[str, dict[str, str]]:
     assert not _ray_processes(), "ray stop left Ray processes behind"
 
 
-def _reproduce(address: str, out: Path, env: dict[str, str]) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, "-m", "kerb.apps.cli", "reproduce", "paper", "--quick", "--cells",
-           "apprenticeship", "--seeds", "2", "--ray", address, "--out", str(out)]  # fmt: skip
-    return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+def _command(address: str, out: Path) -> list[str]:
+    return [sys.executable, "-m", "kerb.apps.cli", "reproduce", "paper", "--quick", "--cells",
+            "apprenticeship", "--seeds", "2", "--ray", address, "--out", str(out)]  # fmt: skip
+
+
+def _unit_workers() -> list[int]:
+    """Pids of the Ray workers running a unit (Ray titles them after the task)."""
+    out = subprocess.run(["ps", "-eo", "pid,args"], capture_output=True, text=True).stdout
+    return [int(line.split()[0]) for line in out.splitlines()[1:]
+            if line.split()[1:2] == ["ray::_unit_task"]]  # fmt: skip
 
 
 def test_a_quick_cell_runs_on_a_cluster_started_with_ray_start(
     ray_head: tuple[str, dict[str, str]], tmp_path: Path
 ) -> None:
+    """The cell's 4 units run on the cluster; the workers of the running units are killed
+    once one has a checkpoint, and Ray's retries resume them from it."""
     address, env = ray_head
-    done = _reproduce(address, tmp_path / "exp", env)
-    assert done.returncode == 0, done.stderr[-2000:]
-    assert "token authentication with the token from" in done.stdout + done.stderr
-    units = sorted(
-        p.parent.parent.name for p in (tmp_path / "exp" / "units").glob("*/seed*/result.json")
-    )
-    assert units == ["bc", "bc", "dagger", "dagger"]
-    assert (tmp_path / "exp" / "report.md").is_file()
+    exp = tmp_path / "exp"
+    log = (tmp_path / "reproduce.log").open("w+")
+    proc = subprocess.Popen(_command(address, exp), env=env, stdout=log, stderr=log, text=True)
+    killed: list[int] = []
+    deadline = time.monotonic() + 900
+    while proc.poll() is None and not killed and time.monotonic() < deadline:
+        started = [p for p in exp.glob("units/*/seed*") if (p / "run/checkpoints/latest").exists()
+                   and not (p / "result.json").exists()]  # fmt: skip
+        workers = _unit_workers()
+        if started and workers:
+            for pid in workers:
+                os.kill(pid, signal.SIGKILL)
+            killed = workers
+        time.sleep(0.05)
+    proc.wait(timeout=900)
+    log.seek(0)
+    output = log.read()
+    log.close()
+    assert proc.returncode == 0, output[-2000:]
+    assert killed, "no unit worker was seen running"
+    assert "token authentication with the token from" in output
+    results = [json.loads(p.read_text()) for p in exp.glob("units/*/seed*/result.json")]
+    assert sorted(r["job"] for r in results) == ["bc", "bc", "dagger", "dagger"]
+    assert any(r["resumed"] for r in results)
+    assert all(r["train"]["steps"] == 2 * 1_200 for r in results)
+    assert (exp / "report.md").is_file()
     # A client told to skip authentication is refused, in one line that says what to set.
-    refused = _reproduce(address, tmp_path / "exp2", {**env, AUTH_MODE_ENV: "disabled"})
+    no_auth = {**env, AUTH_MODE_ENV: "disabled"}
+    refused = subprocess.run(_command(address, tmp_path / "exp2"), capture_output=True,
+                             env=no_auth, text=True, timeout=600)  # fmt: skip
     assert refused.returncode != 0
     last = refused.stderr.strip().splitlines()[-1]
     assert last.startswith("kerb: error: could not join the Ray cluster at " + address)
