@@ -2,12 +2,12 @@
 ``auto`` (the one ``ray start`` left on this machine) or ``HOST:PORT`` (a head started with
 ``ray start --head --port=PORT``), with Ray's token authentication as the cluster has it.
 
-Ray 2.60's ``ray start`` turns token authentication on, but a client given an explicit address
-keeps it off unless ``RAY_AUTH_MODE=token`` is set, and then retries for 20 s and raises a bare
-``ConnectionError``. Here a client that has a token (``RAY_AUTH_TOKEN``, ``RAY_AUTH_TOKEN_PATH``
-or Ray's default token file) and no ``RAY_AUTH_MODE`` of its own authenticates with it, an
-address where nothing listens fails within a second, and a refused connection ends in one line
-that says what to set.
+Ray 2.60's ``ray start`` turns token authentication on when it finds a token, but a client given
+an explicit address keeps it off unless ``RAY_AUTH_MODE=token`` is set, and then retries for
+20 s and raises a bare ``ConnectionError``. Here a client that has a token
+(``RAY_AUTH_TOKEN``, ``RAY_AUTH_TOKEN_PATH`` or Ray's default token file) and no
+``RAY_AUTH_MODE`` of its own authenticates with it, an address where nothing listens fails
+within ``PROBE_TIMEOUT_S``, and a refused connection ends in one line that says what to set.
 """
 
 from __future__ import annotations
@@ -113,7 +113,7 @@ def joined(address: str, log: Callable[[str], None]) -> Iterator[Any]:
     target = parse_address(address)
     if target is not None:
         probe(*target)
-    mode = choose_auth_mode(log) if address != "local" else os.environ.get(AUTH_MODE_ENV, "")
+    mode = "" if address == "local" else choose_auth_mode(log)
     try:
         import ray
     except ImportError:
