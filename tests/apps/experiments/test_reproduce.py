@@ -94,6 +94,23 @@ def test_a_finished_unit_is_read_back_and_a_changed_job_is_refused(tmp_path: Pat
         run_unit(tiny_job(steps=500), 0, tmp_path / "u")
 
 
+@pytest.mark.parametrize("left", [("metrics.jsonl", ".lock"), ("config.yaml", "metrics.jsonl")])
+def test_a_unit_killed_before_its_first_checkpoint_starts_afresh(
+    tmp_path: Path, left: tuple[str, ...]
+) -> None:
+    """A worker killed while creating its run directory leaves files but no checkpoint: the
+    retried unit trains from scratch instead of refusing a non-empty directory."""
+    job = tiny_job()
+    fresh = run_unit(job, 0, tmp_path / "fresh")
+    run = tmp_path / "u" / "run"
+    run.mkdir(parents=True)
+    for name in left:
+        (run / name).write_text("partial\n")
+    again = run_unit(job, 0, tmp_path / "u")
+    assert again["resumed"] is False and again["train"]["steps"] == 400
+    assert again["eval"] == fresh["eval"]
+
+
 def test_a_demonstrator_unit_trains_nothing_and_is_judged_like_a_policy(tmp_path: Path) -> None:
     """The traffic demonstrator among 2 slower cars on a lap of ``test``: no run directory,
     no training steps, the evaluation's metrics, the same for the same seed."""

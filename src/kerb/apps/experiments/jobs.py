@@ -200,11 +200,11 @@ def run_unit(spec: JobSpec, seed: int, directory: str | Path) -> dict[str, Any]:
         return _demonstrator_unit(spec, seed, unit)
     run_dir = unit / RUN_DIR
     t0 = time.perf_counter()
-    started = (run_dir / CONFIG_FILE).exists()
-    if started and not list_checkpoints(run_dir):
-        # Killed between writing config.yaml and its step-0 checkpoint: nothing to keep.
+    if run_dir.exists() and not list_checkpoints(run_dir):
+        # Killed before its step-0 checkpoint (while creating the directory or after writing
+        # config.yaml): nothing to keep, and a fresh run needs the directory empty.
         shutil.rmtree(run_dir)
-        started = False
+    started = (run_dir / CONFIG_FILE).exists()
     if started:
         summary = train(None, None, run_dir, resume=True, progress=False)
     else:
