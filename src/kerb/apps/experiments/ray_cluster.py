@@ -15,7 +15,7 @@ from __future__ import annotations
 import contextlib
 import os
 import socket
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -33,10 +33,10 @@ def default_token_path() -> Path:
     return Path.home() / ".ray" / "auth_token"
 
 
-def token_source(env: dict[str, str] | None = None) -> str | None:
+def token_source(env: Mapping[str, str] | None = None) -> str | None:
     """The first of Ray's token sources that holds a token (an env var name or a file path),
     or None; in Ray's own order of precedence."""
-    env = dict(os.environ) if env is None else env
+    env = os.environ if env is None else env
     if env.get(TOKEN_ENV, "").strip():
         return TOKEN_ENV
     if env.get(TOKEN_PATH_ENV):
