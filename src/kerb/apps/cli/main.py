@@ -626,11 +626,13 @@ def build_parser() -> argparse.ArgumentParser:
     from kerb.apps.cli.reproduce import add_reproduce_parser
     from kerb.apps.cli.serve import add_serve_parser
     from kerb.apps.cli.torcs import add_torcs_parser
+    from kerb.apps.cli.tune import add_tune_parser
 
     add_export_parser(sub)
     add_reproduce_parser(sub)
     add_serve_parser(sub)
     add_torcs_parser(sub)
+    add_tune_parser(sub)
     return parser
 
 

@@ -7,7 +7,8 @@ A file ``<name>.yaml`` holds the pairs of ``kerb/<name>``: ``recommended`` (the 
 ``kerb train --env E`` uses without ``--algo``) and, per algorithm, ``steps``, ``train``,
 ``env`` and ``agent`` (the keys of :func:`kerb.train.config.make_run_config`'s base) and
 ``evidence``: the committed result file that measured the configuration (absent where none
-has been shown to drive).
+has been shown to drive) and ``search``: the record of the ``kerb tune`` search that chose it
+(absent where it was chosen by hand).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import yaml
 
 from kerb.errors import ConfigError
 
-SECTIONS = ("steps", "train", "env", "agent", "evidence")
+SECTIONS = ("steps", "train", "env", "agent", "evidence", "search")
 
 
 @dataclass(frozen=True)
@@ -37,6 +38,8 @@ class Tuned:
     agent: dict[str, Any]
     evidence: str | None
     """The committed result file that measured this configuration, if any."""
+    search: str | None = None
+    """The record of the ``kerb tune`` search that chose this configuration, if any."""
 
     @property
     def base(self) -> dict[str, Any]:
@@ -96,6 +99,7 @@ def tuned(algo: str, env_id: str) -> Tuned | None:
         env=dict(entry.get("env") or {}),
         agent=dict(entry.get("agent") or {}),
         evidence=entry.get("evidence"),
+        search=entry.get("search"),
     )
 
 

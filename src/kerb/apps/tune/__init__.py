@@ -1,0 +1,1 @@
+"""``kerb tune``: hyperparameter search over the tuned defaults (Optuna)."""
