@@ -80,8 +80,9 @@ def _ray_processes() -> list[str]:
 
 @pytest.fixture
 def ray_head(tmp_path: Path) -> tuple[str, dict[str, str]]:
-    """A one-node cluster started by ``ray start --head`` on a loopback port with token
-    authentication (a token in its own HOME's ``~/.ray/auth_token``); ``ray stop`` after."""
+    """A two-node cluster (one CPU each) started by ``ray start --head`` on a loopback port
+    and ``ray start --address`` with token authentication (a token in its own HOME's
+    ``~/.ray/auth_token``); ``ray stop`` after."""
     ray_cli = shutil.which("ray", path=str(Path(sys.executable).parent))
     if ray_cli is None:
         pytest.skip("the ray command is not installed")
@@ -94,11 +95,16 @@ def ray_head(tmp_path: Path) -> tuple[str, dict[str, str]]:
                    timeout=120, check=True)  # fmt: skip
     port = _free_port()
     start = [ray_cli, "start", "--head", "--node-ip-address=127.0.0.1", f"--port={port}",
-             "--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats"]  # fmt: skip
+             "--num-cpus=1", "--include-dashboard=false", "--disable-usage-stats"]  # fmt: skip
     started = subprocess.run(start, env=env, capture_output=True, text=True, timeout=120)
     try:
         if started.returncode != 0:
             pytest.skip(f"ray start failed here: {started.stderr.strip().splitlines()[-1:]}")
+        # A second node on the same machine, as a worker machine joins.
+        worker = [ray_cli, "start", f"--address=127.0.0.1:{port}", "--node-ip-address=127.0.0.1",
+                  "--num-cpus=1", "--disable-usage-stats"]  # fmt: skip
+        joined = subprocess.run(worker, env=env, capture_output=True, text=True, timeout=120)
+        assert joined.returncode == 0, joined.stderr[-2000:]
         yield f"127.0.0.1:{port}", env
     finally:
         subprocess.run([ray_cli, "stop", "--force"], env=env, capture_output=True, timeout=120)
@@ -160,3 +166,21 @@ def test_a_quick_cell_runs_on_a_cluster_started_with_ray_start(
     last = refused.stderr.strip().splitlines()[-1]
     assert last.startswith("kerb: error: could not join the Ray cluster at " + address)
     assert "RAY_AUTH_MODE=token" in last and "Traceback" not in refused.stderr
+
+
+def test_a_search_runs_its_rungs_on_both_nodes(
+    ray_head: tuple[str, dict[str, str]], tmp_path: Path
+) -> None:
+    address, env = ray_head
+    out = tmp_path / "tune"
+    cmd = [sys.executable, "-m", "kerb.apps.cli", "tune", "--algo", "ppo", "--env",
+           "kerb/LaneKeeping-v0", "--out", str(out), "--trials", "2", "--seeds", "2",
+           "--budget", "4096", "--ray", address, "num_envs=64", "eval_every=2048",
+           "eval_max_laps=1"]  # fmt: skip
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "Ray: 2 rung(s) at once" in done.stdout
+    rows = json.loads((out / "trials.json").read_text())
+    assert [r["state"] for r in rows] == ["COMPLETE", "COMPLETE"]
+    nodes = {r["ray_node"] for row in rows for rungs in row["rungs"].values() for r in rungs}
+    assert len(nodes) == 2 and None not in nodes

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -58,6 +59,14 @@ def validation_score(scalars: dict[str, float], max_laps: int, speed_limit: floa
     return round(laps / max_laps * max(speed, 0.0), 4)
 
 
+def _ray_node() -> str | None:
+    """The id of the Ray node this rung ran on (None outside a Ray task)."""
+    ray = sys.modules.get("ray")
+    if ray is None or not ray.is_initialized():
+        return None
+    return str(ray.get_runtime_context().get_node_id())
+
+
 def train_rung(task: RungTask) -> dict[str, Any]:
     """Train ``task``'s seed up to ``task.steps`` and score its latest validation
     evaluation; the rung's record (also written to ``rung<STEP>.json``)."""
@@ -99,6 +108,7 @@ def train_rung(task: RungTask) -> dict[str, Any]:
         "train_wall_time_s": summary["wall_time_s"],
         "session_wall_time_s": round(time.perf_counter() - t0, 1),
         "steps_per_s": summary["steps_per_s"],
+        "ray_node": _ray_node(),
     }
     atomic_write_text(record_path, json.dumps(record, indent=2))
     return record

@@ -129,8 +129,9 @@ def _make_spec(
     sampler_seed: int,
 ) -> tuple[TuneSpec, dict[str, Any], Any]:  # fmt: skip
     """The search's spec, the tuned base and the default run with the fixed overrides."""
-    from kerb.train.config import make_run_config
+    from kerb.train.config import env_spec_kwargs, make_run_config
 
+    env_spec_kwargs(env_id)  # an unknown env id is named first
     params = space(algo)
     base = _tuned_base(algo, env_id)
     if budget is None:
@@ -163,8 +164,13 @@ def _make_spec(
 def _check_resume(out: Path, spec: TuneSpec) -> None:
     path = out / TUNE_FILE
     plain = spec.to_plain()
+    if out.exists() and not out.is_dir():
+        raise TuneError(f"--out {out} is a file, not a search directory")
     if path.exists():
-        saved = json.loads(path.read_text())
+        try:
+            saved = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            raise TuneError(f"{path} is unreadable ({err}): use a new --out") from None
         diffs = sorted(k for k in plain if saved.get(k) != plain[k])
         if diffs:
             raise TuneError(
@@ -274,7 +280,12 @@ def tune(
     spec, base, default_run = _make_spec(algo, env_id, budget, seeds, fixed, sampler_seed)
     params = space(algo)
     _check_resume(out, spec)
+    import optuna
+
     prov = provenance()
+    prov["versions"]["optuna"] = optuna.__version__
+    session: dict[str, Any] = {"provenance": prov, "command": command, "rungs": 0,
+                               "previous": _previous_sessions(out)}  # fmt: skip
     study = _open_study(out, sampler_seed, trials)
     _recover(study, log)
     if not study.get_trials(deepcopy=False):
@@ -283,7 +294,7 @@ def tune(
         f"kerb tune: --algo {algo} on {env_id}, {trials} trials of {spec.budget} steps x "
         f"{len(spec.seeds)} seed(s), rungs at {list(spec.rungs)} ({_counted(study)} started)"
     )
-    t0 = time.perf_counter()
+    session["t0"] = time.perf_counter()
     with _pool(ray_address, workers, cpus_per_trial, log) as pool:
         live: dict[int, _Live] = {}
         queue: list[tuple[int, int]] = []
@@ -337,8 +348,9 @@ def tune(
                     queue.extend(following)
                 else:
                     live.pop(number)
-            _write_outputs(out, spec, study, base, prov, t0, command)
-    record = _write_outputs(out, spec, study, base, prov, t0, command)
+            session["rungs"] += 1
+            _write_outputs(out, spec, study, base, session)
+    record = _write_outputs(out, spec, study, base, session)
     if write_default:
         from kerb.apps.tune.write_default import write_tuned_default
 
@@ -460,10 +472,11 @@ def best_entry(base: dict[str, Any], spec: TuneSpec, overrides: dict[str, str]) 
 
 
 def _write_outputs(
-    out: Path, spec: TuneSpec, study: Any, base: dict[str, Any], prov: dict[str, Any],
-    t0: float, command: list[str] | None,
-) -> dict[str, Any]:  # fmt: skip
-    """Rewrite trials.json, best.yaml and search.json from the study; the search record."""
+    out: Path, spec: TuneSpec, study: Any, base: dict[str, Any], session: dict[str, Any]
+) -> dict[str, Any]:
+    """Rewrite trials.json, best.yaml and search.json from the study; the search record.
+    Its ``sessions`` are the runs of ``kerb tune`` that trained rungs, each with its
+    provenance and wall time (a resume that trains nothing adds none)."""
     rows = _trial_rows(study, out)
     atomic_write_text(out / TRIALS_FILE, json.dumps(rows, indent=2))
     done = [r for r in rows if r["state"] == "COMPLETE"]
@@ -477,13 +490,20 @@ def _write_outputs(
         "trials": [{k: v for k, v in r.items() if k != "rungs"} for r in rows],
         "baseline_score": baseline["score"] if baseline else None,
         "best": None,
-        "session_wall_time_s": round(time.perf_counter() - t0, 1),
         "train_wall_time_s": round(sum(r["train_wall_time_s"] for r in rows), 1),
-        "provenance": {
-            **{k: v for k, v in prov.items() if not k.startswith("_")},
-            "command": command or prov.get("command"),
-        },  # fmt: skip
     }
+    sessions = list(session["previous"])
+    now = {
+        **{k: v for k, v in session["provenance"].items() if not k.startswith("_")},
+        "command": session["command"] or session["provenance"].get("command"),
+        "wall_time_s": round(time.perf_counter() - session["t0"], 1),
+        "rungs": session["rungs"],
+    }
+    if session["rungs"] or not sessions:
+        sessions.append(now)
+    record["sessions"] = sessions
+    record["wall_time_s"] = round(sum(s["wall_time_s"] for s in sessions), 1)
+    record["provenance"] = sessions[-1]
     if best is not None:
         entry = best_entry(base, spec, best["overrides"])
         record["best"] = {"number": best["number"], "score": best["score"],
@@ -497,6 +517,18 @@ def _write_outputs(
         atomic_write_text(out / BEST_FILE, text + dumped)
     atomic_write_text(out / SEARCH_FILE, json.dumps(record, indent=2))
     return record
+
+
+def _previous_sessions(out: Path) -> list[dict[str, Any]]:
+    """The sessions an earlier ``search.json`` in ``out`` recorded (none for a new search)."""
+    path = out / SEARCH_FILE
+    if not path.exists():
+        return []
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise TuneError(f"{path} is unreadable ({err}): use a new --out") from None
+    return [s for s in saved.get("sessions", []) if s.get("rungs")]
 
 
 def _log_table(record: dict[str, Any], log: Callable[[str], None]) -> None:
