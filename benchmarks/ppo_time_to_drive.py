@@ -62,6 +62,11 @@ def write_result(name: str, result: dict[str, Any]) -> Path:
     return path
 
 
+SPEED_LIMIT_KMH = 90.0
+"""The speed limit of lane keeping's tuned defaults: a mean over it misses the target."""
+TARGET_TRAIN_S = 180.0
+"""Most training wall time per seed of the target [s]."""
+
 EVAL_KEYS = (
     "laps_mean",
     "off_track_rate",
@@ -81,6 +86,7 @@ def one_seed(env_id: str, seed: int, root: Path) -> dict[str, Any]:
     evals = eval_held_out(out, EVAL_KEYS)
     drives = all(e["laps_mean"] >= 3 and e["off_track_rate"] == 0 for e in evals.values())
     fast = all(e["mean_speed_kmh"] >= 80.0 for e in evals.values())
+    within = all(e["mean_speed_kmh"] <= SPEED_LIMIT_KMH for e in evals.values())
     return {
         "seed": seed,
         "command": f"kerb train --algo ppo --env {env_id} --out DIR --seed {seed}",
@@ -93,6 +99,8 @@ def one_seed(env_id: str, seed: int, root: Path) -> dict[str, Any]:
         "eval": evals,
         "drives_3_laps_both": drives,
         "mean_speed_at_least_80": fast,
+        "mean_speed_within_limit": within,
+        "meets_target": drives and fast and within and summary["wall_time_s"] <= TARGET_TRAIN_S,
     }
 
 
@@ -119,12 +127,14 @@ def main() -> None:
         "benchmark": "ppo_time_to_drive",
         "env_id": args.env,
         "tracks": list(held_out_tracks()),
-        "target": "3 laps of every held-out track, never off the road, mean >= 80 km/h, "
-        "<= 180 s of training wall time, every seed",
+        "target": f"3 laps of every held-out track, never off the road, mean >= 80 km/h and "
+        f"<= the {SPEED_LIMIT_KMH:.0f} km/h limit, <= {TARGET_TRAIN_S:.0f} s of training wall "
+        "time, every seed",
         "seeds_driving": sum(r["drives_3_laps_both"] for r in runs),
         "seeds_driving_at_80": sum(
             r["drives_3_laps_both"] and r["mean_speed_at_least_80"] for r in runs
         ),  # fmt: skip
+        "seeds_meeting_target": sum(r["meets_target"] for r in runs),
         "max_train_wall_time_s": max(r["train_wall_time_s"] for r in runs),
         "steps_per_s": [r["steps_per_s"] for r in runs],
         "runs": runs,
