@@ -123,6 +123,25 @@ def test_pixels_are_an_image() -> None:
     assert obs.std() > 10  # road, kerbs and grass, not a blank frame
 
 
+def test_the_speed_bar_draws_the_speed_by_hand() -> None:
+    from kerb.envs.core import SPEED_BAR_FULL_KMH, SPEED_BAR_PX, draw_speed_bar
+
+    images = np.full((5, 8, 64, 3), 7, np.uint8)
+    draw_speed_bar(images, np.array([0.0, 100.0, 200.0, 300.0, -5.0]))
+    lit = (images[:, -SPEED_BAR_PX:] == 255).all(axis=(1, 3)).sum(axis=1)
+    assert lit.tolist() == [0, 32, 64, 64, 0]  # half the width at half of 200 km/h
+    assert (images[:, -SPEED_BAR_PX:][images[:, -SPEED_BAR_PX:] != 255] == 0).all()
+    assert (images[:, :-SPEED_BAR_PX] == 7).all()  # the rest of the image is left alone
+    assert SPEED_BAR_FULL_KMH == 200.0
+    env = gym.make("kerb/LaneKeepingPixels-v0", speed_bar=True, start="start_line",
+                   initial_speed_kmh=90.0, **FAST)  # fmt: skip
+    obs, info = env.reset(seed=0)
+    expected = round(info["speed_kmh"] / SPEED_BAR_FULL_KMH * 64)
+    assert (obs[-1] == 255).all(axis=1).sum() == expected == 29
+    with pytest.raises(ValueError, match="speed_bar .*needs pixels=True"):
+        gym.make("kerb/LaneKeeping-v0", speed_bar=True, **FAST)
+
+
 def test_flicker_blanks_about_half_the_observations() -> None:
     env = gym.make("kerb/LaneKeepingFlicker-v0", start="start_line", **FAST)
     env.reset(seed=0)

@@ -37,7 +37,7 @@ from kerb.agents.imitation import (
     train_regression,
 )
 from kerb.errors import ConfigError
-from kerb.nets.mlp import mlp_actor
+from kerb.nets.compose import FEEDFORWARD_NETS, NetSpec, build_actor
 
 EXPERTS = ("pcontroller", "traffic", "follower", "convoy")
 """Demonstrators ``--expert`` accepts: the paper's P-controller (SCR sensors), the traffic
@@ -76,6 +76,17 @@ class DAggerConfig:
     regression: BCConfig = REGRESSION
     """The regression network and each refit (hidden widths, AdamW, epochs, early stopping);
     its ``seed`` is replaced by ``seed``."""
+    net: str = "mlp"
+    """The regression network's composition (:mod:`kerb.nets.compose`, feed-forward ones):
+    ``mlp``, ``fusion`` (per sensor group) or ``cnn`` (the 2-D CNN over a pixel observation),
+    with encoder widths ``regression.hidden``."""
+    activation: str = "relu"
+    """Hidden activation of a ``fusion`` or ``cnn`` network (an ``mlp`` keeps ReLU)."""
+    obs_keys: str | tuple[str, ...] = "auto"
+    """The observation's layout (``fusion`` reads its sensor groups; kerb train sets it)."""
+    warm_start: bool = False
+    """Refit each round from the previous round's weights instead of fresh ones (a pixel
+    network: fewer epochs per round buy the same fit)."""
 
     def __post_init__(self) -> None:
         common.check_device(self.device)
@@ -98,6 +109,11 @@ class DAggerConfig:
             )
         if self.schedule != "expert":
             self.mixing  # noqa: B018
+        if self.net not in FEEDFORWARD_NETS:
+            raise ConfigError(
+                f"dagger and bc fit feed-forward networks ({', '.join(FEEDFORWARD_NETS)}), "
+                f"got net={self.net}"
+            )
 
     @property
     def bc(self) -> BCConfig:
@@ -179,11 +195,11 @@ class DAggerAgent:
         self.obs_shape = tuple(obs_space.shape)
         self.low = np.asarray(action_space.low, dtype=np.float32)
         self.high = np.asarray(action_space.high, dtype=np.float32)
+        self.obs_dtype = np.dtype(obs_space.dtype)
         self.rng, _ = rng.make_generators(cfg.seed)
-        with common.seeded_init(cfg.seed):
-            self.model = mlp_actor(self.obs_shape, self.low, self.high, cfg.regression.hidden)
+        self.model = self._fresh_model()
         self.model.to(self.device)
-        self.labels = DAggerAggregate(self.obs_shape, int(self.low.shape[0]))
+        self.labels = DAggerAggregate(self.obs_shape, int(self.low.shape[0]), self.obs_dtype)
         self._expert: Callable[[], np.ndarray] | None = None
         self.env_steps = 0
         """Transitions observed (summed over sub-environments)."""
@@ -192,6 +208,16 @@ class DAggerAgent:
         self.refits = 0
         self._round_expert = 0
         self._round_steps = 0
+
+    def _fresh_model(self) -> torch.nn.Module:
+        """The regression network with its seeded initial weights."""
+        cfg = self.config
+        spec = NetSpec(name=cfg.net, hidden=cfg.regression.hidden, activation=cfg.activation,
+                       obs_keys=cfg.obs_keys)  # fmt: skip
+        if cfg.net == "mlp":
+            spec = dataclasses.replace(spec, activation="relu")
+        with common.seeded_init(cfg.seed):
+            return build_actor(spec, self.obs_shape, self.low, self.high)
 
     def bind_expert(self, expert_actions: Callable[[], np.ndarray]) -> None:
         """The demonstrator's actions (B, A) in env units for the sub-environments' current
@@ -241,8 +267,9 @@ class DAggerAgent:
         if self.round >= cfg.rounds or self._round_steps < cfg.round_steps:
             return {}
         obs, labels = self.labels.as_arrays()
+        start = None if cfg.net == "mlp" and not cfg.warm_start else self._refit_start()
         model, history = train_regression(
-            obs, labels, cfg.bc, self.low, self.high, device=self.device
+            obs, labels, cfg.bc, self.low, self.high, device=self.device, init_model=start
         )
         self.model.load_state_dict(model.state_dict())
         metrics = {
@@ -260,6 +287,10 @@ class DAggerAgent:
         # Transitions past the round's end (a vector step that overshoots it) open the next.
         self._round_steps -= cfg.round_steps
         return metrics
+
+    def _refit_start(self) -> torch.nn.Module:
+        """Where a refit starts: the current weights (``warm_start``) or fresh ones."""
+        return self.model if self.config.warm_start else self._fresh_model().to(self.device)
 
     def policy(self) -> torch.nn.Module:
         """The regression network: observations (B, ...) -> actions (B, A) in the box."""
@@ -295,7 +326,7 @@ class DAggerAgent:
         for key in ("obs", "labels", "rounds"):
             if key not in state:
                 raise ValueError(f"label store has no entry {key!r}")
-        self.labels = DAggerAggregate(self.obs_shape, int(self.low.shape[0]))
+        self.labels = DAggerAggregate(self.obs_shape, int(self.low.shape[0]), self.obs_dtype)
         obs, labels, rounds = state["obs"], state["labels"], state["rounds"]
         for r in np.unique(rounds):
             sel = rounds == r

@@ -26,7 +26,7 @@ from torch import nn
 
 from kerb.agents.common import module_device, seeded_init
 from kerb.errors import ConfigError
-from kerb.nets.mlp import Actor, mlp_actor
+from kerb.nets.mlp import mlp_actor
 from kerb.rng import make_generators
 
 # --- the regression network -----------------------------------------------------------------
@@ -155,11 +155,13 @@ def train_regression(
     *,
     episode_starts: np.ndarray | None = None,
     device: torch.device | str = "cpu",
-) -> tuple[Actor, BCHistory]:
+    init_model: nn.Module | None = None,
+) -> tuple[nn.Module, BCHistory]:
     """Fit the regression network observations (N, *obs_shape) -> actions (N, A) by MSE.
 
     The network is :func:`kerb.nets.mlp.mlp_actor` (MLP, tanh output mapped onto
-    [``action_low``, ``action_high``] (A,)), so its actions always lie in the env's box. A
+    [``action_low``, ``action_high``] (A,)), so its actions always lie in the env's box, or a
+    copy of ``init_model`` (any network to that box, trained from its weights). A
     seeded split (:func:`split_indices`, by episode when ``episode_starts`` is given) holds
     out a validation set; training stops when the validation loss has not improved for
     ``patience`` epochs, and the returned model (in eval mode) holds the best epoch's weights.
@@ -183,8 +185,11 @@ def train_regression(
     train_idx, val_idx = split_indices(n, config.val_fraction, config.seed, episode_starts)
     _, gen = make_generators(config.seed)
     dev = torch.device(device)
-    with seeded_init(config.seed):
-        model = mlp_actor(obs_a.shape[1:], low, high, config.hidden)
+    if init_model is None:
+        with seeded_init(config.seed):
+            model = mlp_actor(obs_a.shape[1:], low, high, config.hidden)
+    else:
+        model = copy.deepcopy(init_model)
     model.to(dev)
     obs_t = torch.as_tensor(obs_a, device=dev)
     act_t = torch.as_tensor(act_a, device=dev)

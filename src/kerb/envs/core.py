@@ -68,6 +68,10 @@ class TaskConfig:
     """Observations are egocentric bird's-eye images (H, W, 3) uint8 instead of sensor vectors."""
     image_size: int = 64
     """Height and width of pixel observations [px]."""
+    speed_bar: bool = False
+    """Draw the ego car's speed into pixel observations, as Gym's CarRacing shows its own: the
+    bottom ``SPEED_BAR_PX`` rows are white from the left over speed / ``SPEED_BAR_FULL_KMH`` of
+    the width, black after (a single image shows no speed otherwise)."""
     num_opponents: int = 0
     """Scripted opponent cars sharing the track (the traffic task)."""
     learnt_cars: int = 1
@@ -151,6 +155,8 @@ class TaskConfig:
                 f"opponent_speed_kmh must be [low, high] with 0 < low <= high < 400, "
                 f"got {self.opponent_speed_kmh}"
             )
+        if self.speed_bar and not self.pixels:
+            raise ValueError("speed_bar draws into pixel observations: it needs pixels=True")
         if not 16 <= self.image_size <= 256:
             raise ValueError(f"image_size must be in 16..256 px, got {self.image_size}")
         if self.initial_speed_kmh < 0 or self.initial_speed_kmh > 250:
@@ -529,6 +535,8 @@ class DrivingTask:
             st[:, car_model.YAW], w.group_start, self.ego, self.ego_view, w.params.length_m,
             w.params.width_m, out,
         )  # fmt: skip
+        if self.config.speed_bar:
+            draw_speed_bar(out, w.sensors[self.ego, COL["speedX"]])
         return out
 
     def info(self, env: int | None = None) -> dict[str, Any]:
@@ -571,3 +579,20 @@ class DrivingTask:
             "damage": w.damage[ego],
             "steps": self.steps.copy(),
         }
+
+
+SPEED_BAR_PX = 2
+"""Rows of the speed bar at the bottom of a pixel observation (``speed_bar``)."""
+SPEED_BAR_FULL_KMH = 200.0
+"""The speed at which the speed bar spans the whole width [km/h]."""
+
+
+def draw_speed_bar(images: np.ndarray, speed_kmh: np.ndarray) -> None:
+    """Overwrite the bottom ``SPEED_BAR_PX`` rows of ``images`` (B, H, W, 3) uint8: white over
+    the first round(W x speed / ``SPEED_BAR_FULL_KMH``) columns (speed clipped to [0, full]),
+    black over the rest."""
+    width = images.shape[2]
+    speed = np.clip(np.asarray(speed_kmh, dtype=np.float64), 0.0, SPEED_BAR_FULL_KMH)
+    lit = np.rint(speed / SPEED_BAR_FULL_KMH * width).astype(np.int64)
+    mask = np.arange(width)[None, :] < lit[:, None]
+    images[:, -SPEED_BAR_PX:] = np.where(mask[:, None, :, None], 255, 0).astype(np.uint8)
