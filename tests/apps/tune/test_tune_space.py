@@ -32,13 +32,16 @@ def test_every_tuned_default_is_a_point_of_its_space(env_id):
 
 
 def test_baseline_point_reads_the_run_and_the_env_defaults():
-    tuned = defaults.tuned("ppo", "kerb/LaneKeeping-v0")
-    run = make_run_config("ppo", "kerb/LaneKeeping-v0", {"lr": "0.002"}, base=tuned.base)
+    env = {"track": "random", "new_track_every": 500}
+    agent = {"hidden": [32, 32], "gamma": 0.995}
+    base = {"steps": 1000, "train": {"num_envs": 4}, "env": env, "agent": agent}
+    run = make_run_config("ppo", "kerb/LaneKeeping-v0", {"lr": "0.002"}, base=base)
     point = baseline_point(space("ppo"), run)
-    assert point["lr"] == 0.002
+    assert point["lr"] == 0.002 and point["gamma"] == 0.995
     assert point["hidden"] == "[32,32]"  # lists travel as JSON text
+    assert point["epochs"] == 4  # not in the base: PPOConfig's own default
     assert point["env.initial_speed_kmh"] == 0.0  # not set: the env's own default
-    assert point["env.new_track_every"] == 1000
+    assert point["env.new_track_every"] == 500
 
 
 def test_a_default_outside_the_space_is_named():

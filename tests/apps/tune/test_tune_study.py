@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from kerb.apps import defaults
 from kerb.apps.tune.study import TuneError, tune
 
 ENV = "kerb/LaneKeeping-v0"
@@ -31,7 +32,8 @@ def test_a_search_its_records_and_its_resume(tmp_path):
     rows = _rows(out)
     assert [r["state"] for r in rows] == ["COMPLETE", "COMPLETE"]
     assert rows[0]["baseline"] and not rows[1]["baseline"]
-    assert rows[0]["overrides"]["hidden"] == "[32,32]"  # the tuned default's point
+    tuned = defaults.tuned("ppo", ENV)
+    assert json.loads(rows[0]["overrides"]["hidden"]) == tuned.agent["hidden"]  # the default
     assert rows[0]["overrides"] != rows[1]["overrides"]
     for row in rows:
         assert list(row["scores_by_step"]) == ["2048", "4096"]

@@ -32,19 +32,22 @@ algos:
       best_by: speed
     env:
       track: random
-      new_track_every: 1000
+      new_track_every: 2000
       pedal: true
       speed_limit_kmh: 90.0
-      reward_weights: {speed_limit: 3.0}
+      reward_weights:
+        speed_limit: 3.0
+      initial_speed_kmh: 100.0
     agent:
-      hidden: [32, 32]
+      hidden: [64, 64]
       activation: relu
       n_steps: 16
       epochs: 2
       minibatches: 8
-      lr: 0.001
-      gamma: 0.995
-    evidence: benchmarks/results/ppo_time_to_drive_LaneKeeping-v0_seeds0-4.json
+      lr: 0.0017445812187159972
+      gamma: 0.998
+      log_std_init: 0.0
+    search: docs/results/tune/ppo_LaneKeeping-v0/search.json
   dqn:
     steps: 1560000
     train: *protocol

@@ -35,10 +35,9 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from kerb.apps.tune.rungs import RungTask, train_rung
 from kerb.apps.tune.space import Param, sample, space
+from kerb.apps.tune.write_default import dump_entry
 from kerb.errors import ConfigError, KerbError
 from kerb.fileio import atomic_write_text
 
@@ -513,8 +512,7 @@ def _write_outputs(
             f"{spec.env_id}` (trial {best['number']}, score {best['score']}),\n"
             f"# as an entry of kerb/apps/defaults/{spec.env_id.removeprefix('kerb/')}.yaml\n"
         )
-        dumped = yaml.safe_dump({spec.algo: entry}, sort_keys=False, default_flow_style=None)
-        atomic_write_text(out / BEST_FILE, text + dumped)
+        atomic_write_text(out / BEST_FILE, text + dump_entry(spec.algo, entry))
     atomic_write_text(out / SEARCH_FILE, json.dumps(record, indent=2))
     return record
 

@@ -22,6 +22,20 @@ def defaults_file(env_id: str) -> Path:
     return Path(str(resources.files(defaults.__name__))) / (env_id.removeprefix("kerb/") + ".yaml")
 
 
+class _Dumper(yaml.SafeDumper):
+    """Mappings as blocks, lists inline (``hidden: [64, 64]``), as the defaults files are."""
+
+
+_Dumper.add_representer(
+    list, lambda d, v: d.represent_sequence("tag:yaml.org,2002:seq", v, flow_style=True)
+)
+
+
+def dump_entry(algo: str, entry: dict[str, Any]) -> str:
+    """``{algo: entry}`` as YAML in the layout of the defaults files."""
+    return yaml.dump({algo: entry}, Dumper=_Dumper, sort_keys=False, default_flow_style=False)
+
+
 def _record_path(search_record: Path, near: Path) -> str:
     """The search record's path as the entry names it: relative to the repository that holds
     the defaults file when it lies inside it, else absolute."""
@@ -58,7 +72,7 @@ def write_tuned_default(
 
     path = path or defaults_file(env_id)
     new = {**entry, "search": _record_path(search_record, path)}
-    block = yaml.safe_dump({algo: new}, sort_keys=False, default_flow_style=None)
+    block = dump_entry(algo, new)
     block_lines = ["  " + line + "\n" for line in block.splitlines()]
     if not path.exists():
         text = f"recommended: {algo}\nalgos:\n" + "".join(block_lines)
