@@ -70,8 +70,8 @@ def test_kerb_train_without_algo_uses_the_recommended_one(tmp_path, capsys) -> N
     assert json.loads(captured.out)["algo"] == "ppo"
     assert "--algo ppo on kerb/LaneKeeping-v0 (its tuned default)" in captured.err
     saved = (out / "config.yaml").read_text()
-    assert "speed_limit_kmh: 90.0" in saved and "new_track_every: 2000" in saved
-    assert "gamma: 0.998" in saved and "initial_speed_kmh: 100.0" in saved
+    assert "speed_limit_kmh: 90.0" in saved and "new_track_every: 1000" in saved
+    assert "gamma: 0.995" in saved
 
 
 def test_a_forced_env_setting_is_chosen_and_said(tmp_path, capsys) -> None:

@@ -22,6 +22,10 @@ algos:
     agent: {}
     evidence: benchmarks/results/learning_ddac_450000steps_seeds0-4.json
   ppo:
+    # `kerb tune` (docs/results/tune/ppo_LaneKeeping-v0: 14 trials x 2 seeds on the validation
+    # layout) found a configuration scoring 87.0 there against this one's 68.6, but on the
+    # held-out tracks it lapped both with 4 of 5 seeds, this one with 5 of 5
+    # (benchmarks/results/ppo_time_to_drive_LaneKeeping-v0_tuned-trial13_seeds0-4.json): kept.
     steps: 12000000
     train:
       num_envs: 4096
@@ -32,22 +36,19 @@ algos:
       best_by: speed
     env:
       track: random
-      new_track_every: 2000
+      new_track_every: 1000
       pedal: true
       speed_limit_kmh: 90.0
-      reward_weights:
-        speed_limit: 3.0
-      initial_speed_kmh: 100.0
+      reward_weights: {speed_limit: 3.0}
     agent:
-      hidden: [64, 64]
+      hidden: [32, 32]
       activation: relu
       n_steps: 16
       epochs: 2
       minibatches: 8
-      lr: 0.0017445812187159972
-      gamma: 0.998
-      log_std_init: 0.0
-    search: docs/results/tune/ppo_LaneKeeping-v0/search.json
+      lr: 0.001
+      gamma: 0.995
+    evidence: benchmarks/results/ppo_time_to_drive_LaneKeeping-v0_seeds0-4.json
   dqn:
     steps: 1560000
     train: *protocol
