@@ -95,7 +95,9 @@ def main() -> None:
         try:
             _run([ray_cli, "start", "--head", f"--port={port}", "--include-dashboard=false",
                   *common], env)  # fmt: skip
-            _run([ray_cli, "start", f"--address=127.0.0.1:{port}", *common], env)
+            # A joining node authenticates only when told to (as a client given an address).
+            _run([ray_cli, "start", f"--address=127.0.0.1:{port}", *common],
+                 {**env, "RAY_AUTH_MODE": "token"})  # fmt: skip
             runs.append(search(args, root / "cluster", env, f"127.0.0.1:{port}"))
             print(f"cluster: {runs[-1]['wall_time_s']:.0f} s", flush=True)
         finally:

@@ -103,7 +103,10 @@ def ray_head(tmp_path: Path) -> tuple[str, dict[str, str]]:
         # A second node on the same machine, as a worker machine joins.
         worker = [ray_cli, "start", f"--address=127.0.0.1:{port}", "--node-ip-address=127.0.0.1",
                   "--num-cpus=1", "--disable-usage-stats"]  # fmt: skip
-        joined = subprocess.run(worker, env=env, capture_output=True, text=True, timeout=120)
+        # A joining node authenticates only when told to, as a client given an address does.
+        worker_env = {**env, "RAY_AUTH_MODE": "token"}
+        joined = subprocess.run(worker, env=worker_env, capture_output=True, text=True,
+                                timeout=120)  # fmt: skip
         assert joined.returncode == 0, joined.stderr[-2000:]
         yield f"127.0.0.1:{port}", env
     finally:

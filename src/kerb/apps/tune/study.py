@@ -492,6 +492,9 @@ def _write_outputs(
         "train_wall_time_s": round(sum(r["train_wall_time_s"] for r in rows), 1),
     }
     sessions = list(session["previous"])
+    from kerb.apps.provenance import load_1min
+
+    session["provenance"]["machine"]["load_1min_end"] = load_1min()
     now = {
         **{k: v for k, v in session["provenance"].items() if not k.startswith("_")},
         "command": session["command"] or session["provenance"].get("command"),
