@@ -155,3 +155,25 @@ def test_apprenticeship_trains_with_the_pcontroller(capsys, tmp_path, algo: str)
     assert json.loads(text)["checkpoint_step"] == 1600
     code, _, err = run(capsys, "train", "--resume", out, "--expert", "pcontroller")
     assert code == 2 and "--expert" in err
+
+
+def test_a_trained_run_teaches_a_pixel_student(capsys, tmp_path, monkeypatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    tiny = ["num_envs=2", "eval_every=0", "checkpoint_every_s=0", "env.track=oval",
+            "env.pedal=true", "rounds=2", "round_steps=64", "regression.hidden=16",
+            "regression.epochs=1"]  # fmt: skip
+    code, _, err = run(capsys, "train", "--algo", "bc", "--env", "kerb/LaneKeeping-v0",
+                       "--steps", 128, "--out", "teacher", *tiny)  # fmt: skip
+    assert code == 0, err
+    code, text, err = run(capsys, "train", "--algo", "dagger", "--teacher", "teacher",
+                          "--env", "kerb/LaneKeepingPixels-v0", "--steps", 128, "--out",
+                          "student", "--json", *tiny, "net=cnn", "env.image_size=36")  # fmt: skip
+    assert code == 0, err
+    assert json.loads(text)["steps"] == 128
+    config = (tmp_path / "student" / "config.yaml").read_text()
+    assert f"teacher: {tmp_path / 'teacher'}" in config
+    code, _, err = run(capsys, "train", "--resume", "student", "--teacher", "teacher")
+    assert code == 2 and "--teacher" in err
+    code, _, err = run(capsys, "train", "--algo", "ppo", "--teacher", "teacher", "--env",
+                       "kerb/LaneKeeping-v0", "--out", "ppo")  # fmt: skip
+    assert code == 2 and "teacher" in err

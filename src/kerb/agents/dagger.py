@@ -64,6 +64,10 @@ class DAggerConfig:
     CPU), ``cpu``, ``cuda`` or ``cuda:N``; the labels stay on the host."""
     expert: str = "pcontroller"
     """The demonstrator (``--expert``)."""
+    teacher: str = ""
+    """A kerb run directory whose policy labels instead of ``expert`` (``--teacher RUN_DIR``:
+    a privileged teacher reading the state while the student reads its own env, pixels say;
+    :mod:`kerb.train.teacher`)."""
     rounds: int = 8
     """Rounds of data collection, each followed by a refit."""
     round_steps: int = 20_000
@@ -92,6 +96,11 @@ class DAggerConfig:
         common.check_device(self.device)
         if self.expert not in EXPERTS:
             raise ConfigError(f"unknown expert {self.expert!r}; choose one of {', '.join(EXPERTS)}")
+        if self.teacher and self.expert != "pcontroller":
+            raise ConfigError(
+                f"give a teacher run or a demonstrator, not both (teacher={self.teacher!r}, "
+                f"expert={self.expert!r})"
+            )
         if self.schedule not in SCHEDULES:
             raise ConfigError(
                 f"schedule must be one of {', '.join(SCHEDULES)}, got {self.schedule!r}"
@@ -229,7 +238,13 @@ class DAggerAgent:
         return self.config.epsilon(min(self.round, self.config.rounds - 1))
 
     def start_episodes(self, starts: np.ndarray) -> None:
-        """Nothing to reset: the network keeps no state between steps."""
+        """The network keeps no state between steps; a recurrent teacher starts afresh."""
+        self._start_teacher(starts)
+
+    def _start_teacher(self, starts: np.ndarray) -> None:
+        start = getattr(self._expert, "start_episodes", None)
+        if start is not None:
+            start(starts)
 
     def act(self, obs: np.ndarray, *, explore: bool) -> np.ndarray:
         """The network's actions; while training (``explore``), each sub-environment's action is
@@ -257,6 +272,7 @@ class DAggerAgent:
         truncated: np.ndarray,
     ) -> None:
         """Count the transitions of the round (the labels were taken in ``act``)."""
+        self._start_teacher(np.asarray(terminated) | np.asarray(truncated))
         b = len(obs)
         self.env_steps += b
         self._round_steps += b

@@ -10,9 +10,10 @@ data and reads back to equal configs.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
@@ -444,6 +445,23 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)  # noqa: NPY002  (code that still draws from the global)
     torch.manual_seed(seed)
+
+
+@contextlib.contextmanager
+def global_generators_kept() -> Iterator[None]:
+    """Python's, numpy's global and torch's global generators are as they were after the block
+    (building a second agent, a teacher say, must not move a run's draws)."""
+    import random
+
+    import torch
+
+    py_state, np_state = random.getstate(), np.random.get_state()  # noqa: NPY002
+    with torch.random.fork_rng(devices=[]):
+        try:
+            yield
+        finally:
+            random.setstate(py_state)
+            np.random.set_state(np_state)  # noqa: NPY002
 
 
 def build_agent(cfg: TrainConfig, agent_config: Any, obs_space: gym.Space,

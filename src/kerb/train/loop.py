@@ -323,8 +323,11 @@ class _Trainer:
         bind_expert = getattr(self.agent, "bind_expert", None)
         if bind_expert is not None:
             from kerb.agents.dagger import expert_source
+            from kerb.train.teacher import teacher_source
 
-            bind_expert(expert_source(self.agent.config.expert, venv))
+            teacher = self.agent.config.teacher
+            bind_expert(teacher_source(teacher, venv) if teacher else
+                        expert_source(self.agent.config.expert, venv))  # fmt: skip
         if self.agent.discrete:
             venv = TiledVectorActions(venv, action_tiling(self.agent))
         self.venv = venv

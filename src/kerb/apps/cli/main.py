@@ -213,18 +213,21 @@ def _new_run(args: argparse.Namespace) -> Any:
 
 
 def _override_texts(args: argparse.Namespace) -> dict[str, str]:
-    """The ``key=value`` overrides with ``--steps``, ``--seed`` and ``--expert`` folded in
-    (each may be given one way only)."""
+    """The ``key=value`` overrides with ``--steps``, ``--seed``, ``--expert`` and ``--teacher``
+    folded in (each may be given one way only); a teacher's directory is made absolute, so the
+    run resumes from anywhere."""
     from kerb.typed_config import split_pairs
 
     texts = split_pairs(args.overrides)
-    for flag in ("steps", "seed", "expert"):
+    for flag in ("steps", "seed", "expert", "teacher"):
         value = getattr(args, flag)
         if value is None:
             continue
         if flag in texts:
             raise ConfigError(f"{flag} is given both as --{flag} and as {flag}=")
         texts[flag] = str(value)
+    if texts.get("teacher"):
+        texts["teacher"] = str(Path(texts["teacher"]).resolve())
     return texts
 
 
@@ -248,7 +251,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         from kerb.typed_config import split_pairs
 
         given = [
-            f for f in ("algo", "env", "out", "seed", "expert") if getattr(args, f) is not None
+            f
+            for f in ("algo", "env", "out", "seed", "expert", "teacher")
+            if getattr(args, f) is not None
         ]
         device = split_pairs(args.overrides) if not given else {}
         if given or set(device) - {"device"}:
@@ -542,6 +547,12 @@ def build_parser() -> argparse.ArgumentParser:
     trn.add_argument("--resume", type=Path, default=None, metavar="DIR", help="continue a run")
     trn.add_argument(
         "--expert", default=None, help="demonstrator of bc/dagger (pcontroller, the default)"
+    )
+    trn.add_argument(
+        "--teacher",
+        default=None,
+        metavar="RUN_DIR",
+        help="a trained kerb run (on a sensor env) that labels for bc/dagger instead",
     )
     trn.add_argument("--no-progress", action="store_true", help="no progress bar")
     trn.add_argument("--json", action="store_true")
