@@ -1,5 +1,5 @@
 """DAgger over pixels: a CNN regression network fit to an image-to-steering map, labels kept
-as uint8, warm-started refits, and only feed-forward compositions."""
+as uint8, warm-started refits, and unknown compositions refused."""
 
 from __future__ import annotations
 
@@ -73,6 +73,6 @@ def test_pixel_labels_are_kept_as_uint8_and_refits_warm_start() -> None:
     assert again.labels.as_arrays()[0].dtype == np.uint8
 
 
-def test_only_feed_forward_networks_are_fit() -> None:
-    with pytest.raises(ConfigError, match="feed-forward networks .*got net=lstm"):
-        DAggerConfig(net="lstm")
+def test_an_unknown_network_is_a_clear_error() -> None:
+    with pytest.raises(ConfigError, match="unknown net 'vit'"):
+        DAggerConfig(net="vit")

@@ -28,6 +28,7 @@ import torch
 
 from kerb import rng
 from kerb.agents import common
+from kerb.agents.acting import ATTENTION_KEYS, RecurrentActing
 from kerb.agents.imitation import (
     BCConfig,
     DAggerAggregate,
@@ -36,8 +37,9 @@ from kerb.agents.imitation import (
     predict_actions,
     train_regression,
 )
+from kerb.agents.sequence_imitation import SequenceFit, train_sequence_regression
 from kerb.errors import ConfigError
-from kerb.nets.compose import FEEDFORWARD_NETS, NetSpec, build_actor
+from kerb.nets.compose import NETS, NetSpec, RecurrentPolicy, build_actor
 
 EXPERTS = ("pcontroller", "traffic", "follower", "convoy")
 """Demonstrators ``--expert`` accepts: the paper's P-controller (SCR sensors), the traffic
@@ -81,11 +83,24 @@ class DAggerConfig:
     """The regression network and each refit (hidden widths, AdamW, epochs, early stopping);
     its ``seed`` is replaced by ``seed``."""
     net: str = "mlp"
-    """The regression network's composition (:mod:`kerb.nets.compose`, feed-forward ones):
-    ``mlp``, ``fusion`` (per sensor group) or ``cnn`` (the 2-D CNN over a pixel observation),
-    with encoder widths ``regression.hidden``."""
+    """The regression network's composition (:mod:`kerb.nets.compose`): ``mlp``, ``fusion``
+    (per sensor group), ``cnn`` (the 2-D CNN over a pixel observation), or a recurrent one
+    (``lstm``, ``gru``, ``soft_attention``: DARQN's soft attention, ``glimpse``: RAM's glimpses)
+    refit by windows (:mod:`kerb.agents.sequence_imitation`); encoder widths
+    ``regression.hidden``."""
     activation: str = "relu"
-    """Hidden activation of a ``fusion`` or ``cnn`` network (an ``mlp`` keeps ReLU)."""
+    """Hidden activation of a ``fusion``, ``cnn`` or recurrent network (an ``mlp`` keeps ReLU)."""
+    rnn_hidden: int = 128
+    """Width of a recurrent network's state h."""
+    glimpse_patch: int = 8
+    """Side of the finest glimpse patch [px] (``net=glimpse``)."""
+    glimpse_scales: int = 3
+    """Patches per glimpse, each twice the side of the previous one (``net=glimpse``)."""
+    glimpse_loc_std: float = 0.15
+    """Standard deviation of the sampled glimpse locations in a refit (image half-widths)."""
+    seq: SequenceFit = SequenceFit()
+    """A recurrent network's refit: window length, burn-in, and the glimpse locations'
+    REINFORCE weight and discount (``seq.KEY=VALUE``)."""
     obs_keys: str | tuple[str, ...] = "auto"
     """The observation's layout (``fusion`` reads its sensor groups; kerb train sets it)."""
     warm_start: bool = False
@@ -118,11 +133,20 @@ class DAggerConfig:
             )
         if self.schedule != "expert":
             self.mixing  # noqa: B018
-        if self.net not in FEEDFORWARD_NETS:
-            raise ConfigError(
-                f"dagger and bc fit feed-forward networks ({', '.join(FEEDFORWARD_NETS)}), "
-                f"got net={self.net}"
-            )
+        if self.net not in NETS:
+            raise ConfigError(f"unknown net {self.net!r}; choose one of {', '.join(NETS)}")
+        if not isinstance(self.seq, SequenceFit):
+            raise ConfigError(f"seq must be a SequenceFit, got {self.seq!r}")
+        self.spec  # noqa: B018
+
+    @property
+    def spec(self) -> NetSpec:
+        """The regression network's composition."""
+        return NetSpec(name=self.net, hidden=self.regression.hidden,
+                       activation="relu" if self.net == "mlp" else self.activation,
+                       obs_keys=self.obs_keys, rnn_hidden=self.rnn_hidden,
+                       glimpse_patch=self.glimpse_patch, glimpse_scales=self.glimpse_scales,
+                       glimpse_loc_std=self.glimpse_loc_std)  # fmt: skip
 
     @property
     def bc(self) -> BCConfig:
@@ -208,6 +232,18 @@ class DAggerAgent:
         self.rng, _ = rng.make_generators(cfg.seed)
         self.model = self._fresh_model()
         self.model.to(self.device)
+        self.recurrent = cfg.spec.recurrent
+        """A recurrent network acts from one state per sub-environment and is refit by
+        windows."""
+        self.acting: RecurrentActing | None = None
+        if self.recurrent:
+            self.acting = RecurrentActing(self.model.initial_state, self.model.state_size,
+                                          self.num_envs)  # fmt: skip
+        self.last_attention: dict[str, np.ndarray] = {}
+        """What the last ``act`` of a recurrent network attended to
+        (:data:`~kerb.agents.acting.ATTENTION_KEYS`)."""
+        self._episode_starts = np.ones(self.num_envs, dtype=np.bool_)
+        """Which sub-environments' next labelled observation begins an episode."""
         self.labels = DAggerAggregate(self.obs_shape, int(self.low.shape[0]), self.obs_dtype)
         self._expert: Callable[[], np.ndarray] | None = None
         self.env_steps = 0
@@ -221,12 +257,8 @@ class DAggerAgent:
     def _fresh_model(self) -> torch.nn.Module:
         """The regression network with its seeded initial weights."""
         cfg = self.config
-        spec = NetSpec(name=cfg.net, hidden=cfg.regression.hidden, activation=cfg.activation,
-                       obs_keys=cfg.obs_keys)  # fmt: skip
-        if cfg.net == "mlp":
-            spec = dataclasses.replace(spec, activation="relu")
         with common.seeded_init(cfg.seed):
-            return build_actor(spec, self.obs_shape, self.low, self.high)
+            return build_actor(cfg.spec, self.obs_shape, self.low, self.high)
 
     def bind_expert(self, expert_actions: Callable[[], np.ndarray]) -> None:
         """The demonstrator's actions (B, A) in env units for the sub-environments' current
@@ -238,8 +270,15 @@ class DAggerAgent:
         return self.config.epsilon(min(self.round, self.config.rounds - 1))
 
     def start_episodes(self, starts: np.ndarray) -> None:
-        """The network keeps no state between steps; a recurrent teacher starts afresh."""
+        """Mark the sub-environments (B,) bool whose next observation begins an episode: a
+        recurrent network (and a recurrent teacher) starts them from the zero state; a batch of
+        another size gets a fresh acting state (evaluation acts on batches of one)."""
+        starts = np.asarray(starts, dtype=np.bool_).reshape(-1)
         self._start_teacher(starts)
+        if self.acting is not None:
+            self.acting.start_episodes(starts)
+        if starts.shape == self._episode_starts.shape:
+            self._episode_starts |= starts
 
     def _start_teacher(self, starts: np.ndarray) -> None:
         start = getattr(self._expert, "start_episodes", None)
@@ -249,7 +288,7 @@ class DAggerAgent:
     def act(self, obs: np.ndarray, *, explore: bool) -> np.ndarray:
         """The network's actions; while training (``explore``), each sub-environment's action is
         the demonstrator's with probability epsilon, and its state gets the expert label."""
-        model = predict_actions(self.model, obs)
+        model = self._predict(obs)
         if not explore:
             return model
         if self._expert is None:
@@ -258,9 +297,32 @@ class DAggerAgent:
         if expert.shape != model.shape:
             raise ValueError(f"expert actions {expert.shape}, the policy's {model.shape}")
         actions, used = mixed_actions(expert, model, self.epsilon, self.rng)
-        self.labels.append(np.asarray(obs), np.clip(expert, self.low, self.high), self.round)
+        starts = self._episode_starts if len(obs) == self.num_envs else None
+        self.labels.append(np.asarray(obs), np.clip(expert, self.low, self.high), self.round,
+                           starts)  # fmt: skip
+        self._episode_starts = np.zeros(self.num_envs, dtype=np.bool_)
         self._round_expert += int(used.sum())
         return actions.astype(np.float32)
+
+    def _predict(self, obs: np.ndarray) -> np.ndarray:
+        """The network's actions (B, A) for observations (B, ...): a recurrent network steps
+        from each sub-environment's state (glimpses at the mean location) and keeps
+        ``last_attention``."""
+        if self.acting is None:
+            return predict_actions(self.model, obs)
+        core = self.model.core
+        if hasattr(core, "set_stochastic"):
+            core.set_stochastic(False)
+        b = len(obs)
+        state_in = self.acting.begin_step(b)
+        x = torch.as_tensor(np.asarray(obs), device=self.device).unsqueeze(0)
+        self.model.eval()
+        with torch.no_grad():
+            out, self.acting.state, info = self.model(
+                x, state_in, torch.zeros(1, b, dtype=torch.bool, device=self.device)
+            )
+        self.last_attention = {k: info[k][0].cpu().numpy() for k in ATTENTION_KEYS if k in info}
+        return out[0].cpu().numpy().astype(np.float32)
 
     def observe(
         self,
@@ -272,7 +334,12 @@ class DAggerAgent:
         truncated: np.ndarray,
     ) -> None:
         """Count the transitions of the round (the labels were taken in ``act``)."""
-        self._start_teacher(np.asarray(terminated) | np.asarray(truncated))
+        ended = np.asarray(terminated) | np.asarray(truncated)
+        self._start_teacher(ended)
+        if self.acting is not None:
+            self.acting.mark_done(terminated, truncated)
+        if ended.shape == self._episode_starts.shape:
+            self._episode_starts |= ended
         b = len(obs)
         self.env_steps += b
         self._round_steps += b
@@ -283,10 +350,16 @@ class DAggerAgent:
         if self.round >= cfg.rounds or self._round_steps < cfg.round_steps:
             return {}
         obs, labels = self.labels.as_arrays()
-        start = None if cfg.net == "mlp" and not cfg.warm_start else self._refit_start()
-        model, history = train_regression(
-            obs, labels, cfg.bc, self.low, self.high, device=self.device, init_model=start
-        )
+        if self.recurrent:
+            model, history = train_sequence_regression(
+                obs, labels, self.labels.starts, self.num_envs, self._refit_start(), cfg.bc,
+                cfg.seq, device=self.device,
+            )  # fmt: skip
+        else:
+            start = None if cfg.net == "mlp" and not cfg.warm_start else self._refit_start()
+            model, history = train_regression(
+                obs, labels, cfg.bc, self.low, self.high, device=self.device, init_model=start
+            )
         self.model.load_state_dict(model.state_dict())
         metrics = {
             "charts/epsilon": self.epsilon,
@@ -309,8 +382,14 @@ class DAggerAgent:
         return self.model if self.config.warm_start else self._fresh_model().to(self.device)
 
     def policy(self) -> torch.nn.Module:
-        """The regression network: observations (B, ...) -> actions (B, A) in the box."""
-        return self.model
+        """The regression network: observations (B, ...) -> actions (B, A) in the box (a
+        recurrent one as one decision: (observations, state (B, S)) -> (actions, state), the
+        glimpses at the mean location)."""
+        if not self.recurrent:
+            return self.model
+        if hasattr(self.model.core, "set_stochastic"):
+            self.model.core.set_stochastic(False)
+        return RecurrentPolicy(self.model)
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         """The network, counters and the mixing generator, as flat tensors."""
@@ -320,6 +399,9 @@ class DAggerAgent:
             dtype=torch.int64,
         )
         state["rng"] = rng.generator_state_tensor(self.rng)
+        state["episode_starts"] = torch.from_numpy(self._episode_starts.copy())
+        if self.acting is not None:
+            state.update(self.acting.state_dict())
         return state
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
@@ -327,7 +409,15 @@ class DAggerAgent:
         weights = common.check_module_state(self.model, state, "model")
         common.check_entry_shape(state, "counters", (5,))
         common.check_entry_shape(state, "rng", (6,))
+        if self.acting is not None:
+            self.acting.check_state_dict(state)
         self.model.load_state_dict(weights)
+        if self.acting is not None:
+            self.acting.load_state_dict(state)
+        # Checkpoints of kerb 0.1 keep no episode starts: every sub-environment starts one.
+        starts = state.get("episode_starts")
+        self._episode_starts = (np.ones(self.num_envs, dtype=np.bool_) if starts is None
+                                else starts.numpy().astype(np.bool_))  # fmt: skip
         c = [int(v) for v in state["counters"]]
         self.env_steps, self.round, self.refits, self._round_expert, self._round_steps = c
         rng.set_generator_state_tensor(self.rng, state["rng"])
@@ -335,7 +425,8 @@ class DAggerAgent:
     def buffer_state(self) -> dict[str, np.ndarray]:
         """The labels collected so far (observations, expert actions, rounds)."""
         obs, labels = self.labels.as_arrays()
-        return {"obs": obs, "labels": labels, "rounds": self.labels.rounds}
+        return {"obs": obs, "labels": labels, "rounds": self.labels.rounds,
+                "starts": self.labels.starts}  # fmt: skip
 
     def load_buffer_state(self, state: dict[str, np.ndarray]) -> None:
         """Restore :meth:`buffer_state`."""
@@ -344,9 +435,11 @@ class DAggerAgent:
                 raise ValueError(f"label store has no entry {key!r}")
         self.labels = DAggerAggregate(self.obs_shape, int(self.low.shape[0]), self.obs_dtype)
         obs, labels, rounds = state["obs"], state["labels"], state["rounds"]
+        starts = state.get("starts")
         for r in np.unique(rounds):
             sel = rounds == r
-            self.labels.append(obs[sel], labels[sel], int(r))
+            self.labels.append(obs[sel], labels[sel], int(r),
+                               None if starts is None else starts[sel])  # fmt: skip
 
     def __repr__(self) -> str:
         n_params = sum(math.prod(p.shape) for p in self.model.parameters())

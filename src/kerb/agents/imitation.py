@@ -324,13 +324,21 @@ class DAggerAggregate:
         self._obs = np.zeros((16, *self.obs_shape), dtype=obs_dtype)
         self._labels = np.zeros((16, self.action_dim), dtype=np.float32)
         self._rounds = np.zeros(16, dtype=np.int64)
+        self._starts = np.zeros(16, dtype=np.bool_)
         self._size = 0
 
     def __len__(self) -> int:
         return self._size
 
-    def append(self, obs: np.ndarray, labels: np.ndarray, round_index: int = 0) -> None:
-        """Add observations (B, *obs_shape) with the expert's actions (B, A) on them."""
+    def append(
+        self,
+        obs: np.ndarray,
+        labels: np.ndarray,
+        round_index: int = 0,
+        starts: np.ndarray | None = None,
+    ) -> None:
+        """Add observations (B, *obs_shape) with the expert's actions (B, A) on them;
+        ``starts`` (B,) bool marks observations that begin an episode (default: none)."""
         o = np.asarray(obs)
         a = np.asarray(labels, dtype=np.float32)
         b = o.shape[0] if o.ndim else -1
@@ -347,9 +355,11 @@ class DAggerAggregate:
             self._obs = _grow(self._obs, cap)
             self._labels = _grow(self._labels, cap)
             self._rounds = _grow(self._rounds, cap)
+            self._starts = _grow(self._starts, cap)
         self._obs[self._size : need] = o
         self._labels[self._size : need] = a
         self._rounds[self._size : need] = int(round_index)
+        self._starts[self._size : need] = False if starts is None else np.asarray(starts, bool)
         self._size = need
 
     def as_arrays(self) -> tuple[np.ndarray, np.ndarray]:
@@ -360,6 +370,11 @@ class DAggerAggregate:
     def rounds(self) -> np.ndarray:
         """The round (N,) int64 each pair was added in (a copy)."""
         return self._rounds[: self._size].copy()
+
+    @property
+    def starts(self) -> np.ndarray:
+        """Which observations (N,) bool begin an episode (a copy)."""
+        return self._starts[: self._size].copy()
 
 
 def _grow(arr: np.ndarray, capacity: int) -> np.ndarray:

@@ -581,8 +581,11 @@ class DrivingTask:
         }
 
 
-SPEED_BAR_PX = 2
-"""Rows of the speed bar at the bottom of a pixel observation (``speed_bar``)."""
+SPEED_BAR_PX = 6
+"""Rows of the speed bar at the bottom of a pixel observation (``speed_bar``). Measured on
+20,000 P-controller states of a 64 px view (``benchmarks/speed_bar_rows.py``): a CNN fit to the
+demonstrator's pedal reads a 6-row bar (validation error 0.015 against a label variance of
+0.158), a 2-row one hardly (0.082)."""
 SPEED_BAR_FULL_KMH = 200.0
 """The speed at which the speed bar spans the whole width [km/h]."""
 
