@@ -590,12 +590,17 @@ SPEED_BAR_FULL_KMH = 200.0
 """The speed at which the speed bar spans the whole width [km/h]."""
 
 
-def draw_speed_bar(images: np.ndarray, speed_kmh: np.ndarray) -> None:
-    """Overwrite the bottom ``SPEED_BAR_PX`` rows of ``images`` (B, H, W, 3) uint8: white over
-    the first round(W x speed / ``SPEED_BAR_FULL_KMH``) columns (speed clipped to [0, full]),
-    black over the rest."""
+def draw_speed_bar(
+    images: np.ndarray,
+    speed_kmh: np.ndarray,
+    rows: int = SPEED_BAR_PX,
+    full_kmh: float = SPEED_BAR_FULL_KMH,
+) -> None:
+    """Overwrite the bottom ``rows`` rows of ``images`` (B, H, W, 3) uint8: white over the
+    first round(W x speed / ``full_kmh``) columns (speed clipped to [0, full]), black over
+    the rest."""
     width = images.shape[2]
-    speed = np.clip(np.asarray(speed_kmh, dtype=np.float64), 0.0, SPEED_BAR_FULL_KMH)
-    lit = np.rint(speed / SPEED_BAR_FULL_KMH * width).astype(np.int64)
+    speed = np.clip(np.asarray(speed_kmh, dtype=np.float64), 0.0, full_kmh)
+    lit = np.rint(speed / full_kmh * width).astype(np.int64)
     mask = np.arange(width)[None, :] < lit[:, None]
-    images[:, -SPEED_BAR_PX:] = np.where(mask[:, None, :, None], 255, 0).astype(np.uint8)
+    images[:, -rows:] = np.where(mask[:, None, :, None], 255, 0).astype(np.uint8)

@@ -36,17 +36,19 @@ class AttentionLayout:
 
 
 def attention_layout(agent: object) -> AttentionLayout:
-    """The layout of a DRQN/DARQN agent's attention, or ValueError when its net has none."""
+    """The layout of a DRQN/DARQN or DAgger agent's attention, or ValueError when its net has
+    none."""
     cfg = getattr(agent, "config", None)
     net = getattr(cfg, "net", "mlp")
     if net == "glimpse":
         return AttentionLayout("glimpse", patch=cfg.glimpse_patch, scales=cfg.glimpse_scales)
-    if net != "soft_attention" or not hasattr(agent, "q_net"):
+    network = getattr(agent, "q_net", None) or getattr(agent, "model", None)
+    if net != "soft_attention" or network is None:
         raise ConfigError(
-            f"--attention needs a run with attention (--algo darqn, net=soft_attention or "
-            f"net=glimpse); this run's net is {net!r}"
+            f"--attention needs a run with attention (--algo darqn or dagger, "
+            f"net=soft_attention or net=glimpse); this run's net is {net!r}"
         )
-    mapper = agent.q_net.encoder.encoder
+    mapper = network.encoder.encoder
     if hasattr(mapper, "fusion"):
         return AttentionLayout("groups", names=tuple(mapper.fusion.branch_names))
     _, rows, cols = mapper.cnn.map_shape

@@ -1,7 +1,9 @@
 # Tuned defaults of `kerb train --env kerb/LaneKeepingPixels-v0` (see LaneKeeping-v0.yaml for
-# the layout). No pixel policy has been shown to drive yet (issue 16): these are the paper
-# cells' configurations, the budgets those of `kerb reproduce paper`.
-recommended: dqn
+# the layout). The pixel policy that drives is DAgger's (benchmarks/pixel_dagger.py): the CNN
+# student sees only the 64x64 image with the speed bar, the P-controller reading the SCR
+# sensors labels the student's own states. The RL entries are the paper cells' configurations,
+# their budgets those of `kerb reproduce paper`.
+recommended: dagger
 algos:
   dqn:
     steps: 400000
@@ -62,7 +64,19 @@ algos:
       lr: 0.0003
       gamma: 0.995
   dagger:
+    # 8 rounds of 20,000 labelled steps over 32 cars, the student warm-started from the last
+    # round and fit 4 epochs per round: about 9 minutes on 2 cores (pixel_dagger_cnn_seeds0-4).
     steps: 160000
-    train: {num_envs: 8, eval_every: 0, keep_best: false}
-    env: {track: random, new_track_every: 500, pedal: true, speed_limit_kmh: 90.0}
-    agent: {rounds: 8, round_steps: 20000}
+    train: {num_envs: 32, eval_every: 0, keep_best: false}
+    env:
+      track: random
+      new_track_every: 500
+      pedal: true
+      speed_limit_kmh: 90.0
+      speed_bar: true
+    agent:
+      net: cnn
+      warm_start: true
+      rounds: 8
+      round_steps: 20000
+      regression: {epochs: 4, patience: 2}
