@@ -180,6 +180,20 @@ def test_glimpse_scales_cover_two_and_four_times_the_side() -> None:
     assert torch.allclose(coarse, expected, atol=1e-6)
 
 
+def test_glimpse_cells_are_block_means_of_the_pixels_under_them() -> None:
+    torch.manual_seed(3)
+    images = torch.rand(2, 3, 64, 64)
+    centres = ((20, 36), (44, 28))  # (x, y) in pixels: on the grid, patches inside the image
+    loc = torch.tensor([[2 * x / 64 - 1, 2 * y / 64 - 1] for x, y in centres])
+    out = glimpse(images, loc, patch=8, scales=3)
+    for b, (x, y) in enumerate(centres):
+        for k in range(3):
+            half = 4 * 2**k
+            crop = images[b : b + 1, :, y - half : y + half, x - half : x + half]
+            expected = torch.nn.functional.avg_pool2d(crop, 2**k)[0]
+            assert torch.allclose(out[b, 3 * k : 3 * k + 3], expected, atol=1e-6), (b, k)
+
+
 def test_glimpse_stacks_channels_per_scale() -> None:
     torch.manual_seed(6)
     images = torch.rand(2, 3, 20, 20)

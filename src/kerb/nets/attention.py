@@ -134,16 +134,43 @@ class SoftAttentionCore(nn.Module):
         return torch.stack(outputs), state, info
 
 
-def glimpse(images: torch.Tensor, loc: torch.Tensor, patch: int, scales: int) -> torch.Tensor:
+def retina_offsets(
+    patch: int, scales: int, height: int, width: int, dtype: torch.dtype, device: torch.device
+) -> tuple[torch.Tensor, list[int]]:
+    """The retina's sample points relative to the glimpse centre, in grid_sample units (M, 2)
+    as (x, y), all scales one after the other, and the samples per side of each scale."""
+    size = torch.tensor([width, height], dtype=dtype, device=device)
+    points, sides = [], []
+    for k in range(scales):
+        side = patch * 2 ** max(k - 1, 0)
+        spacing = 1 if k == 0 else 2
+        offsets = spacing * (2 * torch.arange(side, dtype=dtype, device=device) + 1 - side)
+        off_y, off_x = torch.meshgrid(offsets, offsets, indexing="ij")
+        points.append(torch.stack([off_x, off_y], dim=-1).reshape(-1, 2) / size)
+        sides.append(side)
+    return torch.cat(points), sides
+
+
+def glimpse(
+    images: torch.Tensor,
+    loc: torch.Tensor,
+    patch: int,
+    scales: int,
+    offsets: tuple[torch.Tensor, list[int]] | None = None,
+) -> torch.Tensor:
     """RAM's retina: ``scales`` square patches of images (B, C, H, W) centred at loc (B, 2),
     stacked along channels (B, scales*C, patch, patch), the finest first.
 
     ``loc`` is (x, y) in [-1, 1]: -1 the left/top edge of the image, +1 the right/bottom edge,
-    (0, 0) the centre. The k-th patch has a side of ``patch * 2**k`` pixels. Each is read with
-    ``F.grid_sample`` (bilinear, ``align_corners=False``, zeros outside the image) at one
-    sample per pixel, then average-pooled by ``2**k``: every output cell is the mean of the
-    ``2**k x 2**k`` pixels it covers (exact when loc falls on the pixel grid), so a bright
-    pixel is never skipped at the coarse scales. Nothing outside the patches is read.
+    (0, 0) the centre. The k-th patch has a side of ``patch * 2**k`` pixels and every output
+    cell is the mean of the ``2**k x 2**k`` pixels it covers (exact when loc falls on the pixel
+    grid). All scales are read by one ``F.grid_sample`` (bilinear, ``align_corners=False``,
+    zeros outside the image): the finest at one sample per pixel, the coarser at one sample per
+    2 x 2 block (its centre, where bilinear weights are the block's mean), average-pooled by
+    ``2**(k-1)``: 7 patch**2 samples for 3 scales instead of 21 patch**2, and samples 2 pixels
+    apart read disjoint 2 x 2 neighbourhoods that tile the patch, so a bright pixel is never
+    skipped at the coarse scales. Nothing outside the patches is read. ``offsets``: the
+    sample points of :func:`retina_offsets` for these images, when the caller keeps them.
     """
     if images.ndim != 4 or loc.shape != (images.shape[0], 2):
         raise ValueError(
@@ -152,19 +179,18 @@ def glimpse(images: torch.Tensor, loc: torch.Tensor, patch: int, scales: int) ->
         )
     if patch < 1 or scales < 1:
         raise ValueError(f"patch and scales must be positive, got {patch} and {scales}")
-    height, width = images.shape[-2:]
-    size = torch.tensor([width, height], dtype=images.dtype, device=images.device)
+    batch, channels, height, width = images.shape
+    if offsets is None:
+        offsets = retina_offsets(patch, scales, height, width, images.dtype, images.device)
+    points, sides = offsets
+    grid = loc.to(images.dtype)[:, None, None, :] + points.to(images.dtype)
+    sampled = F.grid_sample(
+        images, grid, mode="bilinear", padding_mode="zeros", align_corners=False
+    )
     patches = []
-    for k in range(scales):
-        side = patch * 2**k
-        offsets = 2 * torch.arange(side, dtype=images.dtype, device=images.device) + 1 - side
-        off_y, off_x = torch.meshgrid(offsets, offsets, indexing="ij")
-        grid_offsets = torch.stack([off_x, off_y], dim=-1) / size
-        grid = loc.to(images.dtype)[:, None, None, :] + grid_offsets
-        sampled = F.grid_sample(
-            images, grid, mode="bilinear", padding_mode="zeros", align_corners=False
-        )
-        patches.append(F.avg_pool2d(sampled, 2**k) if k else sampled)
+    for k, part in enumerate(sampled.split([side * side for side in sides], dim=-1)):
+        square = part.reshape(batch, channels, sides[k], sides[k])
+        patches.append(F.avg_pool2d(square, 2 ** (k - 1)) if k > 1 else square)
     return torch.cat(patches, dim=1)
 
 
@@ -209,6 +235,11 @@ class GlimpseCore(nn.Module):
         self.generator = generator
         self.stochastic = True
         channels = self.image_shape[2]
+        height, width = self.image_shape[:2]
+        points, self._retina_sides = retina_offsets(
+            self.patch, self.scales, height, width, torch.float32, torch.device("cpu")
+        )
+        self.register_buffer("retina_points", points, persistent=False)
         self.conv = nn.Conv2d(self.scales * channels, conv_channels, 3, stride=1, padding=1)
         self.what = nn.Linear(conv_channels * self.patch * self.patch, glimpse_dim)
         self.where = nn.Linear(2, glimpse_dim)
@@ -237,6 +268,11 @@ class GlimpseCore(nn.Module):
         """The zero state (B, 2*hidden + 2): h = c = 0 and the location at the image centre."""
         device = _module_device(self) if device is None else device
         return torch.zeros(batch_size, self.state_size, device=device)
+
+    @property
+    def _retina(self) -> tuple[torch.Tensor, list[int]]:
+        """The retina's sample points, kept with the module (they follow it to a device)."""
+        return self.retina_points, self._retina_sides
 
     def _noise(self, like: torch.Tensor) -> torch.Tensor:
         """Standard normal noise shaped like ``like``, from the generator or the global RNG."""
@@ -285,7 +321,7 @@ class GlimpseCore(nn.Module):
             state = reset_where(state, starts[t])
             h, c, loc = state.split([self.hidden, self.hidden, 2], dim=-1)
             loc = loc.detach()
-            patches = glimpse(images[t], loc, self.patch, self.scales)
+            patches = glimpse(images[t], loc, self.patch, self.scales, self._retina)
             what = self.what(torch.relu(self.conv(patches)).flatten(1))
             g = torch.relu(what + self.where(loc))
             h, c = self.cell(g, (h, c))

@@ -1,0 +1,165 @@
+"""Latency of one pixel decision at batch 1: the full-image CNN, soft attention and glimpses,
+in PyTorch and in ONNX Runtime, with ONNX Runtime's time per operator.
+
+Each student is built as ``kerb train --algo dagger --env kerb/LaneKeepingPixels-v0`` builds
+it (the tuned default plus ``net=``; or the latest checkpoint of a trained run given with
+``--run NET=DIR``): its deterministic policy (:meth:`kerb.agents.base.Agent.policy`), the
+observation a mid-grey image, a recurrent policy's state the zero state. Latency is the median
+and p90 of ``--repeats`` timed calls after 20 untimed ones, one thread (``torch`` with one
+intra-op thread; onnxruntime's session of :func:`kerb.apps.export.graph.ort_session`). The
+MACs are torch's FLOP counter's, as ``kerb profile`` counts them.
+
+The operator profile is onnxruntime's own (``SessionOptions.enable_profiling``): every node's
+kernel time over ``--repeats`` runs, summed by operator type, as a share of the total kernel
+time and as microseconds per decision, in a session of its own (profiling slows it);
+``overhead_us`` is that session's mean decision time less the summed kernel time (the
+session's own work between kernels).
+
+Run: ``.venv/bin/python benchmarks/pixel_latency.py [--repeats 2000] [--run glimpse=DIR ...]``;
+writes ``benchmarks/results/pixel_latency.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from ppo_time_to_drive import write_result
+
+from kerb.apps.defaults import tuned
+from kerb.apps.export.graph import example_inputs, export_graph, ort_session, policy_signature
+from kerb.apps.profile import decision_inputs
+from kerb.apps.provenance import finish, provenance
+from kerb.envs.vector_env import env_spaces
+from kerb.nets.macs import count_macs, count_params, latency_ms
+from kerb.train.config import build_agent, make_run_config
+from kerb.train.evaluate import load_agent
+
+ENV_ID = "kerb/LaneKeepingPixels-v0"
+NETS = ("cnn", "soft_attention", "glimpse")
+WARMUP = 20
+
+
+def student(net: str, run_dir: str | None) -> tuple[torch.nn.Module, Any, str]:
+    """(the deterministic policy, the observation space, where its weights came from)."""
+    if run_dir:
+        agent, cfg = load_agent(run_dir, "latest", device="cpu")
+        space, _ = env_spaces(cfg.env_id, **cfg.env_options)
+        return agent.policy().eval(), space, f"{run_dir} (latest checkpoint)"
+    run = make_run_config("dagger", ENV_ID, {"net": net}, base=tuned("dagger", ENV_ID).base)
+    space, actions = env_spaces(ENV_ID, **run.train.env_options)
+    agent = build_agent(run.train, run.agent, space, actions, 1)
+    return agent.policy().eval(), space, "untrained weights of the tuned default"
+
+
+def operator_profile(path: Path, feed: dict[str, np.ndarray], repeats: int) -> dict[str, Any]:
+    """Kernel time by operator type of ``repeats`` runs of the ONNX model at ``path``."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.log_severity_level = 3
+    opts.enable_profiling = True
+    opts.profile_file_prefix = str(path.with_suffix(""))
+    session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    for _ in range(WARMUP):
+        session.run(None, feed)
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        session.run(None, feed)
+    wall_us = (time.perf_counter() - t0) * 1e6 / repeats
+    events = json.loads(Path(session.end_profiling()).read_text())
+    nodes = [e for e in events if e.get("cat") == "Node" and e["name"].endswith("_kernel_time")]
+    per_op: dict[str, float] = defaultdict(float)
+    counts: dict[str, int] = defaultdict(int)
+    for event in nodes[-len(nodes) * repeats // (WARMUP + repeats) :]:
+        op = event.get("args", {}).get("op_name", "?")
+        per_op[op] += event["dur"]
+        counts[op] += 1
+    total = sum(per_op.values())
+    ops = sorted(per_op, key=per_op.get, reverse=True)
+    return {
+        "profiled_us_per_decision": round(wall_us, 2),
+        "kernel_us_per_decision": round(total / repeats, 2),
+        "overhead_us": round(wall_us - total / repeats, 2),
+        "operators": [
+            {
+                "op": op,
+                "nodes": counts[op] // repeats,
+                "us_per_decision": round(per_op[op] / repeats, 2),
+                "share": round(per_op[op] / total, 4),
+            }
+            for op in ops
+        ],
+    }
+
+
+def measure(net: str, run_dir: str | None, repeats: int) -> dict[str, Any]:
+    policy, space, source = student(net, run_dir)
+    inputs = decision_inputs(policy, tuple(space.shape), space.dtype)
+    macs = count_macs(policy, *inputs)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with torch.no_grad():
+            torch_ms = latency_ms(lambda: policy(*inputs), repeats=repeats, warmup=WARMUP)
+        sig = policy_signature(policy, tuple(space.shape), space.dtype, False)
+        feed = dict(
+            zip(sig.input_names, [x.numpy() for x in example_inputs(sig, batch=1)], strict=True)
+        )
+        with tempfile.TemporaryDirectory(prefix="kerb-latency-") as tmp:
+            path = Path(tmp) / f"{net}.onnx"
+            export_graph(policy, path, sig)
+            session = ort_session(path, threads=1)
+            ort_ms = latency_ms(lambda: session.run(None, feed), repeats=repeats, warmup=WARMUP)
+            profile = operator_profile(path, feed, repeats)
+    finally:
+        torch.set_num_threads(threads)
+    return {
+        "net": net,
+        "weights": source,
+        "macs_per_decision": int(macs),
+        "params": int(count_params(policy)),
+        "torch_ms": {k: round(v, 4) for k, v in torch_ms.items()},
+        "onnxruntime_ms": {k: round(v, 4) for k, v in ort_ms.items()},
+        "onnxruntime_profile": profile,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--repeats", type=int, default=2000)
+    parser.add_argument("--nets", nargs="+", default=list(NETS), choices=NETS)
+    parser.add_argument("--run", action="append", default=[], metavar="NET=DIR",
+                        help="a trained run's latest checkpoint for NET")  # fmt: skip
+    parser.add_argument("--name", default="pixel_latency.json")
+    args = parser.parse_args()
+    runs = dict(item.split("=", 1) for item in args.run)
+    prov = provenance()
+    rows = []
+    for net in args.nets:
+        rows.append(measure(net, runs.get(net), args.repeats))
+        r = rows[-1]
+        top = ", ".join(
+            f"{o['op']} {o['us_per_decision']:.1f}"
+            for o in r["onnxruntime_profile"]["operators"][:4]
+        )
+        print(f"{net}: {r['macs_per_decision']:,} MACs; torch {r['torch_ms']['median']:.4f} ms, "
+              f"ORT {r['onnxruntime_ms']['median']:.4f} ms ({top} us)", flush=True)  # fmt: skip
+    write_result(args.name, {
+        "benchmark": "pixel_latency", "env_id": ENV_ID, "batch": 1, "threads": 1,
+        "repeats": args.repeats, "students": rows, "provenance": finish(prov),
+    })  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
