@@ -70,7 +70,11 @@ def test_every_cell_names_jobs_with_valid_train_configs() -> None:
     )  # fmt: skip
     assert dict(full["dqn_online"].agent_overrides)["replay"] == "false"
     assert "replay" not in dict(full["dqn"].agent_overrides)
-    assert dict(full["glimpse"].agent_overrides)["net"] == "glimpse"
+    # The attention cell distils pixel students with the pixel env's tuned DAgger.
+    for net in ("cnn", "soft_attention", "glimpse"):
+        job = full[net]
+        assert (job.algo, dict(job.agent_overrides)["net"], job.profile) == ("dagger", net, True)
+        assert dict(job.env_kwargs)["speed_bar"] is True and job.steps == 160_000
     # The best validation checkpoint is judged where the job keeps one, else the last.
     assert full["dqn"].evaluation.checkpoint == "best"
     assert full["dagger"].evaluation.checkpoint == "latest"

@@ -111,7 +111,8 @@ CELLS: tuple[Cell, ...] = (
     ),
     Cell(
         "attention",
-        "6. Attention compute: full-image CNN, soft attention and glimpses on pixels",
+        "6. Attention compute: full-image CNN, soft attention and glimpses on pixels, each "
+        "distilled from the P-controller by DAgger",
         "Glimpse attention processes only parts of the image, cutting computation for embedded "
         "hardware, while driving as well.",
         ("glimpse", "cnn", "soft_attention"),
@@ -141,7 +142,6 @@ class _Budget:
     rounds: int
     round_steps: int
     drqn: int
-    pixels: int
     eval_every: int
     flicker_episodes: int
     traffic_episodes: int
@@ -162,7 +162,6 @@ def _full() -> _Budget:
         rounds=int(dagger.agent["rounds"]),
         round_steps=int(dagger.agent["round_steps"]),
         drqn=defaults.steps("drqn", FLICKER),
-        pixels=defaults.steps("dqn", PIXELS),
         eval_every=50_000,
         flicker_episodes=5,
         traffic_episodes=5,
@@ -179,7 +178,6 @@ _QUICK = _Budget(
     rounds=2,
     round_steps=1_200,
     drqn=1_600,
-    pixels=800,
     eval_every=0,
     flicker_episodes=2,
     traffic_episodes=2,
@@ -243,7 +241,6 @@ def paper_jobs(tier: str, tracks: tuple[str, ...]) -> dict[str, JobSpec]:
 
     quick = b.quick_agent
     rec = b.quick_recurrent
-    pixel_agent = (("buffer_size", "50000"),)
     apprentice = _env(new_track_every=500, reward_weights=None)
     rounds = (("rounds", str(b.rounds)), ("round_steps", str(b.round_steps)))
     labels = b.rounds * b.round_steps
@@ -299,43 +296,7 @@ def paper_jobs(tier: str, tracks: tuple[str, ...]) -> dict[str, JobSpec]:
             b.flicker_episodes,
             label="DQN (1 frame)",
         ),
-        job(
-            "cnn",
-            "dqn",
-            PIXELS,
-            b.pixels,
-            tiles,
-            (*quick, *pixel_agent, ("net", "cnn")),
-            label="full-image CNN (DQN)",
-            profile=True,
-        ),
-        job(
-            "soft_attention",
-            "darqn",
-            PIXELS,
-            b.pixels,
-            tiles,
-            (*rec, *pixel_agent, ("net", "soft_attention")),
-            label="soft attention (DARQN)",
-            profile=True,
-        ),
-        job(
-            "glimpse",
-            "darqn",
-            PIXELS,
-            b.pixels,
-            tiles,
-            (
-                *rec,
-                *pixel_agent,
-                ("net", "glimpse"),
-                ("seq_mode", "stored"),
-                ("hidden", "[64]"),
-                ("rnn_hidden", "64"),
-            ),
-            label="glimpses (DARQN, RAM)",
-            profile=True,
-        ),
+        *attention_jobs(tier, ev(PIXELS, 1, False)),
         *traffic_jobs(tier, lambda env_id, keep: ev(env_id, b.traffic_episodes, keep)),
     ]
     return {j.name: j for j in jobs}
@@ -351,16 +312,24 @@ def _agent_items(agent: dict[str, Any]) -> tuple[tuple[str, str], ...]:
 
 
 def _tuned_job(
-    name: str, algo: str, env_id: str, tier: str, evaluation: EvalSpec, label: str
+    name: str,
+    algo: str,
+    env_id: str,
+    tier: str,
+    evaluation: EvalSpec,
+    label: str,
+    agent_changes: dict[str, Any] | None = None,
+    profile: bool = False,
 ) -> JobSpec:
     """The tuned default of (``algo``, ``env_id``) as a job: what ``kerb train --algo ALGO
-    --env ENV_ID`` trains; at the quick tier with a tiny budget (a smoke test)."""
+    --env ENV_ID`` trains (with ``agent_changes`` on top); at the quick tier with a tiny
+    budget (a smoke test)."""
     tuned = defaults.tuned(algo, env_id)
     if tuned is None:
         raise ConfigError(f"no tuned default of {algo} on {env_id}")
     steps = tuned.steps
     train = dict(tuned.train)
-    agent = dict(tuned.agent)
+    agent = {**tuned.agent, **(agent_changes or {})}
     if tier == "quick":
         train.update(eval_every=0, keep_best=False)
         if algo in ("dagger", "bc"):
@@ -382,8 +351,36 @@ def _tuned_job(
         evaluation=dataclasses.replace(
             evaluation, checkpoint="best" if train.get("keep_best") else "latest"
         ),
+        profile=profile,
         label=label,
     )
+
+
+ATTENTION_NETS = {
+    "cnn": "full-image CNN",
+    "soft_attention": "soft attention (DARQN's)",
+    "glimpse": "glimpses (RAM's)",
+}
+"""The attention cell's students, by ``net=``."""
+
+
+def attention_jobs(tier: str, evaluation: EvalSpec) -> list[JobSpec]:
+    """The attention cell's arms: pixel students of the pixel env's tuned default (DAgger: the
+    P-controller reading the SCR sensors labels the student's own states, the student reads
+    only the image), one per network, each profiled (MACs per decision)."""
+    return [
+        _tuned_job(
+            net,
+            "dagger",
+            PIXELS,
+            tier,
+            evaluation,
+            f"{label} (DAgger from pixels)",
+            agent_changes={"net": net},
+            profile=True,
+        )
+        for net, label in ATTENTION_NETS.items()
+    ]
 
 
 def traffic_jobs(tier: str, evaluation: Any) -> list[JobSpec]:
