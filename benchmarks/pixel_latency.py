@@ -9,7 +9,10 @@ and p90 of ``--repeats`` timed calls after 20 untimed ones, one thread (``torch`
 intra-op thread; onnxruntime's session of :func:`kerb.apps.export.graph.ort_session`). The
 MACs are torch's FLOP counter's, as ``kerb profile`` counts them.
 
-The operator profile is onnxruntime's own (``SessionOptions.enable_profiling``): every node's
+``onnx_nodes`` counts the graph's nodes as exported and after onnxruntime's graph
+optimisations; ``onnxruntime_dispatch`` is what one more node costs at batch 1 whatever it
+computes (a chain of 61 tiny additions against one, unoptimised). The operator profile is
+onnxruntime's own (``SessionOptions.enable_profiling``): every node's
 kernel time over ``--repeats`` runs, summed by operator type, as a share of the total kernel
 time and as microseconds per decision, in a session of its own (profiling slows it);
 ``overhead_us`` is that session's mean decision time less the summed kernel time (the
@@ -103,6 +106,62 @@ def operator_profile(path: Path, feed: dict[str, np.ndarray], repeats: int) -> d
     }
 
 
+def node_counts(path: Path) -> dict[str, int]:
+    """Nodes of the exported graph and of onnxruntime's optimised one (extended level)."""
+    import onnx
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED
+    opts.optimized_model_filepath = str(path.with_suffix(".opt.onnx"))
+    opts.log_severity_level = 3
+    ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    return {
+        "exported": len(onnx.load(str(path)).graph.node),
+        "optimised": len(onnx.load(opts.optimized_model_filepath).graph.node),
+    }
+
+
+class _AddChain(torch.nn.Module):
+    """``nodes`` element-wise additions in a row on a (1, 128) vector."""
+
+    def __init__(self, nodes: int) -> None:
+        super().__init__()
+        self.nodes = nodes
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for i in range(self.nodes):
+            x = x + float(i + 1)
+        return x
+
+
+def dispatch_cost(repeats: int, nodes: tuple[int, int] = (1, 61)) -> dict[str, float]:
+    """onnxruntime's cost of one more node [us]: the latency of a chain of ``nodes[1]`` tiny
+    additions less that of ``nodes[0]``, over the difference in nodes."""
+    import onnxruntime as ort
+
+    times = []
+    with tempfile.TemporaryDirectory(prefix="kerb-latency-") as tmp:
+        for n in nodes:
+            path = Path(tmp) / f"chain{n}.onnx"
+            x = torch.zeros(1, 128)
+            torch.onnx.export(_AddChain(n), (x,), str(path), dynamo=False, input_names=["x"])
+            opts = ort.SessionOptions()
+            opts.intra_op_num_threads = 1
+            opts.inter_op_num_threads = 1
+            # No optimisation: the additions would be folded into one.
+            opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+            session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+            feed = {"x": x.numpy()}
+            times.append(latency_ms(lambda s=session, f=feed: s.run(None, f), repeats, WARMUP))
+    low, high = (t["median"] * 1e3 for t in times)
+    return {
+        "nodes": list(nodes),
+        "median_us": [round(low, 2), round(high, 2)],
+        "us_per_node": round((high - low) / (nodes[1] - nodes[0]), 3),
+    }
+
+
 def measure(net: str, run_dir: str | None, repeats: int) -> dict[str, Any]:
     policy, space, source = student(net, run_dir)
     inputs = decision_inputs(policy, tuple(space.shape), space.dtype)
@@ -122,6 +181,7 @@ def measure(net: str, run_dir: str | None, repeats: int) -> dict[str, Any]:
             session = ort_session(path, threads=1)
             ort_ms = latency_ms(lambda: session.run(None, feed), repeats=repeats, warmup=WARMUP)
             profile = operator_profile(path, feed, repeats)
+            nodes = node_counts(path)
     finally:
         torch.set_num_threads(threads)
     return {
@@ -131,6 +191,7 @@ def measure(net: str, run_dir: str | None, repeats: int) -> dict[str, Any]:
         "params": int(count_params(policy)),
         "torch_ms": {k: round(v, 4) for k, v in torch_ms.items()},
         "onnxruntime_ms": {k: round(v, 4) for k, v in ort_ms.items()},
+        "onnx_nodes": nodes,
         "onnxruntime_profile": profile,
     }
 
@@ -139,8 +200,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--repeats", type=int, default=2000)
     parser.add_argument("--nets", nargs="+", default=list(NETS), choices=NETS)
-    parser.add_argument("--run", action="append", default=[], metavar="NET=DIR",
-                        help="a trained run's latest checkpoint for NET")  # fmt: skip
+    parser.add_argument(
+        "--run", action="append", default=[], metavar="NET=DIR", help="a trained run for NET"
+    )
     parser.add_argument("--name", default="pixel_latency.json")
     args = parser.parse_args()
     runs = dict(item.split("=", 1) for item in args.run)
@@ -153,12 +215,23 @@ def main() -> None:
             f"{o['op']} {o['us_per_decision']:.1f}"
             for o in r["onnxruntime_profile"]["operators"][:4]
         )
-        print(f"{net}: {r['macs_per_decision']:,} MACs; torch {r['torch_ms']['median']:.4f} ms, "
-              f"ORT {r['onnxruntime_ms']['median']:.4f} ms ({top} us)", flush=True)  # fmt: skip
-    write_result(args.name, {
-        "benchmark": "pixel_latency", "env_id": ENV_ID, "batch": 1, "threads": 1,
-        "repeats": args.repeats, "students": rows, "provenance": finish(prov),
-    })  # fmt: skip
+        torch_ms, ort_ms = r["torch_ms"]["median"], r["onnxruntime_ms"]["median"]
+        print(
+            f"{net}: {r['macs_per_decision']:,} MACs; torch {torch_ms:.4f} ms, "
+            f"ORT {ort_ms:.4f} ms ({top} us)",
+            flush=True,
+        )
+    result = {
+        "benchmark": "pixel_latency",
+        "env_id": ENV_ID,
+        "batch": 1,
+        "threads": 1,
+        "repeats": args.repeats,
+        "students": rows,
+        "onnxruntime_dispatch": dispatch_cost(args.repeats),
+        "provenance": finish(prov),
+    }
+    write_result(args.name, result)
 
 
 if __name__ == "__main__":

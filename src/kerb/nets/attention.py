@@ -108,10 +108,11 @@ class SoftAttentionCore(nn.Module):
         return torch.zeros(batch_size, self.state_size, device=device)
 
     def forward(
-        self, x: torch.Tensor, state: torch.Tensor | None, starts: torch.Tensor
+        self, x: torch.Tensor, state: torch.Tensor | None, starts: torch.Tensor | None
     ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
         """Feature maps x (T, B, C, N) or (T, B, C, H, W), state (B, 2*hidden) (None: zero),
-        starts (T, B) bool to y (T, B, hidden), the final state and ``info``."""
+        starts (T, B) bool (None: no episode starts) to y (T, B, hidden), the final state and
+        ``info``."""
         maps = _flatten_positions(x, 2)
         steps, batch = maps.shape[:2]
         if maps.shape[2:] != (self.channels, self.positions):
@@ -122,7 +123,7 @@ class SoftAttentionCore(nn.Module):
             state = self.initial_state(batch, maps.device)
         outputs, states, weights = [], [], []
         for t in range(steps):
-            state = reset_where(state, starts[t])
+            state = reset_where(state, None if starts is None else starts[t])
             h, c = state.split(self.hidden, dim=-1)
             context, a = self.attention(maps[t], h)
             h, c = self.cell(context, (h, c))
@@ -297,11 +298,11 @@ class GlimpseCore(nn.Module):
         self,
         x: torch.Tensor,
         state: torch.Tensor | None,
-        starts: torch.Tensor,
+        starts: torch.Tensor | None,
         locations: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
         """Images x (T, B, H, W, C), state (B, 2*hidden + 2) (None: zero), starts (T, B) bool
-        to y (T, B, hidden), the final state and ``info``.
+        (None: no episode starts) to y (T, B, hidden), the final state and ``info``.
 
         ``locations`` (T, B, 2), when given, replaces the sampled l_t by the locations an actor
         chose (replayed sequences): ``log_prob`` is then theirs under the current N(mu_t,
@@ -318,7 +319,7 @@ class GlimpseCore(nn.Module):
         records: dict[str, list[torch.Tensor]] = {key: [] for key in keys}
         outputs = []
         for t in range(steps):
-            state = reset_where(state, starts[t])
+            state = reset_where(state, None if starts is None else starts[t])
             h, c, loc = state.split([self.hidden, self.hidden, 2], dim=-1)
             loc = loc.detach()
             patches = glimpse(images[t], loc, self.patch, self.scales, self._retina)

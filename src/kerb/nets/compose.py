@@ -235,7 +235,11 @@ class RecurrentQNetwork(_RecurrentStack):
     Q-values (T, B, num_actions), the final state and the core's per-step info."""
 
     def forward(
-        self, obs: torch.Tensor, state: torch.Tensor, starts: torch.Tensor, **core_kwargs: Any
+        self,
+        obs: torch.Tensor,
+        state: torch.Tensor,
+        starts: torch.Tensor | None,
+        **core_kwargs: Any,
     ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
         """``core_kwargs`` go to the core (the replayed ``locations`` of a glimpse core)."""
         y, state, info = self.core(self.encoder(obs), state, starts, **core_kwargs)
@@ -270,7 +274,11 @@ class RecurrentActor(_RecurrentStack):
         self.register_buffer("action_bias", (high + low) / 2.0)
 
     def forward(
-        self, obs: torch.Tensor, state: torch.Tensor, starts: torch.Tensor, **core_kwargs: Any
+        self,
+        obs: torch.Tensor,
+        state: torch.Tensor,
+        starts: torch.Tensor | None,
+        **core_kwargs: Any,
     ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
         """Actions (T, B, A) in the box, the final state (B, S) and the core's per-step info
         (``"states"`` (T, B, S): the state after each step) of observations (T, B, ...) from
@@ -293,7 +301,11 @@ class RecurrentCritic(_RecurrentStack):
     the observations only; the action enters at the head."""
 
     def features(
-        self, obs: torch.Tensor, state: torch.Tensor, starts: torch.Tensor, **core_kwargs: Any
+        self,
+        obs: torch.Tensor,
+        state: torch.Tensor,
+        starts: torch.Tensor | None,
+        **core_kwargs: Any,
     ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
         """The core's outputs h (T, B, F), final state (B, S) and info (``"states"``
         (T, B, S)) of observations (T, B, ...), resetting where ``starts`` (T, B) is true."""
@@ -304,7 +316,7 @@ class RecurrentCritic(_RecurrentStack):
         obs: torch.Tensor,
         actions: torch.Tensor,
         state: torch.Tensor,
-        starts: torch.Tensor,
+        starts: torch.Tensor | None,
         **core_kwargs: Any,
     ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
         """Q (T, B) of observations (T, B, ...) and actions (T, B, A) in env units, the final
@@ -377,6 +389,5 @@ class RecurrentPolicy(nn.Module):
         self.net = net
 
     def forward(self, obs: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        starts = torch.zeros(1, obs.shape[0], dtype=torch.bool, device=obs.device)
-        out, state, _ = self.net(obs.unsqueeze(0), state, starts)
+        out, state, _ = self.net(obs.unsqueeze(0), state, None)
         return out[0], state

@@ -22,9 +22,13 @@ import torch
 from torch import nn
 
 
-def reset_where(state: torch.Tensor, starts: torch.Tensor) -> torch.Tensor:
+def reset_where(state: torch.Tensor, starts: torch.Tensor | None) -> torch.Tensor:
     """``state`` (B, S) with the rows where ``starts`` (B,) is true set to zero (the initial
-    state of a new episode); differentiable through the rows kept."""
+    state of a new episode); differentiable through the rows kept. ``starts`` None: no row
+    starts an episode (one decision from a state the caller carries, as an exported policy
+    takes it), ``state`` itself."""
+    if starts is None:
+        return state
     keep = (~starts.bool()).to(device=state.device, dtype=state.dtype).unsqueeze(-1)
     return state * keep
 
@@ -62,7 +66,7 @@ class RecurrentCore(nn.Module):
             device = self.cell.weight_ih.device
         return torch.zeros(batch_size, self.state_size, device=device)
 
-    def _check(self, x: torch.Tensor, state: torch.Tensor, starts: torch.Tensor) -> None:
+    def _check(self, x: torch.Tensor, state: torch.Tensor, starts: torch.Tensor | None) -> None:
         """ValueError unless x (T, B, in_dim), state (B, state_size) and starts (T, B) agree."""
         if x.ndim != 3 or x.shape[2] != self.in_dim:
             raise ValueError(f"RecurrentCore expects x (T, B, {self.in_dim}), got {tuple(x.shape)}")
@@ -71,23 +75,23 @@ class RecurrentCore(nn.Module):
             raise ValueError(
                 f"RecurrentCore expects state ({b}, {self.state_size}), got {tuple(state.shape)}"
             )
-        if tuple(starts.shape) != (t, b):
+        if starts is not None and tuple(starts.shape) != (t, b):
             raise ValueError(f"RecurrentCore expects starts ({t}, {b}), got {tuple(starts.shape)}")
 
     def forward(
-        self, x: torch.Tensor, state: torch.Tensor, starts: torch.Tensor
+        self, x: torch.Tensor, state: torch.Tensor, starts: torch.Tensor | None
     ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
         """Outputs (T, B, hidden), the final state (B, state_size) and
         ``{"states": (T, B, state_size)}`` of x (T, B, in_dim) from ``state`` (B, state_size),
-        resetting the state where ``starts`` (T, B) is true before that step."""
+        resetting the state where ``starts`` (T, B) is true before that step (None: nowhere)."""
         self._check(x, state, starts)
         x = x.float()
         state = state.to(x.dtype)
-        starts = starts.to(x.device)
+        starts = None if starts is None else starts.to(x.device)
         outputs: list[torch.Tensor] = []
         states: list[torch.Tensor] = []
         for t in range(x.shape[0]):
-            state = reset_where(state, starts[t])
+            state = reset_where(state, None if starts is None else starts[t])
             if self.kind == "lstm":
                 h, c = self.cell(x[t], (state[:, : self.hidden], state[:, self.hidden :]))
                 state = torch.cat([h, c], dim=-1)
