@@ -138,18 +138,27 @@ class SoftAttentionCore(nn.Module):
 def retina_offsets(
     patch: int, scales: int, height: int, width: int, dtype: torch.dtype, device: torch.device
 ) -> tuple[torch.Tensor, list[int]]:
-    """The retina's sample points relative to the glimpse centre, in grid_sample units (M, 2)
-    as (x, y), all scales one after the other, and the samples per side of each scale."""
+    """The retina's sample points relative to the glimpse centre, in grid_sample units
+    (patch, M, 2) as (x, y), and how many samples each scale reads per output cell.
+
+    Scale 0 reads one sample per pixel, scale k > 0 one per 2 x 2 block, so ``n = 4**(k-1)``
+    per output cell; the columns hold the scales one after the other, and within scale k
+    output cell (i, j) is row i, columns ``j*n .. j*n + n - 1``: a (1, n) average pool of
+    the sampled (patch, patch * n) block gives the cells' means."""
     size = torch.tensor([width, height], dtype=dtype, device=device)
-    points, sides = [], []
+    blocks, per_cell = [], []
     for k in range(scales):
-        side = patch * 2 ** max(k - 1, 0)
+        sub = 2 ** max(k - 1, 0)  # samples per cell along each axis
+        side = patch * sub
         spacing = 1 if k == 0 else 2
         offsets = spacing * (2 * torch.arange(side, dtype=dtype, device=device) + 1 - side)
         off_y, off_x = torch.meshgrid(offsets, offsets, indexing="ij")
-        points.append(torch.stack([off_x, off_y], dim=-1).reshape(-1, 2) / size)
-        sides.append(side)
-    return torch.cat(points), sides
+        points = torch.stack([off_x, off_y], dim=-1) / size  # (side, side, 2)
+        # (cell row, sub row, cell col, sub col) -> rows of cells, each cell's samples adjacent
+        points = points.reshape(patch, sub, patch, sub, 2).permute(0, 2, 1, 3, 4)
+        blocks.append(points.reshape(patch, patch * sub * sub, 2))
+        per_cell.append(sub * sub)
+    return torch.cat(blocks, dim=1), per_cell
 
 
 def glimpse(
@@ -167,11 +176,11 @@ def glimpse(
     cell is the mean of the ``2**k x 2**k`` pixels it covers (exact when loc falls on the pixel
     grid). All scales are read by one ``F.grid_sample`` (bilinear, ``align_corners=False``,
     zeros outside the image): the finest at one sample per pixel, the coarser at one sample per
-    2 x 2 block (its centre, where bilinear weights are the block's mean), average-pooled by
-    ``2**(k-1)``: 7 patch**2 samples for 3 scales instead of 21 patch**2, and samples 2 pixels
-    apart read disjoint 2 x 2 neighbourhoods that tile the patch, so a bright pixel is never
-    skipped at the coarse scales. Nothing outside the patches is read. ``offsets``: the
-    sample points of :func:`retina_offsets` for these images, when the caller keeps them.
+    2 x 2 block (its centre, where bilinear weights are the block's mean), averaged over the
+    ``4**(k-1)`` samples of each cell: 7 patch**2 samples for 3 scales instead of 21 patch**2,
+    and samples 2 pixels apart read disjoint 2 x 2 neighbourhoods that tile the patch, so a
+    bright pixel is never skipped at the coarse scales. Nothing outside the patches is read.
+    ``offsets``: :func:`retina_offsets` for these images, when the caller keeps them.
     """
     if images.ndim != 4 or loc.shape != (images.shape[0], 2):
         raise ValueError(
@@ -180,18 +189,18 @@ def glimpse(
         )
     if patch < 1 or scales < 1:
         raise ValueError(f"patch and scales must be positive, got {patch} and {scales}")
-    batch, channels, height, width = images.shape
     if offsets is None:
+        height, width = images.shape[-2:]
         offsets = retina_offsets(patch, scales, height, width, images.dtype, images.device)
-    points, sides = offsets
-    grid = loc.to(images.dtype)[:, None, None, :] + points.to(images.dtype)
+    points, per_cell = offsets
+    grid = loc.to(images.dtype).reshape(-1, 1, 1, 2) + points.to(images.dtype)
     sampled = F.grid_sample(
         images, grid, mode="bilinear", padding_mode="zeros", align_corners=False
-    )
-    patches = []
-    for k, part in enumerate(sampled.split([side * side for side in sides], dim=-1)):
-        square = part.reshape(batch, channels, sides[k], sides[k])
-        patches.append(F.avg_pool2d(square, 2 ** (k - 1)) if k > 1 else square)
+    )  # (B, C, patch, M)
+    parts = sampled.split([patch * n for n in per_cell], dim=-1)
+    patches = [
+        F.avg_pool2d(p, (1, n)) if n > 1 else p for p, n in zip(parts, per_cell, strict=True)
+    ]
     return torch.cat(patches, dim=1)
 
 
@@ -237,7 +246,7 @@ class GlimpseCore(nn.Module):
         self.stochastic = True
         channels = self.image_shape[2]
         height, width = self.image_shape[:2]
-        points, self._retina_sides = retina_offsets(
+        points, self._retina_per_cell = retina_offsets(
             self.patch, self.scales, height, width, torch.float32, torch.device("cpu")
         )
         self.register_buffer("retina_points", points, persistent=False)
@@ -273,7 +282,7 @@ class GlimpseCore(nn.Module):
     @property
     def _retina(self) -> tuple[torch.Tensor, list[int]]:
         """The retina's sample points, kept with the module (they follow it to a device)."""
-        return self.retina_points, self._retina_sides
+        return self.retina_points, self._retina_per_cell
 
     def _noise(self, like: torch.Tensor) -> torch.Tensor:
         """Standard normal noise shaped like ``like``, from the generator or the global RNG."""
