@@ -5,12 +5,13 @@ For each seed: ``kerb train --algo ppo --env ENV --out DIR --seed S --json`` (th
 default of (ppo, ENV): its budget, num_envs, network and schedules), then ``kerb eval DIR
 --track T --json`` on every held-out track (3 laps at most, one deterministic episode from the
 start line, the checkpoint ``auto`` picks: the best validation one). A seed drives when every
-held-out track is lapped 3 times without leaving the road. Writes
-``benchmarks/results/ppo_time_to_drive_<env>_seeds<a>-<b>.json`` with the provenance of the
-run.
+held-out track is lapped 3 times without leaving the road. ``key=value`` overrides (a
+candidate default) go to every ``kerb train``. Writes
+``benchmarks/results/ppo_time_to_drive_<env>[_<tag>]_seeds<a>-<b>.json`` with the provenance
+of the run.
 
 Run: ``.venv/bin/python benchmarks/ppo_time_to_drive.py [--env kerb/LaneKeeping-v0]
-[--seeds 5] [--wait-quiet 1.0]``.
+[--seeds 5] [--wait-quiet 1.0] [--tag NAME key=value ...]``.
 """
 
 from __future__ import annotations
@@ -78,18 +79,20 @@ EVAL_KEYS = (
 )
 
 
-def one_seed(env_id: str, seed: int, root: Path) -> dict[str, Any]:
+def one_seed(env_id: str, seed: int, root: Path, overrides: list[str]) -> dict[str, Any]:
     out = root / f"seed{seed}"
+    args = ["--algo", "ppo", "--env", env_id, "--out", str(out), "--seed", str(seed)]
     with Timer() as wall:
-        summary = kerb_cli("train", "--algo", "ppo", "--env", env_id, "--out", str(out),
-                        "--seed", str(seed), "--no-progress", "--json")  # fmt: skip
+        summary = kerb_cli("train", *args, "--no-progress", "--json", *overrides)
     evals = eval_held_out(out, EVAL_KEYS)
     drives = all(e["laps_mean"] >= 3 and e["off_track_rate"] == 0 for e in evals.values())
     fast = all(e["mean_speed_kmh"] >= 80.0 for e in evals.values())
     within = all(e["mean_speed_kmh"] <= SPEED_LIMIT_KMH for e in evals.values())
     return {
         "seed": seed,
-        "command": f"kerb train --algo ppo --env {env_id} --out DIR --seed {seed}",
+        "command": " ".join(
+            ["kerb train --algo ppo --env", env_id, "--out DIR --seed", str(seed), *overrides]
+        ),
         "wall_time_s": wall.wall_time_s,
         "train_wall_time_s": summary["wall_time_s"],
         "steps": summary["steps"],
@@ -109,13 +112,15 @@ def main() -> None:
     parser.add_argument("--env", default="kerb/LaneKeeping-v0")
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--wait-quiet", type=float, default=None, metavar="LOAD")
+    parser.add_argument("--tag", default="", help="added to the result file's name")
+    parser.add_argument("overrides", nargs="*", help="kerb train key=value overrides")
     args = parser.parse_args()
     quiet = wait_for_quiet(args.wait_quiet) if args.wait_quiet else None
     prov = provenance()
     runs = []
     with tempfile.TemporaryDirectory(prefix="kerb-ppo-") as tmp:
         for seed in range(args.seeds):
-            runs.append(one_seed(args.env, seed, Path(tmp)))
+            runs.append(one_seed(args.env, seed, Path(tmp), args.overrides))
             r = runs[-1]
             print(f"seed {seed}: {r['steps']:,} steps in {r['train_wall_time_s']:.0f} s "
                   f"({r['steps_per_s']:,.0f} steps/s); " + "; ".join(
@@ -126,6 +131,7 @@ def main() -> None:
     result = {
         "benchmark": "ppo_time_to_drive",
         "env_id": args.env,
+        "overrides": args.overrides,
         "tracks": list(held_out_tracks()),
         "target": "3 laps of every held-out track, never off the road, mean >= 80 km/h, <= "
         f"{TARGET_TRAIN_S:.0f} s of training wall time, every seed (mean_speed_within_limit "
@@ -142,7 +148,8 @@ def main() -> None:
         "provenance": finish(prov),
     }
     env_name = args.env.split("/")[-1]
-    write_result(f"ppo_time_to_drive_{env_name}_seeds0-{args.seeds - 1}.json", result)
+    tag = f"_{args.tag}" if args.tag else ""
+    write_result(f"ppo_time_to_drive_{env_name}{tag}_seeds0-{args.seeds - 1}.json", result)
 
 
 if __name__ == "__main__":
