@@ -293,15 +293,17 @@ class GlimpseCore(nn.Module):
         )
         return eps.to(like.device)
 
-    def _images(self, x: torch.Tensor) -> torch.Tensor:
-        """(T, B, H, W, C) uint8 (or float already in [0, 1]) to float (T, B, C, H, W)."""
+    def _images(self, x: torch.Tensor) -> tuple[torch.Tensor, float]:
+        """(T, B, H, W, C) uint8 (or float already in [0, 1]) to float (T, B, C, H, W) and the
+        factor that scales their glimpses to [0, 1] (1/255 for uint8: only the patches are
+        scaled, not the whole image)."""
         if x.ndim != 5 or tuple(x.shape[2:]) != self.image_shape:
             raise ValueError(
                 f"expected images (T, B, {', '.join(map(str, self.image_shape))}), "
                 f"got {tuple(x.shape)}"
             )
-        images = x.float() / 255.0 if x.dtype == torch.uint8 else x.float()
-        return images.permute(0, 1, 4, 2, 3)
+        scale = 1.0 / 255.0 if x.dtype == torch.uint8 else 1.0
+        return x.permute(0, 1, 4, 2, 3).float(), scale
 
     def forward(
         self,
@@ -316,7 +318,7 @@ class GlimpseCore(nn.Module):
         ``locations`` (T, B, 2), when given, replaces the sampled l_t by the locations an actor
         chose (replayed sequences): ``log_prob`` is then theirs under the current N(mu_t,
         loc_std), so REINFORCE credits the glimpses that earned the replayed rewards."""
-        images = self._images(x)
+        images, scale = self._images(x)
         steps, batch = images.shape[:2]
         if locations is not None and tuple(locations.shape) != (steps, batch, 2):
             raise ValueError(
@@ -331,7 +333,7 @@ class GlimpseCore(nn.Module):
             state = reset_where(state, None if starts is None else starts[t])
             h, c, loc = state.split([self.hidden, self.hidden, 2], dim=-1)
             loc = loc.detach()
-            patches = glimpse(images[t], loc, self.patch, self.scales, self._retina)
+            patches = glimpse(images[t], loc, self.patch, self.scales, self._retina) * scale
             what = self.what(torch.relu(self.conv(patches)).flatten(1))
             g = torch.relu(what + self.where(loc))
             h, c = self.cell(g, (h, c))
