@@ -76,3 +76,24 @@ def test_pixel_labels_are_kept_as_uint8_and_refits_warm_start() -> None:
 def test_an_unknown_network_is_a_clear_error() -> None:
     with pytest.raises(ConfigError, match="unknown net 'vit'"):
         DAggerConfig(net="vit")
+
+
+def test_a_glimpse_student_acts_on_its_patches_alone() -> None:
+    """The deployed glimpse policy (agent.policy(), as exported) reads only its patches: at
+    the zero state it looks at the centre, so pixels outside the central 32 x 32 (the coarsest
+    of 3 scales of 8) change nothing, and one pixel inside does."""
+    agent = pixel_agent(DAggerConfig(net="glimpse", device="cpu", seed=2))
+    policy = agent.policy().eval()
+    images, _ = stripe_images(3, seed=4)
+    state = torch.zeros(3, policy.net.core.state_size)
+    with torch.no_grad():
+        action, next_state = policy(torch.as_tensor(images), state)
+        outside = images.copy()
+        border = np.ones((SIZE, SIZE), bool)
+        border[8:40, 8:40] = False
+        outside[:, border] = 255 - outside[:, border]
+        assert torch.equal(policy(torch.as_tensor(outside), state)[0], action)
+        inside = images.copy()
+        inside[:, 24, 24] = 255 - inside[:, 24, 24]
+        assert not torch.equal(policy(torch.as_tensor(inside), state)[0], action)
+    assert next_state.shape == state.shape
