@@ -2,8 +2,9 @@
 in PyTorch and in ONNX Runtime, with ONNX Runtime's time per operator.
 
 Each student is built as ``kerb train --algo dagger --env kerb/LaneKeepingPixels-v0`` builds
-it (the tuned default plus ``net=``; or the latest checkpoint of a trained run given with
-``--run NET=DIR``): its deterministic policy (:meth:`kerb.agents.base.Agent.policy`), the
+it (the tuned default plus the overrides of :data:`STUDENTS`, ``glimpse_narrow`` a glimpse
+network with fewer parameters than the CNN; or the latest checkpoint of a trained run given
+with ``--run NAME=DIR``): its deterministic policy (:meth:`kerb.agents.base.Agent.policy`), the
 observation a mid-grey image, a recurrent policy's state the zero state. Latency is the median
 and p90 of ``--repeats`` timed calls after 20 untimed ones, one thread (``torch`` with one
 intra-op thread; onnxruntime's session of :func:`kerb.apps.export.graph.ort_session`). The
@@ -18,7 +19,8 @@ time and as microseconds per decision, in a session of its own (profiling slows 
 ``overhead_us`` is that session's mean decision time less the summed kernel time (the
 session's own work between kernels).
 
-Run: ``.venv/bin/python benchmarks/pixel_latency.py [--repeats 2000] [--run glimpse=DIR ...]``;
+Run: ``.venv/bin/python benchmarks/pixel_latency.py [--repeats 2000] [--students ...]
+[--run glimpse=DIR ...]``;
 writes ``benchmarks/results/pixel_latency.json``.
 """
 
@@ -46,17 +48,24 @@ from kerb.train.config import build_agent, make_run_config
 from kerb.train.evaluate import load_agent
 
 ENV_ID = "kerb/LaneKeepingPixels-v0"
-NETS = ("cnn", "soft_attention", "glimpse")
+STUDENTS: dict[str, tuple[str, ...]] = {
+    "cnn": ("net=cnn",),
+    "soft_attention": ("net=soft_attention",),
+    "glimpse": ("net=glimpse",),
+    "glimpse_narrow": ("net=glimpse", "rnn_hidden=32", "regression.hidden=[32]"),
+}
+"""The students measured, by name: ``kerb train`` overrides on the tuned default."""
 WARMUP = 20
 
 
-def student(net: str, run_dir: str | None) -> tuple[torch.nn.Module, Any, str]:
+def student(name: str, run_dir: str | None) -> tuple[torch.nn.Module, Any, str]:
     """(the deterministic policy, the observation space, where its weights came from)."""
     if run_dir:
         agent, cfg = load_agent(run_dir, "latest", device="cpu")
         space, _ = env_spaces(cfg.env_id, **cfg.env_options)
         return agent.policy().eval(), space, f"{run_dir} (latest checkpoint)"
-    run = make_run_config("dagger", ENV_ID, {"net": net}, base=tuned("dagger", ENV_ID).base)
+    base = tuned("dagger", ENV_ID).base
+    run = make_run_config("dagger", ENV_ID, list(STUDENTS[name]), base=base)
     space, actions = env_spaces(ENV_ID, **run.train.env_options)
     agent = build_agent(run.train, run.agent, space, actions, 1)
     return agent.policy().eval(), space, "untrained weights of the tuned default"
@@ -162,8 +171,8 @@ def dispatch_cost(repeats: int, nodes: tuple[int, int] = (1, 61)) -> dict[str, f
     }
 
 
-def measure(net: str, run_dir: str | None, repeats: int) -> dict[str, Any]:
-    policy, space, source = student(net, run_dir)
+def measure(name: str, run_dir: str | None, repeats: int) -> dict[str, Any]:
+    policy, space, source = student(name, run_dir)
     inputs = decision_inputs(policy, tuple(space.shape), space.dtype)
     macs = count_macs(policy, *inputs)
     threads = torch.get_num_threads()
@@ -176,7 +185,7 @@ def measure(net: str, run_dir: str | None, repeats: int) -> dict[str, Any]:
             zip(sig.input_names, [x.numpy() for x in example_inputs(sig, batch=1)], strict=True)
         )
         with tempfile.TemporaryDirectory(prefix="kerb-latency-") as tmp:
-            path = Path(tmp) / f"{net}.onnx"
+            path = Path(tmp) / f"{name}.onnx"
             export_graph(policy, path, sig)
             session = ort_session(path, threads=1)
             ort_ms = latency_ms(lambda: session.run(None, feed), repeats=repeats, warmup=WARMUP)
@@ -185,7 +194,8 @@ def measure(net: str, run_dir: str | None, repeats: int) -> dict[str, Any]:
     finally:
         torch.set_num_threads(threads)
     return {
-        "net": net,
+        "student": name,
+        "overrides": list(STUDENTS[name]),
         "weights": source,
         "macs_per_decision": int(macs),
         "params": int(count_params(policy)),
@@ -199,7 +209,7 @@ def measure(net: str, run_dir: str | None, repeats: int) -> dict[str, Any]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--repeats", type=int, default=2000)
-    parser.add_argument("--nets", nargs="+", default=list(NETS), choices=NETS)
+    parser.add_argument("--students", nargs="+", default=list(STUDENTS), choices=list(STUDENTS))
     parser.add_argument(
         "--run", action="append", default=[], metavar="NET=DIR", help="a trained run for NET"
     )
@@ -208,8 +218,8 @@ def main() -> None:
     runs = dict(item.split("=", 1) for item in args.run)
     prov = provenance()
     rows = []
-    for net in args.nets:
-        rows.append(measure(net, runs.get(net), args.repeats))
+    for name in args.students:
+        rows.append(measure(name, runs.get(name), args.repeats))
         r = rows[-1]
         top = ", ".join(
             f"{o['op']} {o['us_per_decision']:.1f}"
@@ -217,7 +227,7 @@ def main() -> None:
         )
         torch_ms, ort_ms = r["torch_ms"]["median"], r["onnxruntime_ms"]["median"]
         print(
-            f"{net}: {r['macs_per_decision']:,} MACs; torch {torch_ms:.4f} ms, "
+            f"{name}: {r['macs_per_decision']:,} MACs; torch {torch_ms:.4f} ms, "
             f"ORT {ort_ms:.4f} ms ({top} us)",
             flush=True,
         )
