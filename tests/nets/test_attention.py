@@ -335,3 +335,21 @@ def test_glimpse_core_resets_the_state_at_episode_starts() -> None:
     assert torch.allclose(y[2:, 2], fresh[:, 0], atol=1e-6)
     assert torch.allclose(info["next_location"][2:, 2], fresh_info["next_location"][:, 0])
     assert not torch.allclose(y[2:, 1], fresh[:, 0], atol=1e-3)
+
+
+def test_glimpse_core_starts_each_episode_at_its_start_location() -> None:
+    torch.manual_seed(12)
+    core = _core(image_shape=(32, 32, 3), start=(0.25, 0.5)).set_stochastic(False)
+    with torch.no_grad():
+        core.location.weight.zero_()
+    starts = _starts(4, 2)
+    starts[2, 1] = True
+    _, state, info = core(_images(4, 2, seed=3), None, starts)
+    expected = torch.tensor([0.25, 0.5]).expand(4, 2, 2)
+    # The untrained location network keeps looking at the start (its bias starts there), and
+    # the state holds the offset from it: the zero state is an episode's first glimpse.
+    assert torch.allclose(info["location"], expected, atol=1e-6)
+    assert torch.allclose(info["next_location"], expected, atol=1e-6)
+    assert torch.allclose(state[:, -2:], torch.zeros(2, 2), atol=1e-6)
+    with pytest.raises(ValueError, match="start"):
+        _core(start=(0.0, 1.0))

@@ -98,6 +98,9 @@ class DAggerConfig:
     """Patches per glimpse, each twice the side of the previous one (``net=glimpse``)."""
     glimpse_loc_std: float = 0.15
     """Standard deviation of the sampled glimpse locations in a refit (image half-widths)."""
+    glimpse_start: tuple[float, ...] = (0.0, 0.0)
+    """Where the first glimpse of an episode looks, (x, y) in (-1, 1) (``net=glimpse``; on
+    the pixel env's ego view, (0, 0.6) is the ego car with the speed bar below it)."""
     seq: SequenceFit = SequenceFit()
     """A recurrent network's refit: window length, burn-in, and the glimpse locations'
     REINFORCE weight and discount (``seq.KEY=VALUE``)."""
@@ -146,7 +149,8 @@ class DAggerConfig:
                        activation="relu" if self.net == "mlp" else self.activation,
                        obs_keys=self.obs_keys, rnn_hidden=self.rnn_hidden,
                        glimpse_patch=self.glimpse_patch, glimpse_scales=self.glimpse_scales,
-                       glimpse_loc_std=self.glimpse_loc_std)  # fmt: skip
+                       glimpse_loc_std=self.glimpse_loc_std,
+                       glimpse_start=self.glimpse_start)  # fmt: skip
 
     @property
     def bc(self) -> BCConfig:

@@ -104,6 +104,8 @@ class OffPolicyConfig:
     glimpse_loc_std: float = 0.15
     """Standard deviation of the glimpse location policy, in image half-widths
     (``net=glimpse``)."""
+    glimpse_start: tuple[float, ...] = (0.0, 0.0)
+    """Where the first glimpse of an episode looks, (x, y) in (-1, 1) (``net=glimpse``)."""
 
     @classmethod
     def implied(cls, values: Mapping[str, Any]) -> dict[str, tuple[Any, str]]:
@@ -157,6 +159,7 @@ class OffPolicyConfig:
             glimpse_patch=self.glimpse_patch,
             glimpse_scales=self.glimpse_scales,
             glimpse_loc_std=self.glimpse_loc_std,
+            glimpse_start=self.glimpse_start,
         )
 
 

@@ -208,14 +208,17 @@ class GlimpseCore(nn.Module):
     """The RAM core: glimpse network, LSTM core, Gaussian location network and baseline.
 
     Per step t, after the reset: the retina reads ``scales`` patches of the image x_t around
-    the previous location l_{t-1} (detached; the zero state puts it at the centre); the
+    the previous location l_{t-1} (detached; the zero state puts it at ``start``); the
     glimpse network gives ``g_t = relu(W_g conv(patches) + W_l l_{t-1})``; the LSTM cell gives
     h_t = y_t; the location network gives ``mu_t = tanh(W_mu h_t)`` and, when
     :attr:`stochastic`, samples ``l_t = clamp(mu_t + loc_std * eps, -1, 1)`` (else
     ``l_t = mu_t``); the baseline is ``b_t = W_b h_t``. The location network and baseline read
     h_t detached: only the REINFORCE loss trains them, and the main loss never reaches them.
 
-    State ``[h, c, l]`` (B, 2*hidden + 2). ``info``: ``"states"`` (T, B, S), ``"location"``
+    ``start`` (x, y) is where the first glimpse of an episode looks (the centre by default; on an
+    ego view, the ego car's surroundings); the location network's bias starts there too, so an
+    untrained core keeps looking there. State ``[h, c, l - start]`` (B, 2*hidden + 2), so the
+    zero state is the episode start. ``info``: ``"states"`` (T, B, S), ``"location"``
     l_{t-1} used for the glimpse (T, B, 2), ``"next_location"`` l_t (T, B, 2), ``"log_prob"``
     (T, B) of the unclamped sample under N(mu_t, loc_std) summed over (x, y), and
     ``"baseline"`` b_t (T, B).
@@ -231,12 +234,15 @@ class GlimpseCore(nn.Module):
         loc_std: float = 0.15,
         conv_channels: int = 16,
         generator: torch.Generator | None = None,
+        start: Sequence[float] = (0.0, 0.0),
     ) -> None:
         super().__init__()
         if len(image_shape) != 3 or min(image_shape) < 1:
             raise ValueError(f"image_shape must be (H, W, C), got {tuple(image_shape)}")
         if loc_std <= 0:
             raise ValueError(f"loc_std must be positive, got {loc_std}")
+        if len(start) != 2 or not all(-1.0 < float(v) < 1.0 for v in start):
+            raise ValueError(f"start must be (x, y) inside (-1, 1), got {tuple(start)}")
         self.image_shape = tuple(int(d) for d in image_shape)
         self.patch = int(patch)
         self.scales = int(scales)
@@ -256,6 +262,9 @@ class GlimpseCore(nn.Module):
         self.cell = nn.LSTMCell(glimpse_dim, self.hidden)
         self.location = nn.Linear(self.hidden, 2)
         self.baseline = nn.Linear(self.hidden, 1)
+        self.register_buffer("start", torch.tensor([float(v) for v in start]), persistent=False)
+        with torch.no_grad():
+            self.location.bias.copy_(torch.atanh(self.start))
 
     @property
     def out_dim(self) -> int:
@@ -275,7 +284,7 @@ class GlimpseCore(nn.Module):
     def initial_state(
         self, batch_size: int, device: torch.device | str | None = None
     ) -> torch.Tensor:
-        """The zero state (B, 2*hidden + 2): h = c = 0 and the location at the image centre."""
+        """The zero state (B, 2*hidden + 2): h = c = 0 and the location at ``start``."""
         device = _module_device(self) if device is None else device
         return torch.zeros(batch_size, self.state_size, device=device)
 
@@ -331,8 +340,8 @@ class GlimpseCore(nn.Module):
         outputs = []
         for t in range(steps):
             state = reset_where(state, None if starts is None else starts[t])
-            h, c, loc = state.split([self.hidden, self.hidden, 2], dim=-1)
-            loc = loc.detach()
+            h, c, offset = state.split([self.hidden, self.hidden, 2], dim=-1)
+            loc = offset.detach() + self.start
             patches = glimpse(images[t], loc, self.patch, self.scales, self._retina) * scale
             what = self.what(torch.relu(self.conv(patches)).flatten(1))
             g = torch.relu(what + self.where(loc))
@@ -346,7 +355,7 @@ class GlimpseCore(nn.Module):
             else:
                 sample = next_loc = mu.detach()
             log_prob = torch.distributions.Normal(mu, self.loc_std).log_prob(sample).sum(-1)
-            state = torch.cat([h, c, next_loc], dim=-1)
+            state = torch.cat([h, c, next_loc - self.start], dim=-1)
             outputs.append(h)
             for key, value in zip(
                 keys,

@@ -79,6 +79,8 @@ class NetSpec:
     """Patches per glimpse, each twice the side of the previous one."""
     glimpse_loc_std: float = 0.15
     """Standard deviation of the location policy (in image half-widths)."""
+    glimpse_start: tuple[float, ...] = (0.0, 0.0)
+    """Where the first glimpse of an episode looks, (x, y) in (-1, 1) (0: the centre)."""
 
     def __post_init__(self) -> None:
         if self.name not in NETS:
@@ -89,6 +91,9 @@ class NetSpec:
             raise ConfigError("rnn_hidden, glimpse_patch and glimpse_scales must be positive")
         if not self.glimpse_loc_std > 0:
             raise ConfigError(f"glimpse_loc_std must be > 0, got {self.glimpse_loc_std}")
+        start = tuple(self.glimpse_start)
+        if len(start) != 2 or not all(-1.0 < float(v) < 1.0 for v in start):
+            raise ConfigError(f"glimpse_start must be [x, y] inside (-1, 1), got {list(start)}")
 
     @property
     def recurrent(self) -> bool:
@@ -206,6 +211,7 @@ def build_recurrent(spec: NetSpec, obs_shape: Sequence[int]) -> tuple[nn.Module,
             glimpse_dim=spec.hidden[-1],
             hidden=spec.rnn_hidden,
             loc_std=spec.glimpse_loc_std,
+            start=spec.glimpse_start,
         )
         return nn.Identity(), core
     raise ValueError(f"net={spec.name} is feed-forward; use build_encoder")
