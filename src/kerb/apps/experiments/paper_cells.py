@@ -322,14 +322,17 @@ def _tuned_job(
     profile: bool = False,
 ) -> JobSpec:
     """The tuned default of (``algo``, ``env_id``) as a job: what ``kerb train --algo ALGO
-    --env ENV_ID`` trains (with ``agent_changes`` on top); at the quick tier with a tiny
-    budget (a smoke test)."""
+    --env ENV_ID`` trains (with ``agent_changes`` on top, a nested mapping key by key); at the
+    quick tier with a tiny budget (a smoke test)."""
     tuned = defaults.tuned(algo, env_id)
     if tuned is None:
         raise ConfigError(f"no tuned default of {algo} on {env_id}")
     steps = tuned.steps
     train = dict(tuned.train)
-    agent = {**tuned.agent, **(agent_changes or {})}
+    agent = dict(tuned.agent)
+    for key, value in (agent_changes or {}).items():
+        nested = isinstance(value, dict) and isinstance(agent.get(key), dict)
+        agent[key] = {**agent[key], **value} if nested else value
     if tier == "quick":
         train.update(eval_every=0, keep_best=False)
         if algo in ("dagger", "bc"):
