@@ -263,6 +263,8 @@ class GlimpseCore(nn.Module):
         self.location = nn.Linear(self.hidden, 2)
         self.baseline = nn.Linear(self.hidden, 1)
         self.register_buffer("start", torch.tensor([float(v) for v in start]), persistent=False)
+        self._offset = any(float(v) != 0.0 for v in start)
+        """Whether the state's location is an offset from a start other than the centre."""
         with torch.no_grad():
             self.location.bias.copy_(torch.atanh(self.start))
 
@@ -341,7 +343,7 @@ class GlimpseCore(nn.Module):
         for t in range(steps):
             state = reset_where(state, None if starts is None else starts[t])
             h, c, offset = state.split([self.hidden, self.hidden, 2], dim=-1)
-            loc = offset.detach() + self.start
+            loc = offset.detach() + self.start if self._offset else offset.detach()
             patches = glimpse(images[t], loc, self.patch, self.scales, self._retina) * scale
             what = self.what(torch.relu(self.conv(patches)).flatten(1))
             g = torch.relu(what + self.where(loc))
@@ -355,7 +357,8 @@ class GlimpseCore(nn.Module):
             else:
                 sample = next_loc = mu.detach()
             log_prob = torch.distributions.Normal(mu, self.loc_std).log_prob(sample).sum(-1)
-            state = torch.cat([h, c, next_loc - self.start], dim=-1)
+            stored = next_loc - self.start if self._offset else next_loc
+            state = torch.cat([h, c, stored], dim=-1)
             outputs.append(h)
             for key, value in zip(
                 keys,
