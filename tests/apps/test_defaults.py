@@ -116,6 +116,6 @@ def test_the_paper_cells_take_their_full_budgets_from_the_table() -> None:
     assert jobs["ddac"].steps == defaults.steps("ddac", lane)
     assert jobs["dqn"].steps == defaults.steps("dqn", lane)
     assert jobs["drqn_flicker"].steps == defaults.steps("drqn", flicker)
-    assert jobs["cnn"].steps == defaults.steps("dqn", pixels)
+    assert jobs["cnn"].steps == defaults.steps("dagger", pixels)
     dagger = defaults.tuned("dagger", lane)
     assert jobs["dagger"].steps == dagger.agent["rounds"] * dagger.agent["round_steps"]
