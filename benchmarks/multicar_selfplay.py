@@ -18,7 +18,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from ppo_time_to_drive import eval_held_out, kerb_cli, write_result
+from ppo_time_to_drive import eval_held_out, kerb_cli, train_fields, write_result
 
 from kerb.apps import defaults
 from kerb.apps.protocol import held_out_tracks
@@ -41,11 +41,7 @@ def one_seed(seed: int, root: Path, algo: str) -> dict[str, Any]:
     return {
         "seed": seed,
         "command": f"kerb train --algo {algo} --env {ENV_ID} --out DIR --seed {seed}",
-        "wall_time_s": wall.wall_time_s,
-        "train_wall_time_s": summary["wall_time_s"],
-        "steps": summary["steps"],
-        "steps_per_s": summary["steps_per_s"],
-        "phases_s": summary["phases_s"],
+        **train_fields(summary, wall.wall_time_s),
         "eval": evals,
         "every_car_laps_both": all(e["cars_lapping"] == e["cars"] for e in evals.values()),
     }

@@ -19,7 +19,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from ppo_time_to_drive import EVAL_KEYS, eval_held_out, kerb_cli, write_result
+from ppo_time_to_drive import EVAL_KEYS, eval_held_out, kerb_cli, train_fields, write_result
 
 from kerb.apps.protocol import held_out_tracks
 from kerb.apps.provenance import Timer, finish, provenance, wait_for_quiet
@@ -40,11 +40,7 @@ def one_seed(seed: int, root: Path, overrides: list[str]) -> dict[str, Any]:
     return {
         "seed": seed,
         "command": " ".join(["kerb", *args[:5], "--out DIR", "--seed", str(seed), *overrides]),
-        "wall_time_s": wall.wall_time_s,
-        "train_wall_time_s": summary["wall_time_s"],
-        "steps": summary["steps"],
-        "steps_per_s": summary["steps_per_s"],
-        "phases_s": summary["phases_s"],
+        **train_fields(summary, wall.wall_time_s),
         "eval": evals,
         "drives_3_laps_both": drives,
         "meets_target": drives and summary["wall_time_s"] <= TARGET_TRAIN_S,

@@ -79,6 +79,18 @@ EVAL_KEYS = (
 )
 
 
+def train_fields(summary: dict[str, Any], wall_time_s: float) -> dict[str, Any]:
+    """What a seed's record keeps of ``kerb train --json``'s summary: the wall time around the
+    command and inside training, steps, steps/s and the time per phase."""
+    return {
+        "wall_time_s": wall_time_s,
+        "train_wall_time_s": summary["wall_time_s"],
+        "steps": summary["steps"],
+        "steps_per_s": summary["steps_per_s"],
+        "phases_s": summary["phases_s"],
+    }
+
+
 def one_seed(env_id: str, seed: int, root: Path, overrides: list[str]) -> dict[str, Any]:
     out = root / f"seed{seed}"
     args = ["--algo", "ppo", "--env", env_id, "--out", str(out), "--seed", str(seed)]
@@ -93,11 +105,7 @@ def one_seed(env_id: str, seed: int, root: Path, overrides: list[str]) -> dict[s
         "command": " ".join(
             ["kerb train --algo ppo --env", env_id, "--out DIR --seed", str(seed), *overrides]
         ),
-        "wall_time_s": wall.wall_time_s,
-        "train_wall_time_s": summary["wall_time_s"],
-        "steps": summary["steps"],
-        "steps_per_s": summary["steps_per_s"],
-        "phases_s": summary["phases_s"],
+        **train_fields(summary, wall.wall_time_s),
         "final_eval": summary["final_eval"],
         "eval": evals,
         "drives_3_laps_both": drives,
