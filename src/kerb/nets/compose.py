@@ -254,8 +254,7 @@ class RecurrentQNetwork(_RecurrentStack):
     def step_from(self, obs: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
         """Q-values (N, num_actions) of single observations (N, ...) each read from its own
         state (N, state_size), with no episode start in between."""
-        starts = torch.zeros(1, obs.shape[0], dtype=torch.bool, device=obs.device)
-        q, _, _ = self.forward(obs.unsqueeze(0), states, starts)
+        q, _, _ = self.forward(obs.unsqueeze(0), states, None)
         return q[0]
 
 
@@ -296,8 +295,7 @@ class RecurrentActor(_RecurrentStack):
     def step_from(self, obs: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
         """Actions (N, A) of single observations (N, ...) each read from its own state (N, S),
         with no episode start in between."""
-        starts = torch.zeros(1, obs.shape[0], dtype=torch.bool, device=obs.device)
-        actions, _, _ = self.forward(obs.unsqueeze(0), states, starts)
+        actions, _, _ = self.forward(obs.unsqueeze(0), states, None)
         return actions[0]
 
 
@@ -335,8 +333,7 @@ class RecurrentCritic(_RecurrentStack):
     ) -> torch.Tensor:
         """Q (N,) of single observations (N, ...) and actions (N, A), each observation read
         from its own state (N, S) with no episode start in between."""
-        starts = torch.zeros(1, obs.shape[0], dtype=torch.bool, device=obs.device)
-        q, _, _ = self.forward(obs.unsqueeze(0), actions.unsqueeze(0), states, starts)
+        q, _, _ = self.forward(obs.unsqueeze(0), actions.unsqueeze(0), states, None)
         return q[0]
 
 
