@@ -15,7 +15,7 @@ import pytest
 import yaml
 
 from kerb.apps.cli import main
-from kerb.train.config import read_run_config
+from kerb.train.config import CONFIG_FORMAT, read_run_config
 
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures" / "runs_kerb_0.1.0"
 
@@ -49,4 +49,4 @@ def test_an_old_run_evaluates_and_resumes(capsys, old_run: Path) -> None:
     summary = json.loads(capsys.readouterr().out)
     assert code == 0 and summary["resumed_from"] == 400 and summary["steps"] == 800
     doc = yaml.safe_load((old_run / "config.yaml").read_text())
-    assert doc["config_format"] == 2 and doc["train"]["steps"] == 800
+    assert doc["config_format"] == CONFIG_FORMAT and doc["train"]["steps"] == 800

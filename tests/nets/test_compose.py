@@ -16,6 +16,7 @@ from kerb.nets.compose import (
     build_actor,
     build_critic,
     build_q_network,
+    build_recurrent,
 )
 from kerb.nets.mlp import Actor, Critic, QNetwork
 
@@ -63,3 +64,25 @@ def test_a_layout_is_never_guessed_from_the_vector_length() -> None:
         build_q_network(NetSpec(name="fusion", hidden=(8,)), (29,), 5)
     with pytest.raises(ConfigError, match=r"obs_keys='paper' give \d+ values, the env 29"):
         build_q_network(NetSpec(name="fusion", hidden=(8,), obs_keys="paper"), (29,), 5)
+
+
+def test_the_image_attention_map_carries_each_positions_coordinates() -> None:
+    """With ``attention_coords`` the last two channels of position (row r, column c) of the
+    H' x W' map are (x, y) = (-1 + 2c / (W' - 1), -1 + 2r / (H' - 1)), so the attended context
+    holds the attention-weighted mean position; without, the map is the CNN's alone."""
+    torch.manual_seed(0)
+    images = torch.randint(0, 256, (1, 2, 64, 64, 3), dtype=torch.uint8)
+    encoder, core = build_recurrent(NetSpec(name="soft_attention", hidden=(8,)), (64, 64, 3))
+    maps = encoder(images)  # (T, B, C + 2, N): a 4 x 4 map of 64 x 64 images
+    assert maps.shape == (1, 2, 34, 16) and core.channels == 34
+    xy = maps[0, 0, -2:].reshape(2, 4, 4)
+    steps = torch.tensor([-1.0, -1.0 / 3.0, 1.0 / 3.0, 1.0])
+    assert torch.allclose(xy[0], steps.expand(4, 4)) and torch.allclose(
+        xy[1], steps[:, None].expand(4, 4)
+    )
+    context, weights = core.attention(maps[0], torch.zeros(2, core.hidden))
+    assert torch.allclose(context[:, -2:], weights @ maps[0, 0, -2:].T, atol=1e-6)
+    plain, _ = build_recurrent(
+        NetSpec(name="soft_attention", hidden=(8,), attention_coords=False), (64, 64, 3)
+    )
+    assert plain(images).shape == (1, 2, 32, 16)

@@ -187,3 +187,16 @@ def test_an_old_config_gets_the_layout_its_weights_were_built_with(tmp_path) -> 
     )
     run = read_run_config(tmp_path)
     assert run.agent.net == "soft_attention" and run.agent.obs_keys == "default"
+
+
+def test_a_format_2_soft_attention_keeps_its_map_without_coordinates(tmp_path) -> None:
+    """Format 2 had no coordinate channels on the attention map: such a run is read with
+    ``attention_coords: false`` (its weights have that width), a new one gets them."""
+    text = (
+        "kerb_version: 0.2.0\nconfig_format: {fmt}\ntrain:\n  algo: darqn\n  env_id: "
+        "kerb/LaneKeepingPixels-v0\n  env_kwargs:\n    track: oval\nagent:\n  net: soft_attention\n"
+    )
+    (tmp_path / "config.yaml").write_text(text.format(fmt=2))
+    assert read_run_config(tmp_path).agent.attention_coords is False
+    (tmp_path / "config.yaml").write_text(text.format(fmt=3))
+    assert read_run_config(tmp_path).agent.attention_coords is True

@@ -101,6 +101,9 @@ class DAggerConfig:
     glimpse_start: tuple[float, ...] = (0.0, 0.0)
     """Where the first glimpse of an episode looks, (x, y) in (-1, 1) (``net=glimpse``; on
     the pixel env's ego view, (0, 0.6) is the ego car with the speed bar below it)."""
+    attention_coords: bool = True
+    """``net=soft_attention`` on images: the attended context carries the (x, y) of where the
+    attention looked (two coordinate channels on the feature map)."""
     seq: SequenceFit = SequenceFit()
     """A recurrent network's refit: window length, burn-in, and the glimpse locations'
     REINFORCE weight and discount (``seq.KEY=VALUE``)."""
@@ -150,7 +153,8 @@ class DAggerConfig:
                        obs_keys=self.obs_keys, rnn_hidden=self.rnn_hidden,
                        glimpse_patch=self.glimpse_patch, glimpse_scales=self.glimpse_scales,
                        glimpse_loc_std=self.glimpse_loc_std,
-                       glimpse_start=self.glimpse_start)  # fmt: skip
+                       glimpse_start=self.glimpse_start,
+                       attention_coords=self.attention_coords)  # fmt: skip
 
     @property
     def bc(self) -> BCConfig:

@@ -106,6 +106,9 @@ class OffPolicyConfig:
     (``net=glimpse``)."""
     glimpse_start: tuple[float, ...] = (0.0, 0.0)
     """Where the first glimpse of an episode looks, (x, y) in (-1, 1) (``net=glimpse``)."""
+    attention_coords: bool = True
+    """``net=soft_attention`` on images: the attended context carries the (x, y) of where the
+    attention looked (two coordinate channels on the feature map)."""
 
     @classmethod
     def implied(cls, values: Mapping[str, Any]) -> dict[str, tuple[Any, str]]:
@@ -160,6 +163,7 @@ class OffPolicyConfig:
             glimpse_scales=self.glimpse_scales,
             glimpse_loc_std=self.glimpse_loc_std,
             glimpse_start=self.glimpse_start,
+            attention_coords=self.attention_coords,
         )
 
 

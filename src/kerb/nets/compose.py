@@ -81,6 +81,10 @@ class NetSpec:
     """Standard deviation of the location policy (in image half-widths)."""
     glimpse_start: tuple[float, ...] = (0.0, 0.0)
     """Where the first glimpse of an episode looks, (x, y) in (-1, 1) (0: the centre)."""
+    attention_coords: bool = True
+    """``soft_attention`` on images: give every feature vector of the map its (x, y) position
+    in [-1, 1] as two more channels, so the attended context says where it looked (the
+    weighted sum over positions otherwise keeps only what)."""
 
     def __post_init__(self) -> None:
         if self.name not in NETS:
@@ -136,17 +140,24 @@ class _ImageFeatures(nn.Module):
 
 
 class _ImageMap(nn.Module):
-    """The CNN feature map (B, C', H' * W') of images (B, H, W, C)."""
+    """The CNN feature map (B, C', H' * W') of images (B, H, W, C); with ``coords`` every
+    position also holds its (x, y) in [-1, 1] (two more channels, x the column)."""
 
-    def __init__(self, image_shape: Sequence[int], activation: str) -> None:
+    def __init__(self, image_shape: Sequence[int], activation: str, coords: bool = False) -> None:
         super().__init__()
         self.cnn = ImageCNN(image_shape, activation=activation)
         c, h, w = self.cnn.map_shape
-        self.channels, self.positions = c, h * w
-        self.out_dim = c * h * w
+        self.coords = bool(coords)
+        self.channels, self.positions = c + (2 if self.coords else 0), h * w
+        self.out_dim = self.channels * h * w
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w), indexing="ij")
+        self.register_buffer("grid", torch.stack([xs, ys]).reshape(1, 2, h * w), persistent=False)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.cnn.feature_map(obs).flatten(2)
+        maps = self.cnn.feature_map(obs).flatten(2)
+        if not self.coords:
+            return maps
+        return torch.cat([maps, self.grid.expand(maps.shape[0], -1, -1)], dim=1)
 
 
 class _GroupTokens(nn.Module):
@@ -196,7 +207,9 @@ def build_recurrent(spec: NetSpec, obs_shape: Sequence[int]) -> tuple[nn.Module,
         return SequenceEncoder(enc), RecurrentCore(enc.out_dim, spec.rnn_hidden, spec.name)
     if spec.name == "soft_attention":
         if is_image(shape):
-            mapper: _ImageMap | _GroupTokens = _ImageMap(shape, spec.activation)
+            mapper: _ImageMap | _GroupTokens = _ImageMap(
+                shape, spec.activation, spec.attention_coords
+            )
         else:
             mapper = _GroupTokens(_fusion(spec, shape[0]))
         core = SoftAttentionCore(mapper.channels, mapper.positions, spec.rnn_hidden)

@@ -55,9 +55,10 @@ __all__ = [
 
 CONFIG_FILE = "config.yaml"
 ENV_PREFIX = "env."
-CONFIG_FORMAT = 2
+CONFIG_FORMAT = 3
 """Layout of ``config.yaml``: 2 holds the agent's whole typed config (``agent``); files
-without ``config_format`` (kerb 0.1.0) held its overrides as strings beside it."""
+without ``config_format`` (kerb 0.1.0) held its overrides as strings beside it; 3 adds
+``attention_coords`` (networks of format 2 had no coordinate channels)."""
 
 
 @dataclass(frozen=True)
@@ -390,6 +391,17 @@ def _migrate_format_1(algo: str, agent: dict[str, Any], cfg: TrainConfig) -> dic
     return agent
 
 
+def _migrate_format_2(algo: str, agent: dict[str, Any]) -> dict[str, Any]:
+    """The agent section of a format-2 ``config.yaml`` in today's layout: its soft attention
+    had no coordinate channels (``attention_coords: false``, where the agent has the key)."""
+    import dataclasses
+
+    fields = {f.name for f in dataclasses.fields(agent_config_class(algo))}
+    if "attention_coords" in fields:
+        agent.setdefault("attention_coords", False)
+    return agent
+
+
 def read_run_config(run_dir: str | Path) -> RunConfig:
     """Read ``config.yaml`` of a run directory (FileNotFoundError / ConfigError if unusable:
     the message names the file, and the kerb version that wrote it when that version's
@@ -423,8 +435,10 @@ def read_run_config(run_dir: str | Path) -> RunConfig:
         raise ConfigError(f"{path}: agent must be a mapping")
     try:
         cfg = make_train_config(algo, env_id, raw, env_raw)
-        if layout < CONFIG_FORMAT:
+        if layout < 2:
             agent_raw = _migrate_format_1(algo, dict(agent_raw), cfg)
+        if layout < 3:
+            agent_raw = _migrate_format_2(algo, dict(agent_raw))
         agent = validate(agent_config_class(algo), agent_raw, algo)
     except ConfigError as err:
         written = f" (written by kerb {version})" if layout < CONFIG_FORMAT else ""
