@@ -55,7 +55,7 @@ def test_the_demo_and_the_protocol_read_the_table() -> None:
     run = demo_run_config()
     tuned = defaults.tuned("ppo", "kerb/LaneKeeping-v0")
     assert run.train.algo == "ppo"
-    assert run.train.steps == tuned.steps == 12_000_000
+    assert run.train.steps == tuned.steps == 16_000_000
     assert run.train.time_limit_s == pytest.approx(540.0 / 3)  # 3 seeds share 9 minutes
     assert defaults.tuned("ddac", "kerb/LaneKeeping-v0").env == TRAINING_ENV
 

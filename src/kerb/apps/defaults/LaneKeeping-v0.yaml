@@ -26,10 +26,9 @@ algos:
     # layout) found a configuration scoring 87.0 there against this one's 68.6, but on the
     # held-out tracks it lapped both with 4 of 5 seeds, this one with 5 of 5
     # (benchmarks/results/ppo_time_to_drive_LaneKeeping-v0_tuned-trial13_seeds0-4.json): kept.
-    # Since then: 16 M steps, cars starting at up to 100 km/h (from standstill, seeds 3 and 4
-    # learnt to crawl: 38-66 km/h), and an 88 km/h limit in training, because the
-    # deterministic policy drives faster than the noisy one it was trained as (at 90, seed 4
-    # averaged 92.3 km/h on g-track-1).
+    # 16 M steps instead of 12 M: 3 of 5 seeds at >= 80 km/h on both held-out tracks instead
+    # of 2. Tried and not kept: cars starting at up to 100 km/h with an 88 km/h training limit
+    # (ppo_time_to_drive_LaneKeeping-v0_init100-limit88_seeds0-4.json: 3 of 5, one off the road).
     steps: 16000000
     train:
       num_envs: 4096
@@ -42,8 +41,7 @@ algos:
       track: random
       new_track_every: 1000
       pedal: true
-      speed_limit_kmh: 88.0
-      initial_speed_kmh: 100.0
+      speed_limit_kmh: 90.0
       reward_weights: {speed_limit: 3.0}
     agent:
       hidden: [32, 32]
