@@ -4,8 +4,9 @@ Every robot driver that drives ``--car`` (Debian's TORCS: berniw 1 and 2, bt 1 a
 car1-stock1, the SCR car) runs ``--repeats`` time trials alone on each track (``--laps`` laps
 from a standing start, headless ``torcs -r``: TORCS's simulation at 500 Hz, as fast as the CPU
 goes). A trial's flying lap is its fastest lap after the first; its damage is TORCS's at the
-end. TORCS's robots draw random numbers, so repeats differ: the file keeps every trial and per
-robot the mean, standard deviation and best of the flying laps. Writes
+end. Repeats show whether TORCS and its robots give the same lap every time (the race length
+changes a robot's fuel load, so a trial's laps are part of its setting): the file keeps every
+trial and per robot the mean, standard deviation and best of the flying laps. Writes
 ``benchmarks/results/torcs_robot_laps.json``.
 
 Run: ``.venv/bin/python benchmarks/torcs_robot_laps.py [--tracks g-track-1,aalborg,...]
@@ -41,9 +42,13 @@ def torcs_package_version() -> str | None:
 
 
 def trial_record(row: dict[str, Any]) -> dict[str, Any]:
-    """One time trial: TORCS's result row and its flying lap (the fastest after the first)."""
+    """One time trial: TORCS's result row and its flying lap, TORCS's best lap (to the
+    millisecond) once it is not the first lap from the standing start (the leader lines give
+    the laps to 10 ms: the best of the later ones must match it)."""
     laps = row["lap_times_s"] or []
-    flying = min(laps[1:]) if len(laps) > 1 else None
+    flying = None
+    if len(laps) > 1 and abs(min(laps[1:]) - row["best_lap_s"]) <= 0.02:
+        flying = row["best_lap_s"]
     return {**row, "flying_lap_s": flying}
 
 
