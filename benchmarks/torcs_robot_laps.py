@@ -42,14 +42,17 @@ def torcs_package_version() -> str | None:
 
 
 def trial_record(row: dict[str, Any]) -> dict[str, Any]:
-    """One time trial: TORCS's result row and its flying lap, TORCS's best lap (to the
-    millisecond) once it is not the first lap from the standing start (the leader lines give
-    the laps to 10 ms: the best of the later ones must match it)."""
+    """One time trial: TORCS's result row and its flying lap, the fastest lap after the first
+    (from the standing start): TORCS's best lap to the millisecond where it kept one and the
+    leader lines (10 ms) agree, else the leader lines' (``flying_lap_from`` says which)."""
     laps = row["lap_times_s"] or []
-    flying = None
-    if len(laps) > 1 and abs(min(laps[1:]) - row["best_lap_s"]) <= 0.02:
-        flying = row["best_lap_s"]
-    return {**row, "flying_lap_s": flying}
+    flying, source = None, None
+    if len(laps) > 1:
+        flying, source = min(laps[1:]), "leader lines"
+        best = row["best_lap_s"]
+        if best is not None and abs(flying - best) <= 0.02:
+            flying, source = best, "best lap"
+    return {**row, "flying_lap_s": flying, "flying_lap_from": source}
 
 
 def summary(trials: list[dict[str, Any]]) -> dict[str, Any]:

@@ -32,7 +32,7 @@ RESULTS = b"""<?xml version="1.0" encoding="UTF-8"?>
           <section name="2">
             <attstr name="name" val="bt 1"/><attstr name="car" val="car1-stock1"/>
             <attnum name="laps" val="3"/><attnum name="time" val="137.5"/>
-            <attnum name="best lap time" val="44.25"/><attnum name="top speed" val="68.5"/>
+            <attnum name="best lap time" val="0"/><attnum name="top speed" val="68.5"/>
             <attnum name="dammages" val="0"/><attstr name="module" val="bt"/>
             <attnum name="idx" val="0"/>
           </section>
@@ -70,6 +70,7 @@ def test_the_result_table_is_read_in_finishing_order(tmp_path: Path) -> None:
     assert first["best_lap_s"] == 43.044 and first["time_s"] == 134.83 and first["laps"] == 3
     assert first["top_speed_kmh"] == 252.0 and first["damage"] == 2  # 70 m/s
     assert (second["module"], second["idx"], second["car"]) == ("bt", 0, STOCK_CAR)
+    assert second["best_lap_s"] is None  # TORCS writes 0 when it kept no best lap
 
 
 def test_lap_times_are_the_differences_of_the_leader_lines() -> None:

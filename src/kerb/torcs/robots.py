@@ -162,7 +162,8 @@ def leader_lap_times(log: str) -> list[float]:
 def parse_results(path: Path) -> list[dict[str, Any]]:
     """TORCS's result table of a race (``results-*.xml``): one entry per car in finishing order
     with ``driver``, ``module``, ``idx``, ``car``, ``position``, ``laps``, ``time_s``,
-    ``best_lap_s``, ``top_speed_kmh`` and ``damage``."""
+    ``best_lap_s`` (None where TORCS kept none: it writes 0, as for bt after laps with damage),
+    ``top_speed_kmh`` and ``damage``."""
     ranks = [s for s in _parse(path).iter("section") if s.get("name") == "Rank"]
     if not ranks:
         raise TorcsError(f"{path} holds no result table (no Rank section)")
@@ -182,7 +183,7 @@ def parse_results(path: Path) -> list[dict[str, Any]]:
                 "position": int(key),
                 "laps": int(num("laps")),
                 "time_s": num("time"),
-                "best_lap_s": num("best lap time"),
+                "best_lap_s": num("best lap time") if num("best lap time") > 0 else None,
                 "top_speed_kmh": round(num("top speed") * 3.6, 2),
                 "damage": int(num("dammages")),
             }
