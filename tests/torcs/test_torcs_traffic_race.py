@@ -38,3 +38,22 @@ def test_the_learnt_driver_passes_two_slower_cars_on_a_lap_of_g_track_1_without_
         assert car["mean_speed_kmh"] < car["speed_limit_kmh"] <= 72.0
     assert learnt["mean_speed_kmh"] > max(c["mean_speed_kmh"] for c in others) + 10.0
     assert 3.0 < learnt["nearest_opponent_m"] < 50.0
+
+
+def test_a_torcs_robot_races_the_p_controller_and_is_timed_from_the_car_log(
+    port_base: int,
+) -> None:
+    """berniw starts in front of kerb's car (the P-controller without --policy): the bridge's
+    car log gives its laps, at racing speed (its flying laps of 2,058 m take about 43 s, the
+    P-controller's at 90 km/h about 87 s), its final position and its damage."""
+    cfg = TorcsRaceConfig(laps=1, opponents=("berniw",), port=port_base)
+    report = race_in_torcs(cfg)
+    kerb_car, robot = report["cars"]
+    assert report["end"] == "drove 1 lap(s)" and report["robots"] == ["berniw:1"], report
+    assert kerb_car["kerb_car"] and kerb_car["laps"] == 1 and kerb_car["error"] is None
+    assert robot["driver"] == "berniw 1" and robot["car"] == "car1-stock1"
+    assert robot["laps"] == 2 and len(robot["lap_times_s"]) == 2  # lapped kerb's car's lap
+    assert 40.0 < robot["lap_times_s"][1] < 50.0 < kerb_car["lap_times_s"][0]
+    assert robot["best_lap_s"] == min(robot["lap_times_s"])
+    assert (robot["position"], kerb_car["position"]) == (1, 2)
+    assert robot["damage"] == 0.0 and robot["off_track_s"] == 0.0

@@ -10,7 +10,16 @@ import pytest
 
 from kerb.apps.cli.main import main
 from kerb.sim.scr_fields import COL, N_SENSORS, SLICES
-from kerb.train.torcs_race import CarLog, TorcsRaceConfig, opponent_limits_kmh, parse_opponents
+from kerb.torcs.bridge import write_race_xml
+from kerb.torcs.robots import STOCK_CAR, Robot
+from kerb.train.torcs_race import (
+    CarLog,
+    TorcsRaceConfig,
+    field_robots,
+    opponent_limits_kmh,
+    parse_opponents,
+    robot_summary,
+)
 
 FIXTURE = Path(__file__).resolve().parents[1] / "torcs" / "data" / "traffic_driver"
 
@@ -74,6 +83,64 @@ def test_opponents_are_names_with_counts() -> None:
     assert parse_opponents("pcontroller:2") == ("pcontroller", "pcontroller")
     assert parse_opponents("pcontroller, pcontroller:0,pcontroller") == ("pcontroller",) * 2
     assert parse_opponents("") == ()
+    assert parse_opponents("berniw:2,pcontroller") == ("berniw", "berniw", "pcontroller")
+
+
+ROBOTS = [
+    Robot("berniw", 3, "berniw 3", "car1-trb1"),
+    Robot("berniw", 1, "berniw 1", STOCK_CAR),
+    Robot("berniw", 2, "berniw 2", STOCK_CAR),
+    Robot("inferno", 1, "Inferno 1", "car1-ow1"),
+]
+
+
+def test_robots_are_fielded_in_the_scr_car_first() -> None:
+    assert [r.name for r in field_robots(["berniw", "inferno", "berniw"], ROBOTS)] == [
+        "berniw 1",
+        "berniw 2",
+        "Inferno 1",
+    ]
+    assert [r.idx for r in field_robots(["berniw"] * 3, ROBOTS)] == [1, 2, 3]
+    with pytest.raises(ValueError, match=r"robot berniw has 3 driver\(s\), 4 asked"):
+        field_robots(["berniw"] * 4, ROBOTS)
+    with pytest.raises(ValueError, match=r"unknown opponent 'bt': .* \(berniw, inferno\)"):
+        field_robots(["bt"], ROBOTS)
+
+
+def test_a_robots_entry_comes_from_the_car_log() -> None:
+    def rec(event: str, laps: int, lap_s: float, pos: int, damage: int) -> dict:
+        who = {"driver": "berniw 1", "module": "berniw", "off_track_s": 0.4}
+        return {**who, "event": event, "laps": laps, "last_lap_s": lap_s, "position": pos,
+                "damage": damage}  # fmt: skip
+
+    other = {**rec("lap", 1, 99.0, 3, 0), "driver": "kerb_scr 0", "module": "kerb_scr"}
+    log = [
+        rec("lap", 1, 48.81, 2, 0),
+        other,
+        rec("lap", 2, 43.48, 1, 5),
+        rec("end", 2, 43.48, 1, 7),
+    ]
+    out = robot_summary(ROBOTS[1], log)
+    assert out["lap_times_s"] == [48.81, 43.48] and out["best_lap_s"] == 43.48
+    assert (out["laps"], out["position"], out["damage"], out["off_track_s"]) == (2, 1, 7.0, 0.4)
+    assert (out["robot"], out["car"]) == ("berniw:1", STOCK_CAR)
+    none = robot_summary(ROBOTS[2], log)
+    assert (none["laps"], none["position"], none["best_lap_s"]) == (0, None, None)
+
+
+def test_robots_start_in_front_of_the_scr_cars(tmp_path: Path) -> None:
+    path = write_race_xml(tmp_path / "race.xml", "g-track-1", "road", cars=2, races=1,
+                          robots=[("berniw", 1), ("bt", 0)])  # fmt: skip
+    text = path.read_text()
+    order = [
+        '<section name="1"><attnum name="idx" val="1"/><attstr name="module" val="berniw"/>',
+        '<section name="2"><attnum name="idx" val="0"/><attstr name="module" val="bt"/>',
+        '<section name="3"><attnum name="idx" val="0"/><attstr name="module" val="kerb_scr"/>',
+        '<section name="4"><attnum name="idx" val="1"/><attstr name="module" val="kerb_scr"/>',
+    ]
+    assert [text.index(o) for o in order] == sorted(text.index(o) for o in order)
+    with pytest.raises(ValueError, match="at most 10 cars in all, got 2 \\+ 9 robots"):
+        write_race_xml(tmp_path / "r.xml", "g-track-1", "road", cars=2, robots=[("bt", 0)] * 9)
 
 
 @pytest.mark.parametrize(
@@ -81,7 +148,7 @@ def test_opponents_are_names_with_counts() -> None:
     [
         ({"laps": 0}, "laps must be >= 1"),
         ({"opponents": ("pcontroller",) * 10}, "at most 9 opponents"),
-        ({"opponents": ("berniw",)}, "unknown opponent"),
+        ({"opponents": ("Berniw!",)}, "bad opponent"),
         ({"opponent_speed_share": (0.8, 0.6)}, "opponent_speed_share"),
         ({"wall_limit_s": 0.0}, "wall_limit_s"),
     ],
@@ -95,7 +162,7 @@ def test_bad_race_settings_are_named(kwargs: dict, match: str) -> None:
     ("args", "match"),
     [
         (["--opponents", "pcontroller:12"], "at most 9 opponents"),
-        (["--opponents", "inferno"], "unknown opponent 'inferno'"),
+        (["--opponents", "no such"], "bad opponent 'no such'"),
         (["--opponents", "pcontroller:x"], "bad opponent count"),
         (["--opponent-speed", "0.9", "0.5"], "opponent_speed_share"),
     ],

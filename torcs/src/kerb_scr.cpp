@@ -14,7 +14,9 @@
  *   KERB_SCR_RACES (races in the race file, 1), KERB_SCR_IDLE_EXIT_S (0: never; N: quit TORCS
  *   after N s without a client datagram), KERB_SCR_STALL_WARN_S (5: say on stderr, at most once
  *   per N s, that a car has had no usable answer for N s; 0: never), KERB_SCR_VERBOSE (0),
- *   KERB_SCR_DIE_WITH_PARENT (0; 1: TORCS is killed when its launcher dies, see die_with_launcher).
+ *   KERB_SCR_DIE_WITH_PARENT (0; 1: TORCS is killed when its launcher dies, see die_with_launcher),
+ *   KERB_SCR_CARLOG (empty: off; a path: one JSON line per lap any car of the race completes, and
+ *   one per car when the race ends, see log_cars: how kerb times TORCS's own robots).
  *
  * The module is linked with -z nodelete: TORCS unloads robot modules after every race, and
  * keeping this one resident keeps its sockets (and datagrams queued in them) across restarts.
@@ -63,6 +65,7 @@ struct Config {
     double idle_exit_s; /* <= 0: never */
     double stall_warn_s; /* <= 0: never */
     int verbose;
+    char carlog[1024];  /* empty: no car log */
 };
 
 struct Bot {
@@ -96,6 +99,17 @@ bool g_bots_init = false;
 int g_race_no = 0;              /* races started since TORCS started */
 bool g_race_active = false;
 bool g_restart_requested = false;
+
+/* The car log (KERB_SCR_CARLOG): every car of the race, robots included, as TORCS sees it. */
+const int MAX_LOGGED_CARS = 64;
+struct LoggedCar {
+    int laps;           /* TORCS's lap counter when last seen */
+    long off_steps;     /* robot steps (0.02 s) with the car's centre beyond the road's edge */
+};
+LoggedCar g_logged[MAX_LOGGED_CARS];
+double g_logged_time = -1e30; /* simulated time of the last step logged */
+int g_logged_race = -1;       /* the race the log's state belongs to */
+bool g_logged_end = false;    /* this race's end lines were written */
 
 /* KERB_SCR_DIE_WITH_PARENT=1 (kerb's HeadlessRace sets it; TORCS launched by hand is left
  * alone): SIGKILL this process when its parent (the launcher script, which itself dies with kerb)
@@ -134,6 +148,68 @@ void load_config() {
     g_cfg.idle_exit_s = (v = getenv("KERB_SCR_IDLE_EXIT_S")) && *v ? atof(v) : 0.0;
     g_cfg.stall_warn_s = (v = getenv("KERB_SCR_STALL_WARN_S")) && *v ? atof(v) : 5.0;
     g_cfg.verbose = (v = getenv("KERB_SCR_VERBOSE")) && *v ? atoi(v) : 0;
+    snprintf(g_cfg.carlog, sizeof g_cfg.carlog, "%s", (v = getenv("KERB_SCR_CARLOG")) ? v : "");
+}
+
+/* One JSON line of car i: what TORCS's race state says of it (names are quoted with anything
+ * but letters, digits, space and -_. replaced, so the line is always valid JSON). */
+void write_car_line(FILE *f, const char *event, int race, double t, int i, tCarElt *c) {
+    char name[64], module[64];
+    const char *src[2] = {c->_name, c->_modName};
+    char *dst[2] = {name, module};
+    for (int k = 0; k < 2; k++) {
+        size_t n = 0;
+        for (const char *p = src[k]; *p && n + 1 < sizeof name; p++) {
+            char ch = *p;
+            bool ok = (ch >= 'a' && ch <= 'z') || (ch >= 'A' && ch <= 'Z') || (ch >= '0' && ch <= '9') ||
+                      ch == ' ' || ch == '-' || ch == '_' || ch == '.';
+            dst[k][n++] = ok ? ch : '_';
+        }
+        dst[k][n] = 0;
+    }
+    fprintf(f,
+            "{\"event\": \"%s\", \"race\": %d, \"time_s\": %.3f, \"car\": %d, \"driver\": \"%s\", "
+            "\"module\": \"%s\", \"laps\": %d, \"last_lap_s\": %.3f, \"best_lap_s\": %.3f, "
+            "\"damage\": %d, \"position\": %d, \"off_track_s\": %.2f}\n",
+            event, race, t, i, name, module, c->_laps > 0 ? c->_laps - 1 : 0, c->_lastLapTime,
+            c->_bestLapTime, c->_dammage, c->_pos, g_logged[i].off_steps * RCM_MAX_DT_ROBOTS);
+}
+
+/* Called at every robot step of the bridge's cars: once per simulated step, a line per lap
+ * completed by any car ("lap": TORCS's lap counter rose past 1; laps counts laps done) and
+ * the off-road time of every car; with end, a final line per car ("end"). */
+void log_cars(tSituation *s, bool end) {
+    if (!g_cfg.carlog[0]) return;
+    if (g_logged_race != g_race_no) {
+        memset(g_logged, 0, sizeof g_logged);
+        g_logged_race = g_race_no;
+        g_logged_time = -1e30;
+        g_logged_end = false;
+    }
+    if (end ? g_logged_end : s->currentTime <= g_logged_time) return;
+    FILE *f = fopen(g_cfg.carlog, "a");
+    if (!f) {
+        fprintf(stderr, "kerb_scr: cannot append to KERB_SCR_CARLOG %s: %s\n", g_cfg.carlog, strerror(errno));
+        g_cfg.carlog[0] = 0;
+        return;
+    }
+    int n = s->_ncars < MAX_LOGGED_CARS ? s->_ncars : MAX_LOGGED_CARS;
+    for (int i = 0; i < n; i++) {
+        tCarElt *c = s->cars[i];
+        LoggedCar &l = g_logged[c->index < MAX_LOGGED_CARS ? c->index : i];
+        if (end) {
+            write_car_line(f, "end", g_race_no, s->currentTime, c->index, c);
+            continue;
+        }
+        if (c->_trkPos.seg && fabs(c->_trkPos.toMiddle) > c->_trkPos.seg->width / 2.0) l.off_steps++;
+        if (c->_laps > l.laps) {
+            if (c->_laps > 1) write_car_line(f, "lap", g_race_no, s->currentTime, c->index, c);
+            l.laps = c->_laps;
+        }
+    }
+    if (end) g_logged_end = true;
+    g_logged_time = s->currentTime;
+    fclose(f);
 }
 
 void init_bots() {
@@ -428,6 +504,7 @@ void rb_new_race(int index, tCarElt *car, tSituation * /*s*/) {
 }
 
 void rb_drive(int index, tCarElt *car, tSituation *s) {
+    log_cars(s, false);
     Bot &b = g_bots[index];
     if (b.done || !b.identified || g_restart_requested) {
         hold_car(car);
@@ -508,6 +585,7 @@ void rb_drive(int index, tCarElt *car, tSituation *s) {
     apply_actions(b, car);
     if (b.act.meta) {
         hold_car(car);
+        log_cars(s, true);
         end_race_on_request(s);
         return;
     }
@@ -521,7 +599,7 @@ void rb_drive(int index, tCarElt *car, tSituation *s) {
 
 int rb_pit_cmd(int /*index*/, tCarElt * /*car*/, tSituation * /*s*/) { return ROB_PIT_IM; }
 
-void rb_end_race(int /*index*/, tCarElt * /*car*/, tSituation * /*s*/) {}
+void rb_end_race(int /*index*/, tCarElt * /*car*/, tSituation *s) { log_cars(s, true); }
 
 void rb_shutdown(int index) {
     Bot &b = g_bots[index];

@@ -22,6 +22,7 @@ OpenGL, no keystrokes) and simulates as fast as the client answers.
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import shutil
 import signal
@@ -34,6 +35,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
+from typing import Any
 
 from kerb.errors import KerbError
 from kerb.procs import die_with_parent
@@ -56,6 +58,8 @@ _SYSTEM_INCLUDE = "/usr/local/include/torcs"
 """Where the robot API headers go as root (shared by every checkout of the machine)."""
 _PLIB_HEADER = "/usr/include/plib/sg.h"
 _READY_LINE = "listening on UDP"
+CAR_LOG = "cars.jsonl"
+"""The bridge's car log in a race's work folder (see :meth:`HeadlessRace.car_log`)."""
 """What the bridge prints once a car's socket is bound (its client's init then queues there)."""
 
 
@@ -295,11 +299,18 @@ def write_race_xml(
     cars: int = 1,
     races: int = DEFAULT_RACES,
     template: Path | None = None,
+    robots: Sequence[tuple[str, int]] = (),
 ) -> Path:
     """Write a race file: ``cars`` kerb_scr cars (indices 0..cars-1) on ``track`` for ``laps``
-    laps, the practice race listed ``races`` times (one per restart)."""
+    laps, the practice race listed ``races`` times (one per restart); ``robots`` (TORCS robot
+    module, index) start in front of them, in that order."""
     if not 1 <= cars <= MAX_CARS:
         raise ValueError(f"cars must be in 1..{MAX_CARS}, got {cars}")
+    if cars + len(robots) > MAX_CARS:
+        raise ValueError(f"at most {MAX_CARS} cars in all, got {cars} + {len(robots)} robots")
+    for module, idx in robots:
+        if not module.replace("_", "").isalnum() or idx < 0:
+            raise ValueError(f"bad robot {module!r} index {idx}")
     if laps < 1:
         raise ValueError(f"laps must be >= 1, got {laps}")
     if races < 1:
@@ -312,10 +323,11 @@ def write_race_xml(
         f'    <section name="{i}"><attstr name="name" val="Practice"/></section>'
         for i in range(1, races + 1)
     )
+    grid = [*robots, *((MODULE, i) for i in range(cars))]
     driver_list = "\n".join(
-        f'    <section name="{i + 1}"><attnum name="idx" val="{i}"/>'
-        f'<attstr name="module" val="{MODULE}"/></section>'
-        for i in range(cars)
+        f'    <section name="{k + 1}"><attnum name="idx" val="{idx}"/>'
+        f'<attstr name="module" val="{module}"/></section>'
+        for k, (module, idx) in enumerate(grid)
     )
     fields = {
         "@TRACK@": track,
@@ -324,7 +336,7 @@ def write_race_xml(
         "@RACES@": str(races),
         "@RACE_LIST@": race_list,
         "@DRIVER_LIST@": driver_list,
-        "@GRID_ROWS@": "1" if cars == 1 else "2",
+        "@GRID_ROWS@": "1" if len(grid) == 1 else "2",
         "@GRID_DISTANCE@": "100",
     }
     for key, value in fields.items():
@@ -386,6 +398,7 @@ class HeadlessRace:
         install: TorcsInstall | None = None,
         env: Mapping[str, str] | None = None,
         verbose: bool = False,
+        robots: Sequence[tuple[str, int]] = (),
     ) -> None:
         # Argument errors first, before anything looks for TORCS (start() does that).
         if not 1 <= port <= 65535 - MAX_CARS:
@@ -394,6 +407,8 @@ class HeadlessRace:
             raise ValueError(f"laps must be >= 1, got {laps}")
         if not 1 <= cars <= MAX_CARS:
             raise ValueError(f"cars must be in 1..{MAX_CARS}, got {cars}")
+        if cars + len(robots) > MAX_CARS:
+            raise ValueError(f"at most {MAX_CARS} cars in all, got {cars} + {len(robots)} robots")
         if races < 1:
             raise ValueError(f"races (restarts + 1) must be >= 1, got {races}")
         if timeout_ms is not None and timeout_ms < 0:
@@ -417,6 +432,7 @@ class HeadlessRace:
         self.stop_timeout_s = stop_timeout_s
         self.install = install
         self.verbose = verbose
+        self.robots = tuple((str(m), int(i)) for m, i in robots)
         self._extra_env = dict(env or {})
         self._workdir_arg = workdir
         self.workdir: Path | None = None
@@ -471,8 +487,9 @@ class HeadlessRace:
         home = self.workdir / "home"
         home.mkdir(exist_ok=True)
         race_xml = write_race_xml(
-            self.workdir / "race.xml", self.track, category, self.laps, self.cars, self.races
-        )
+            self.workdir / "race.xml", self.track, category, self.laps, self.cars, self.races,
+            robots=self.robots,
+        )  # fmt: skip
         env = dict(os.environ)
         env.update(
             {
@@ -485,6 +502,7 @@ class HeadlessRace:
                 "KERB_SCR_IDLE_EXIT_S": f"{self.idle_exit_s:g}",
                 "KERB_SCR_VERBOSE": "1" if self.verbose else "0",
                 "KERB_SCR_DIE_WITH_PARENT": "1",
+                "KERB_SCR_CARLOG": str(self.workdir / CAR_LOG),
             }
         )
         env.update(self._extra_env)
@@ -509,6 +527,20 @@ class HeadlessRace:
             self.stop()
             raise
         return self
+
+    def car_log(self) -> list[dict[str, Any]]:
+        """The bridge's car log so far (``KERB_SCR_CARLOG``): one record per lap any car of the
+        race completed (``event`` ``lap``) and one per car at a race's end (``end``), with
+        ``race``, ``time_s``, ``car``, ``driver``, ``module``, ``laps`` (done), ``last_lap_s``,
+        ``best_lap_s``, ``damage``, ``position`` and ``off_track_s``."""
+        path = None if self.workdir is None else self.workdir / CAR_LOG
+        if path is None or not path.is_file():
+            return []
+        out = []
+        for line in path.read_text().splitlines():
+            with contextlib.suppress(json.JSONDecodeError):
+                out.append(json.loads(line))
+        return out
 
     def _wait_ready(self) -> None:
         deadline = time.monotonic() + self.start_timeout_s

@@ -1,7 +1,11 @@
 """kerb's car among slower SCR cars in real TORCS (``kerb torcs race``).
 
-One headless TORCS race (:class:`kerb.torcs.bridge.HeadlessRace`) with one SCR car per
-opponent and kerb's car, which starts last on the grid. A trained run's policy (``--policy
+One headless TORCS race (:class:`kerb.torcs.bridge.HeadlessRace`) with kerb's car last on the
+grid, ahead of it one SCR car per ``pcontroller`` opponent and, at the front, TORCS's own robots
+named among the opponents (``berniw``, ``bt``, ``inferno``, ...: each module's drivers in the
+SCR car car1-stock1 first; ``berniw:2`` is two of them). The robots drive themselves inside
+TORCS; the bridge's car log (TORCS's own race state) gives their laps, lap times, damage,
+off-road time and final positions. A trained run's policy (``--policy
 DIR``) drives kerb's car through ``kerb/TorcsSCR-v0`` with the run's observations and action
 layout; without one, the P-controller demonstrator does, at the full limit. Each opponent
 (``pcontroller``) is the P-controller in its own thread, holding a lane a quarter of the road's
@@ -19,6 +23,8 @@ kerb's car also the closest opponent seen (the SCR opponents sensor) and overtak
 
 from __future__ import annotations
 
+import dataclasses
+import re
 import threading
 import time
 from collections.abc import Callable
@@ -34,6 +40,7 @@ from kerb.envs.scr_env import CLIENT_OPTIONS
 from kerb.errors import ConfigError
 from kerb.sim.scr_fields import COL, SLICES
 from kerb.torcs import bridge
+from kerb.torcs.robots import STOCK_CAR, Robot, installed_robots
 from kerb.train.config import env_spec_kwargs
 from kerb.train.evaluate import EVAL_STEPS_PER_LAP, check_observations, load_agent
 
@@ -47,7 +54,10 @@ IDLE_EXIT_S = 30.0
 
 
 OPPONENT_DRIVERS = ("pcontroller",)
-"""Opponents ``kerb torcs race`` can field: the P-controller as an SCR client in a lane."""
+"""SCR opponents ``kerb torcs race`` can field: the P-controller as an SCR client in a lane.
+Any other name is a TORCS robot module (:mod:`kerb.torcs.robots`), checked when the race
+starts against the installed robots."""
+_ROBOT_NAME = re.compile(r"[a-z][a-z0-9_]*")
 DT_S = 0.02
 """Simulated time per SCR step [s]."""
 
@@ -58,10 +68,9 @@ def parse_opponents(text: str) -> tuple[str, ...]:
     out: list[str] = []
     for item in filter(None, (part.strip() for part in text.split(","))):
         name, _, count = item.partition(":")
-        if name not in OPPONENT_DRIVERS:
+        if not _ROBOT_NAME.fullmatch(name):
             raise ValueError(
-                f"unknown opponent {name!r}; opponents: {', '.join(OPPONENT_DRIVERS)} "
-                "(TORCS's own robots are not fielded yet)"
+                f"bad opponent {name!r}: pcontroller or a TORCS robot module (berniw, bt, ...)"
             )
         try:
             k = int(count) if count else 1
@@ -99,9 +108,11 @@ class TorcsRaceConfig:
                 f"at most {bridge.MAX_CARS - 1} opponents (the bridge has {bridge.MAX_CARS} "
                 f"cars), got {len(self.opponents)}"
             )
-        bad = [o for o in self.opponents if o not in OPPONENT_DRIVERS]
+        bad = [o for o in self.opponents if not _ROBOT_NAME.fullmatch(o)]
         if bad:
-            raise ValueError(f"unknown opponent(s) {bad}; opponents: {', '.join(OPPONENT_DRIVERS)}")
+            raise ValueError(
+                f"bad opponent(s) {bad}: pcontroller or a TORCS robot module (berniw, bt, ...)"
+            )
         low, high = self.opponent_speed_share
         if not 0.0 < low <= high <= 1.5:
             raise ValueError(
@@ -287,6 +298,59 @@ def _pcontroller_driver(laps: int) -> tuple[Act, dict[str, Any], str, dict[str, 
     return act, options, "pcontroller", {"policy": None}
 
 
+def field_robots(names: list[str], robots: list[Robot]) -> list[Robot]:
+    """The robot drivers of ``names`` (a module named k times gets its first k drivers, those
+    in the SCR car first); ValueError naming what is installed."""
+    out: list[Robot] = []
+    for module in dict.fromkeys(names):
+        want = names.count(module)
+        mine = sorted((r for r in robots if r.module == module),
+                      key=lambda r: (r.car != STOCK_CAR, r.idx))  # fmt: skip
+        if not mine:
+            have = ", ".join(sorted({r.module for r in robots})) or "none"
+            raise ValueError(f"unknown opponent {module!r}: pcontroller or a TORCS robot ({have})")
+        if want > len(mine):
+            raise ValueError(f"robot {module} has {len(mine)} driver(s), {want} asked")
+        out += mine[:want]
+    return out
+
+
+def robot_summary(robot: Robot, log: list[dict[str, Any]]) -> dict[str, Any]:
+    """A robot's entry of the report from the bridge's car log (its lap records in order, its
+    end record if the race end was logged)."""
+    mine = [r for r in log if r["driver"] == robot.name and r["module"] == robot.module]
+    laps = [round(float(r["last_lap_s"]), 3) for r in mine if r["event"] == "lap"]
+    last = ([r for r in mine if r["event"] == "end"] or mine or [None])[-1]
+    return {
+        "driver": robot.name,
+        "robot": robot.spec,
+        "car": robot.car,
+        "position": None if last is None else int(last["position"]),
+        "laps": len(laps),
+        "lap_times_s": laps,
+        "best_lap_s": min(laps) if laps else None,
+        "off_track_s": None if last is None else float(last["off_track_s"]),
+        "damage": 0.0 if last is None else float(last["damage"]),
+        "contacts": None,
+        "mean_speed_kmh": None,
+        "race_pos_start": None,
+        "error": None,
+    }
+
+
+def wait_for_end_records(
+    race: bridge.HeadlessRace, wanted: bool, timeout_s: float = 5.0
+) -> list[dict[str, Any]]:
+    """The race's car log once the bridge wrote its end records (``wanted``: robots raced; at
+    most ``timeout_s`` of waiting, then what the log holds)."""
+    deadline = time.monotonic() + (timeout_s if wanted else 0.0)
+    while True:
+        log = race.car_log()
+        if any(r["event"] == "end" for r in log) or time.monotonic() >= deadline:
+            return log
+        time.sleep(0.05)
+
+
 def race_in_torcs(
     cfg: TorcsRaceConfig, run_dir: str | Path | None = None, checkpoint: str | int = "auto"
 ) -> dict[str, Any]:
@@ -299,13 +363,23 @@ def race_in_torcs(
         drive, options, name, about = _policy_driver(run_dir, checkpoint, cfg.laps)
     act = held_at_start(drive)
     limit = float(options.get("speed_limit_kmh") or DEFAULT_SPEED_LIMIT_KMH)
-    limits = opponent_limits_kmh(cfg, limit)
-    n = len(cfg.opponents)
+    scripted = [o for o in cfg.opponents if o in OPPONENT_DRIVERS]
+    robot_names = [o for o in cfg.opponents if o not in OPPONENT_DRIVERS]
+    robots = field_robots(robot_names, installed_robots()) if robot_names else []
+    limits = opponent_limits_kmh(dataclasses.replace(cfg, opponents=tuple(scripted)), limit)
+    n = len(scripted)
     ego = CarLog(name)
-    logs = [CarLog(driver) for driver in cfg.opponents]
+    logs = [CarLog(driver) for driver in scripted]
     race = bridge.HeadlessRace(
-        cfg.track, laps=cfg.laps + 1, port=cfg.port, cars=n + 1, races=1, idle_exit_s=IDLE_EXIT_S
+        cfg.track,
+        laps=cfg.laps + 1,
+        port=cfg.port,
+        cars=n + 1,
+        races=1,
+        idle_exit_s=IDLE_EXIT_S,
+        robots=[(r.module, r.idx) for r in robots],
     )
+    car_log: list[dict[str, Any]] = []
     stop = threading.Event()
     t0 = time.perf_counter()
     end = "race over"
@@ -348,14 +422,16 @@ def race_in_torcs(
             env.close()  # meta 1: TORCS restarts, and the opponents' clients see it
             for t in threads:
                 t.join(timeout=15.0)
+            car_log = wait_for_end_records(race, bool(robots))
     wall = time.perf_counter() - t0
     if ego.error:
         end = "error"
     cars_out = [ego.summary(), *(log.summary() for log in logs)]
-    for k, out in enumerate(cars_out):
-        out["kerb_car"] = k == 0
     for out, lim in zip(cars_out[1:], limits, strict=True):
         out["speed_limit_kmh"] = lim
+    cars_out += [robot_summary(r, car_log) for r in robots]
+    for k, out in enumerate(cars_out):
+        out["kerb_car"] = k == 0
     me = cars_out[0]
     me["nearest_opponent_m"] = (
         round(ego.nearest_opponent_m, 2) if np.isfinite(ego.nearest_opponent_m) else None
@@ -370,6 +446,7 @@ def race_in_torcs(
         "seed": cfg.seed,
         "ports": ports,
         "end": end,
+        "robots": [r.spec for r in robots],
         "every_car_undamaged": all(c["damage"] == 0.0 for c in cars_out),
         "laps_done_on_the_road": me["laps"] >= cfg.laps and me["off_track_steps"] == 0,
         "cars": cars_out,

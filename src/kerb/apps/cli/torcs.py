@@ -4,9 +4,9 @@
 * ``kerb torcs install``: build the bridge (fetching the headers if needed) and install it.
 * ``kerb torcs run --track g-track-1 [--port 3001] [--laps L]``: run TORCS headless with the
   bridge until the race ends or Ctrl-C; SCR clients connect to the printed port(s).
-* ``kerb torcs race [--policy DIR] [--opponents pcontroller:4] [--laps 3]``: a trained run's
-  policy (or the P-controller) races among slower SCR cars in real TORCS
-  (:mod:`kerb.train.torcs_race`).
+* ``kerb torcs race [--policy DIR] [--opponents pcontroller:4,berniw] [--laps 3]``: a trained
+  run's policy (or the P-controller) races among slower SCR cars and TORCS's own robots in real
+  TORCS (:mod:`kerb.train.torcs_race`).
 """
 
 from __future__ import annotations
@@ -210,6 +210,13 @@ def cmd_torcs_race(args: argparse.Namespace) -> int:
         f"{report['end']} in {report['wall_s']} s"
     )
     for car in report["cars"]:
+        if "robot" in car:
+            print(
+                f"  P{car['position']} {car['driver']} (TORCS robot {car['robot']}, {car['car']}): "
+                f"{car['laps']} lap(s) {car['lap_times_s']}, best {car['best_lap_s']} s, "
+                f"damage {car['damage']:g}, {car['off_track_s']} s off the road"
+            )
+            continue
         limit = f", limit {car['speed_limit_kmh']} km/h" if "speed_limit_kmh" in car else ""
         print(
             f"  P{car['position']} {car['driver']}{' (kerb car)' if car['kerb_car'] else ''}: "
@@ -277,7 +284,8 @@ def add_torcs_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
     race.add_argument(
         "--opponents",
         default="pcontroller:4",
-        help="drivers ahead on the grid, NAME or NAME:COUNT, comma-separated (pcontroller)",
+        help="drivers ahead on the grid, NAME or NAME:COUNT, comma-separated: pcontroller (an "
+        "SCR car in a lane) or a TORCS robot (berniw, bt, inferno, ...: at the front of the grid)",
     )
     race.add_argument(
         "--opponent-speed",
