@@ -8,11 +8,12 @@ In TORCS the car starts on the grid 100 m before the line (on g-track-1: inside 
 curve), held in neutral for 0.98 s; the benchmark waits for the start there (no throttle, full
 brake while ``curLapTime`` < 0, :func:`hold_until_start`).
 
-1. **Sim fidelity.** kerb's P-controller expert (``PController``, 90 km/h limit, rangefinders
-   at -90..90 every 10 degrees, kerb/TorcsSCR-v0's client-side rpm gearbox) drives 2 laps of
-   each track in real TORCS (``kerb/TorcsSCR-v0`` on the bridge) and in kerb's simulator (the
-   set-up of ``kerb.train.rollout.expert_drive``: from the start line, at rest; expert_drive's own
-   summary is kept as a cross-check). Lap 1 starts differently in the two, so the comparison
+1. **Sim fidelity.** kerb's P-controller expert (``PController``, limit ``--speed-limit``, 90
+   km/h by default, rangefinders at -90..90 every 10 degrees, kerb/TorcsSCR-v0's client-side rpm
+   gearbox) drives 2 laps of each track in real TORCS (``kerb/TorcsSCR-v0`` on the bridge) and in
+   kerb's simulator (the set-up of ``kerb.train.rollout.expert_drive``: from the start line, at
+   rest; expert_drive's own summary is kept as a cross-check). Lap 1 starts differently in the
+   two, so the comparison
    is lap 2, the flying lap: lap time, time-mean speedX, mean and max abs(trackPos), with the
    relative lap-time difference (TORCS - kerb) / TORCS. Both are cut into laps the same way,
    from the sensor rows after every step (a lap ends where ``curLapTime`` drops; its time is
@@ -270,7 +271,9 @@ def expert_in_torcs(track: str, laps: int, port: int) -> dict[str, Any]:
     the env's ``max_laps`` ends the episode rather than TORCS's end of race)."""
     expert = _expert()
     with _race(track, laps + 1, port) as race:
-        env = scr_env(race.ports[0], max_laps=laps, max_steps=60000, speed_limit_kmh=90.0)
+        env = scr_env(
+            race.ports[0], max_laps=laps, max_steps=60000, speed_limit_kmh=SPEED_LIMIT_KMH
+        )
         try:
             ep = _run_episode(
                 env, hold_until_start(lambda _o, e: expert.act(e.scr_sensors())), deadline_s=240.0
@@ -481,7 +484,7 @@ def throughput(steps: int, port: int, seconds: float) -> dict[str, Any]:
     from kerb.apps.bench import bench_single_env
 
     track = "g-track-1"
-    out: dict[str, Any] = {"track": track, "controller": "PController, 90 km/h"}
+    out: dict[str, Any] = {"track": track, "controller": f"PController, {SPEED_LIMIT_KMH:g} km/h"}
     cases: list[tuple[str, Callable[[], dict[str, Any]]]] = []
 
     def embedded() -> dict[str, Any]:
@@ -1038,7 +1041,12 @@ def main() -> None:
     )
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
     parser.add_argument("--name", default="torcs_fidelity.json")
+    parser.add_argument(
+        "--speed-limit", type=float, default=SPEED_LIMIT_KMH, help="the expert's limit [km/h]"
+    )
     args = parser.parse_args()
+    global SPEED_LIMIT_KMH
+    SPEED_LIMIT_KMH = float(args.speed_limit)
     signal.signal(signal.SIGTERM, _on_sigterm)
     parts = [p.strip() for p in args.parts.split(",") if p.strip()]
     if "transfer" in parts and args.run_dir is None:
