@@ -10,15 +10,15 @@ brake while ``curLapTime`` < 0, :func:`hold_until_start`).
 
 1. **Sim fidelity.** kerb's P-controller expert (``PController``, limit ``--speed-limit``, 90
    km/h by default, rangefinders at -90..90 every 10 degrees, kerb/TorcsSCR-v0's client-side rpm
-   gearbox) drives 2 laps of each track in real TORCS (``kerb/TorcsSCR-v0`` on the bridge) and in
-   kerb's simulator (the set-up of ``kerb.train.rollout.expert_drive``: from the start line, at
-   rest; expert_drive's own summary is kept as a cross-check). Lap 1 starts differently in the
-   two, so the comparison
-   is lap 2, the flying lap: lap time, time-mean speedX, mean and max abs(trackPos), with the
-   relative lap-time difference (TORCS - kerb) / TORCS. Both are cut into laps the same way,
-   from the sensor rows after every step (a lap ends where ``curLapTime`` drops; its time is
-   the next row's ``lastLapTime``; its length the ``distRaced`` difference). The two flying
-   laps are also compared sensor by sensor at the same ``distFromStart``.
+   gearbox) drives 2 laps of each track in real TORCS (``kerb/TorcsSCR-v0`` on the bridge) and
+   in kerb's simulator (the set-up of ``kerb.train.rollout.expert_drive``: from the start line,
+   at rest; expert_drive's own summary is kept as a cross-check). Lap 1 starts differently in
+   the two, so the comparison is lap 2, the flying lap: lap time, time-mean speedX, mean and max
+   abs(trackPos), with the relative lap-time difference (TORCS - kerb) / TORCS. Both are cut
+   into laps the same way, from the sensor rows after every step (a lap ends where
+   ``curLapTime`` drops; its time is the next row's ``lastLapTime``; its length the
+   ``distRaced`` difference). The two flying laps are also compared sensor by sensor at the same
+   ``distFromStart``.
 2. **SCR throughput.** Env steps/s of ``kerb/TorcsSCR-v0`` (``gymnasium.make``) driven by the
    expert on g-track-1 for ``--throughput-steps`` steps after 200 warm-up steps, against (a)
    kerb's own SCR server (``kerb serve`` in a subprocess, lockstep) and (b) real TORCS through
@@ -1019,6 +1019,7 @@ def _print_tables(result: dict[str, Any]) -> None:
 
 
 def main() -> None:
+    global SPEED_LIMIT_KMH
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -1045,7 +1046,6 @@ def main() -> None:
         "--speed-limit", type=float, default=SPEED_LIMIT_KMH, help="the expert's limit [km/h]"
     )
     args = parser.parse_args()
-    global SPEED_LIMIT_KMH
     SPEED_LIMIT_KMH = float(args.speed_limit)
     signal.signal(signal.SIGTERM, _on_sigterm)
     parts = [p.strip() for p in args.parts.split(",") if p.strip()]
