@@ -56,4 +56,5 @@ def test_a_torcs_robot_races_the_p_controller_and_is_timed_from_the_car_log(
     assert 40.0 < robot["lap_times_s"][1] < 50.0 < kerb_car["lap_times_s"][0]
     assert robot["best_lap_s"] == min(robot["lap_times_s"])
     assert (robot["position"], kerb_car["position"]) == (1, 2)
-    assert robot["damage"] == 0.0 and robot["off_track_s"] == 0.0
+    assert robot["end_logged"] and robot["damage"] == 0.0 and robot["off_track_s"] == 0.0
+    assert report["torcs_race_laps"] == 4  # 3 x 1 + 1: the robot never ends the race first

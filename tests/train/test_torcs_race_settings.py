@@ -108,24 +108,37 @@ def test_robots_are_fielded_in_the_scr_car_first() -> None:
 
 
 def test_a_robots_entry_comes_from_the_car_log() -> None:
-    def rec(event: str, laps: int, lap_s: float, pos: int, damage: int) -> dict:
-        who = {"driver": "berniw 1", "module": "berniw", "off_track_s": 0.4}
+    def rec(event: str, laps: int, lap_s: float, pos: int, damage: int, car: int = 0) -> dict:
+        who = {"car": car, "driver": "berniw 1", "module": "berniw", "off_track_s": 0.4}
         return {**who, "event": event, "laps": laps, "last_lap_s": lap_s, "position": pos,
                 "damage": damage}  # fmt: skip
 
-    other = {**rec("lap", 1, 99.0, 3, 0), "driver": "kerb_scr 0", "module": "kerb_scr"}
+    other = {**rec("lap", 1, 99.0, 3, 0, car=1), "driver": "kerb_scr 0", "module": "kerb_scr"}
     log = [
         rec("lap", 1, 48.81, 2, 0),
         other,
         rec("lap", 2, 43.48, 1, 5),
         rec("end", 2, 43.48, 1, 7),
     ]
-    out = robot_summary(ROBOTS[1], log)
+    out = robot_summary(ROBOTS[1], 0, log)
     assert out["lap_times_s"] == [48.81, 43.48] and out["best_lap_s"] == 43.48
     assert (out["laps"], out["position"], out["damage"], out["off_track_s"]) == (2, 1, 7.0, 0.4)
-    assert (out["robot"], out["car"]) == ("berniw:1", STOCK_CAR)
-    none = robot_summary(ROBOTS[2], log)
-    assert (none["laps"], none["position"], none["best_lap_s"]) == (0, None, None)
+    assert (out["robot"], out["car"], out["end_logged"], out["race_pos_start"]) == (
+        "berniw:1",
+        STOCK_CAR,
+        True,
+        1,
+    )
+    no_end = robot_summary(ROBOTS[1], 0, log[:3])
+    assert (no_end["end_logged"], no_end["damage"], no_end["error"]) == (False, 5.0, None)
+    none = robot_summary(ROBOTS[2], 2, log)
+    assert (none["laps"], none["position"], none["best_lap_s"], none["damage"]) == (
+        0,
+        None,
+        None,
+        None,
+    )
+    assert "nothing" in none["error"]
 
 
 def test_robots_start_in_front_of_the_scr_cars(tmp_path: Path) -> None:

@@ -16,7 +16,8 @@
  *   per N s, that a car has had no usable answer for N s; 0: never), KERB_SCR_VERBOSE (0),
  *   KERB_SCR_DIE_WITH_PARENT (0; 1: TORCS is killed when its launcher dies, see die_with_launcher),
  *   KERB_SCR_CARLOG (empty: off; a path: one JSON line per lap any car of the race completes, and
- *   one per car when the race ends, see log_cars: how kerb times TORCS's own robots).
+ *   one per car when the race ends or a client ends it, see log_cars: how kerb times TORCS's
+ *   own robots).
  *
  * The module is linked with -z nodelete: TORCS unloads robot modules after every race, and
  * keeping this one resident keeps its sockets (and datagrams queued in them) across restarts.
@@ -151,35 +152,40 @@ void load_config() {
     snprintf(g_cfg.carlog, sizeof g_cfg.carlog, "%s", (v = getenv("KERB_SCR_CARLOG")) ? v : "");
 }
 
-/* One JSON line of car i: what TORCS's race state says of it (names are quoted with anything
- * but letters, digits, space and -_. replaced, so the line is always valid JSON). */
-void write_car_line(FILE *f, const char *event, int race, double t, int i, tCarElt *c) {
-    char name[64], module[64];
-    const char *src[2] = {c->_name, c->_modName};
-    char *dst[2] = {name, module};
-    for (int k = 0; k < 2; k++) {
-        size_t n = 0;
-        for (const char *p = src[k]; *p && n + 1 < sizeof name; p++) {
-            char ch = *p;
-            bool ok = (ch >= 'a' && ch <= 'z') || (ch >= 'A' && ch <= 'Z') || (ch >= '0' && ch <= '9') ||
-                      ch == ' ' || ch == '-' || ch == '_' || ch == '.';
-            dst[k][n++] = ok ? ch : '_';
-        }
-        dst[k][n] = 0;
+/* Copies src into dst (cap bytes) with anything but letters, digits, space and -_. replaced,
+ * so that it can be written between JSON quotes as it is. */
+void sanitise(char *dst, size_t cap, const char *src) {
+    size_t n = 0;
+    for (const char *p = src; *p && n + 1 < cap; p++) {
+        char ch = *p;
+        bool ok = (ch >= 'a' && ch <= 'z') || (ch >= 'A' && ch <= 'Z') || (ch >= '0' && ch <= '9') ||
+                  ch == ' ' || ch == '-' || ch == '_' || ch == '.';
+        dst[n++] = ok ? ch : '_';
     }
+    dst[n] = 0;
+}
+
+/* One JSON line of a car: what TORCS's race state says of it. */
+void write_car_line(FILE *f, const char *event, double t, tCarElt *c, const LoggedCar &l) {
+    char name[64], module[64];
+    sanitise(name, sizeof name, c->_name);
+    sanitise(module, sizeof module, c->_modName);
     fprintf(f,
             "{\"event\": \"%s\", \"race\": %d, \"time_s\": %.3f, \"car\": %d, \"driver\": \"%s\", "
             "\"module\": \"%s\", \"laps\": %d, \"last_lap_s\": %.3f, \"best_lap_s\": %.3f, "
             "\"damage\": %d, \"position\": %d, \"off_track_s\": %.2f}\n",
-            event, race, t, i, name, module, c->_laps > 0 ? c->_laps - 1 : 0, c->_lastLapTime,
-            c->_bestLapTime, c->_dammage, c->_pos, g_logged[i].off_steps * RCM_MAX_DT_ROBOTS);
+            event, g_race_no, t, c->index, name, module, c->_laps > 0 ? c->_laps - 1 : 0,
+            c->_lastLapTime, c->_bestLapTime, c->_dammage, c->_pos, l.off_steps * RCM_MAX_DT_ROBOTS);
 }
+
+tSituation *g_logged_situation = NULL; /* the race's situation, for the end lines at shutdown */
 
 /* Called at every robot step of the bridge's cars: once per simulated step, a line per lap
  * completed by any car ("lap": TORCS's lap counter rose past 1; laps counts laps done) and
- * the off-road time of every car; with end, a final line per car ("end"). */
+ * the off-road time of every car (its centre beyond the road's edge, counted from the start);
+ * with end, a final line per car ("end"), once per race. The file is opened only to write. */
 void log_cars(tSituation *s, bool end) {
-    if (!g_cfg.carlog[0]) return;
+    if (!g_cfg.carlog[0] || s == NULL) return;
     if (g_logged_race != g_race_no) {
         memset(g_logged, 0, sizeof g_logged);
         g_logged_race = g_race_no;
@@ -187,29 +193,32 @@ void log_cars(tSituation *s, bool end) {
         g_logged_end = false;
     }
     if (end ? g_logged_end : s->currentTime <= g_logged_time) return;
-    FILE *f = fopen(g_cfg.carlog, "a");
-    if (!f) {
-        fprintf(stderr, "kerb_scr: cannot append to KERB_SCR_CARLOG %s: %s\n", g_cfg.carlog, strerror(errno));
-        g_cfg.carlog[0] = 0;
-        return;
-    }
-    int n = s->_ncars < MAX_LOGGED_CARS ? s->_ncars : MAX_LOGGED_CARS;
-    for (int i = 0; i < n; i++) {
+    g_logged_situation = s;
+    FILE *f = NULL;
+    for (int i = 0; i < s->_ncars; i++) {
         tCarElt *c = s->cars[i];
-        LoggedCar &l = g_logged[c->index < MAX_LOGGED_CARS ? c->index : i];
-        if (end) {
-            write_car_line(f, "end", g_race_no, s->currentTime, c->index, c);
-            continue;
+        if (c->index < 0 || c->index >= MAX_LOGGED_CARS) continue;
+        LoggedCar &l = g_logged[c->index];
+        bool lap = false;
+        if (!end) {
+            if (s->currentTime >= 0.0 && c->_trkPos.seg &&
+                fabs(c->_trkPos.toMiddle) > c->_trkPos.seg->width / 2.0)
+                l.off_steps++;
+            lap = c->_laps > l.laps && c->_laps > 1;
+            if (c->_laps > l.laps) l.laps = c->_laps;
         }
-        if (c->_trkPos.seg && fabs(c->_trkPos.toMiddle) > c->_trkPos.seg->width / 2.0) l.off_steps++;
-        if (c->_laps > l.laps) {
-            if (c->_laps > 1) write_car_line(f, "lap", g_race_no, s->currentTime, c->index, c);
-            l.laps = c->_laps;
+        if (!end && !lap) continue;
+        if (f == NULL && (f = fopen(g_cfg.carlog, "a")) == NULL) {
+            fprintf(stderr, "kerb_scr: cannot append to KERB_SCR_CARLOG %s: %s\n", g_cfg.carlog,
+                    strerror(errno));
+            g_cfg.carlog[0] = 0;
+            return;
         }
+        write_car_line(f, end ? "end" : "lap", s->currentTime, c, l);
     }
     if (end) g_logged_end = true;
     g_logged_time = s->currentTime;
-    fclose(f);
+    if (f != NULL) fclose(f);
 }
 
 void init_bots() {
@@ -599,9 +608,13 @@ void rb_drive(int index, tCarElt *car, tSituation *s) {
 
 int rb_pit_cmd(int /*index*/, tCarElt * /*car*/, tSituation * /*s*/) { return ROB_PIT_IM; }
 
-void rb_end_race(int /*index*/, tCarElt * /*car*/, tSituation *s) { log_cars(s, true); }
+void rb_end_race(int /*index*/, tCarElt * /*car*/, tSituation * /*s*/) {}
 
 void rb_shutdown(int index) {
+    /* TORCS 1.3.7 never calls rbEndRace: the end lines of a race that ended by itself go out
+     * here, while TORCS still holds the race's cars (it frees them after these calls). */
+    if (g_logged_race == g_race_no) log_cars(g_logged_situation, true);
+    g_logged_situation = NULL;
     Bot &b = g_bots[index];
     if (b.sock >= 0 && b.identified && !b.done) {
         send_text(b, g_restart_requested ? "***restart***" : "***shutdown***");

@@ -58,9 +58,9 @@ _SYSTEM_INCLUDE = "/usr/local/include/torcs"
 """Where the robot API headers go as root (shared by every checkout of the machine)."""
 _PLIB_HEADER = "/usr/include/plib/sg.h"
 _READY_LINE = "listening on UDP"
+"""What the bridge prints once a car's socket is bound (its client's init then queues there)."""
 CAR_LOG = "cars.jsonl"
 """The bridge's car log in a race's work folder (see :meth:`HeadlessRace.car_log`)."""
-"""What the bridge prints once a car's socket is bound (its client's init then queues there)."""
 
 
 class TorcsError(KerbError, RuntimeError):
@@ -486,6 +486,7 @@ class HeadlessRace:
             self.workdir.mkdir(parents=True, exist_ok=True)
         home = self.workdir / "home"
         home.mkdir(exist_ok=True)
+        (self.workdir / CAR_LOG).unlink(missing_ok=True)  # a reused work folder: this race's only
         race_xml = write_race_xml(
             self.workdir / "race.xml", self.track, category, self.laps, self.cars, self.races,
             robots=self.robots,

@@ -88,7 +88,8 @@ class TorcsRaceConfig:
 
     track: str = "g-track-1"
     laps: int = 3
-    """Laps kerb's car drives; the TORCS race is one lap longer so it never ends first."""
+    """Laps kerb's car drives; the TORCS race is longer so it never ends first (see
+    :func:`race_in_torcs`)."""
     opponents: tuple[str, ...] = ("pcontroller",) * 4
     """The opponents' drivers, car 0 (the front of the grid) first."""
     opponent_speed_share: tuple[float, float] = (0.6, 0.8)
@@ -315,12 +316,15 @@ def field_robots(names: list[str], robots: list[Robot]) -> list[Robot]:
     return out
 
 
-def robot_summary(robot: Robot, log: list[dict[str, Any]]) -> dict[str, Any]:
-    """A robot's entry of the report from the bridge's car log (its lap records in order, its
-    end record if the race end was logged)."""
-    mine = [r for r in log if r["driver"] == robot.name and r["module"] == robot.module]
+def robot_summary(robot: Robot, car: int, log: list[dict[str, Any]]) -> dict[str, Any]:
+    """A robot's entry of the report from the bridge's car log, ``car`` its index in the race
+    (its slot in the drivers list): its lap records in order, and its position, damage and
+    off-road time from its end record (``end_logged``), else from its last lap record; None
+    where the log holds nothing of it."""
+    mine = [r for r in log if r["car"] == car and r["module"] == robot.module]
     laps = [round(float(r["last_lap_s"]), 3) for r in mine if r["event"] == "lap"]
-    last = ([r for r in mine if r["event"] == "end"] or mine or [None])[-1]
+    ends = [r for r in mine if r["event"] == "end"]
+    last = (ends or mine or [None])[-1]
     return {
         "driver": robot.name,
         "robot": robot.spec,
@@ -330,11 +334,12 @@ def robot_summary(robot: Robot, log: list[dict[str, Any]]) -> dict[str, Any]:
         "lap_times_s": laps,
         "best_lap_s": min(laps) if laps else None,
         "off_track_s": None if last is None else float(last["off_track_s"]),
-        "damage": 0.0 if last is None else float(last["damage"]),
+        "damage": None if last is None else float(last["damage"]),
+        "end_logged": bool(ends),
         "contacts": None,
         "mean_speed_kmh": None,
-        "race_pos_start": None,
-        "error": None,
+        "race_pos_start": car + 1,
+        "error": None if mine else "the car log holds nothing of this robot",
     }
 
 
@@ -370,9 +375,13 @@ def race_in_torcs(
     n = len(scripted)
     ego = CarLog(name)
     logs = [CarLog(driver) for driver in scripted]
+    # TORCS ends the race for everyone once its leader has done the race's laps: one more than
+    # kerb's car drives, or, with TORCS's robots (racing at twice the P-controller's speed),
+    # three times as many and one (a robot's fuel load follows the race's length).
+    race_laps = cfg.laps * 3 + 1 if robots else cfg.laps + 1
     race = bridge.HeadlessRace(
         cfg.track,
-        laps=cfg.laps + 1,
+        laps=race_laps,
         port=cfg.port,
         cars=n + 1,
         races=1,
@@ -429,7 +438,7 @@ def race_in_torcs(
     cars_out = [ego.summary(), *(log.summary() for log in logs)]
     for out, lim in zip(cars_out[1:], limits, strict=True):
         out["speed_limit_kmh"] = lim
-    cars_out += [robot_summary(r, car_log) for r in robots]
+    cars_out += [robot_summary(r, k, car_log) for k, r in enumerate(robots)]
     for k, out in enumerate(cars_out):
         out["kerb_car"] = k == 0
     me = cars_out[0]
@@ -448,6 +457,7 @@ def race_in_torcs(
         "end": end,
         "robots": [r.spec for r in robots],
         "every_car_undamaged": all(c["damage"] == 0.0 for c in cars_out),
+        "torcs_race_laps": race.laps,
         "laps_done_on_the_road": me["laps"] >= cfg.laps and me["off_track_steps"] == 0,
         "cars": cars_out,
         "wall_s": round(wall, 2),

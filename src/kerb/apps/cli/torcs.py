@@ -214,7 +214,8 @@ def cmd_torcs_race(args: argparse.Namespace) -> int:
             print(
                 f"  P{car['position']} {car['driver']} (TORCS robot {car['robot']}, {car['car']}): "
                 f"{car['laps']} lap(s) {car['lap_times_s']}, best {car['best_lap_s']} s, "
-                f"damage {car['damage']:g}, {car['off_track_s']} s off the road"
+                f"damage {car['damage']}, {car['off_track_s']} s off the road"
+                + (f", error: {car['error']}" if car["error"] else "")
             )
             continue
         limit = f", limit {car['speed_limit_kmh']} km/h" if "speed_limit_kmh" in car else ""
