@@ -291,6 +291,22 @@ def track_category(track: str, install: TorcsInstall | None = None) -> str:
     return tracks[track]
 
 
+def check_race_names(track: str, category: str) -> None:
+    """ValueError unless ``track`` and ``category`` can go into a race file as they are."""
+    for name, value in (("track", track), ("category", category)):
+        if not value or any(c in value for c in '<>&"/'):
+            raise ValueError(f"bad {name} {value!r}")
+
+
+def driver_sections(grid: Sequence[tuple[str, int]]) -> str:
+    """The race file's driver sections of (robot module, index) pairs, in grid order."""
+    return "\n".join(
+        f'    <section name="{k + 1}"><attnum name="idx" val="{idx}"/>'
+        f'<attstr name="module" val="{module}"/></section>'
+        for k, (module, idx) in enumerate(grid)
+    )
+
+
 def write_race_xml(
     path: Path,
     track: str,
@@ -315,20 +331,14 @@ def write_race_xml(
         raise ValueError(f"laps must be >= 1, got {laps}")
     if races < 1:
         raise ValueError(f"races must be >= 1, got {races}")
-    for name, value in (("track", track), ("category", category)):
-        if not value or any(c in value for c in '<>&"/'):
-            raise ValueError(f"bad {name} {value!r}")
+    check_race_names(track, category)
     text = (template or source_dir() / "race.xml.in").read_text()
     race_list = "\n".join(
         f'    <section name="{i}"><attstr name="name" val="Practice"/></section>'
         for i in range(1, races + 1)
     )
     grid = [*robots, *((MODULE, i) for i in range(cars))]
-    driver_list = "\n".join(
-        f'    <section name="{k + 1}"><attnum name="idx" val="{idx}"/>'
-        f'<attstr name="module" val="{module}"/></section>'
-        for k, (module, idx) in enumerate(grid)
-    )
+    driver_list = driver_sections(grid)
     fields = {
         "@TRACK@": track,
         "@CATEGORY@": category,

@@ -24,7 +24,15 @@ from pathlib import Path
 from typing import Any
 
 from kerb.procs import die_with_parent
-from kerb.torcs.bridge import TorcsError, TorcsInstall, find_torcs, source_dir, track_category
+from kerb.torcs.bridge import (
+    TorcsError,
+    TorcsInstall,
+    check_race_names,
+    driver_sections,
+    find_torcs,
+    source_dir,
+    track_category,
+)
 
 STOCK_CAR = "car1-stock1"
 """The car the SCR championship and kerb's bridge drive, which berniw and bt also drive."""
@@ -121,14 +129,8 @@ def write_robot_race_xml(
         raise ValueError(f"laps must be >= 1, got {laps}")
     if not 1 <= len(robots) <= 10:
         raise ValueError(f"a race takes 1 to 10 robots, got {len(robots)}")
-    for name, value in (("track", track), ("category", category)):
-        if not value or any(c in value for c in '<>&"/'):
-            raise ValueError(f"bad {name} {value!r}")
-    drivers = "\n".join(
-        f'    <section name="{i + 1}"><attnum name="idx" val="{r.idx}"/>'
-        f'<attstr name="module" val="{r.module}"/></section>'
-        for i, r in enumerate(robots)
-    )
+    check_race_names(track, category)
+    drivers = driver_sections([(r.module, r.idx) for r in robots])
     fields = {
         "@TRACK@": track,
         "@CATEGORY@": category,
