@@ -7,6 +7,7 @@ import pytest
 
 import kerb
 from kerb.envs.actions import ActionTiling, TiledActions, TiledVectorActions
+from kerb.envs.rewards import TERM_INDEX
 
 FAST = {"track": "oval"}
 
@@ -44,6 +45,31 @@ def test_reward_terms_in_info_sum_to_the_reward() -> None:
         assert reward == pytest.approx(sum(weights[k] * terms[k] for k in weights))
     # Driving straight down the axis at speed: speed_along is v / 100 km/h.
     assert terms["speed_along"] == pytest.approx(info["speed_kmh"] / 100.0, rel=0.02)
+
+
+def test_racing_rewards_progress_per_step_and_nothing_for_the_line_it_takes() -> None:
+    """kerb/Racing-v0: a car off the centre line and at an angle is paid its speed along the
+    axis and nothing else while on the road; the lane-keeping reward charges it for both."""
+    rewards = {}
+    for env_id in ("kerb/Racing-v0", "kerb/LaneKeeping-v0"):
+        env = gym.make(env_id, start="start_line", initial_speed_kmh=100, **FAST)
+        env.reset(seed=0)
+        for _ in range(15):
+            _, reward, term, _, info = env.step(np.array([0.3, 1.0, 0.0], np.float32))
+        assert not term and abs(info["track_pos"]) > 0.05 and abs(info["angle"]) > 0.02
+        rewards[env_id] = (reward, info["reward_terms"])
+    racing, terms = rewards["kerb/Racing-v0"]
+    assert racing == pytest.approx(terms["speed_along"])
+    lane_keeping, lk_terms = rewards["kerb/LaneKeeping-v0"]
+    assert lane_keeping == pytest.approx(
+        lk_terms["speed_along"] + lk_terms["lateral_speed"] + lk_terms["off_centre"]
+    )
+    assert lane_keeping < lk_terms["speed_along"]
+    over = gym.make("kerb/Racing-v0", reward_weights={"off_centre": 2.0}, **FAST)
+    assert dict(over.unwrapped.task.reward_spec.weights)["off_centre"] == 2.0
+    assert over.unwrapped.task.reward_spec.vector[TERM_INDEX["lateral_speed"]] == 0.0
+    with pytest.raises(ValueError, match="unknown reward 'drift'"):
+        gym.make("kerb/LaneKeeping-v0", reward="drift", **FAST)
 
 
 def test_off_track_terminates() -> None:

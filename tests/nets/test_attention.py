@@ -353,3 +353,37 @@ def test_glimpse_core_starts_each_episode_at_its_start_location() -> None:
     assert torch.allclose(state[:, -2:], torch.zeros(2, 2), atol=1e-6)
     with pytest.raises(ValueError, match="start"):
         _core(start=(0.0, 1.0))
+
+
+def test_glimpse_core_dashboard_reads_only_the_bottom_rows_as_column_means() -> None:
+    torch.manual_seed(14)
+    core = _core(image_shape=(64, 64, 3), patch=8, scales=3, dashboard=6).set_stochastic(False)
+    with torch.no_grad():
+        core.location.weight.zero_()
+        core.location.bias.zero_()
+    images = _images(3, 2, size=64, seed=4)
+    y, _, _ = core(images, None, _starts(3, 2))
+    # Outside the centred patches (the coarsest spans rows and columns 16..47) only the bottom
+    # 6 rows are read: the pixels above them change nothing, ...
+    changed = images.clone()
+    changed[:, :, :12] = 255 - changed[:, :, :12]
+    changed[:, :, 12:58, :12] = 255 - changed[:, :, 12:58, :12]
+    y_changed, _, _ = core(changed, None, _starts(3, 2))
+    assert torch.equal(y, y_changed)
+    # ... a pixel of the bar in a column no patch covers does.
+    changed[:, :, 62, 1] = 255 - changed[:, :, 62, 1]
+    y_bar, _, _ = core(changed, None, _starts(3, 2))
+    assert not torch.allclose(y, y_bar)
+    # W_d sees one value per column: the mean of the 6 rows x 3 channels, in [0, 1].
+    bar = torch.zeros(1, 1, 64, 64, 3, dtype=torch.uint8)
+    bar[..., -6:, :16, :] = 255
+    bar[..., -3:, 16:32, 0] = 255
+    seen = {}
+    core.dashboard.register_forward_hook(lambda _m, args, _o: seen.update(x=args[0]))
+    core(bar, None, _starts(1, 1))
+    expected = torch.zeros(1, 64)
+    expected[0, :16] = 1.0
+    expected[0, 16:32] = 3 / 18
+    assert torch.allclose(seen["x"], expected, atol=1e-6)
+    with pytest.raises(ValueError, match="dashboard"):
+        _core(image_shape=(16, 16, 3), dashboard=17)

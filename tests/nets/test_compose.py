@@ -86,3 +86,15 @@ def test_the_image_attention_map_carries_each_positions_coordinates() -> None:
         NetSpec(name="soft_attention", hidden=(8,), attention_coords=False), (64, 64, 3)
     )
     assert plain(images).shape == (1, 2, 32, 16)
+
+
+def test_a_glimpse_dashboard_is_built_to_the_image_width_and_checked_against_its_height() -> None:
+    spec = NetSpec("glimpse", hidden=(16,), rnn_hidden=8, glimpse_patch=4, glimpse_dashboard=6)
+    _, core = build_recurrent(spec, (32, 48, 3))
+    assert core.dashboard.in_features == 48 and core.dashboard.out_features == 16
+    _, plain = build_recurrent(NetSpec("glimpse", hidden=(16,), rnn_hidden=8), (32, 48, 3))
+    assert plain.dashboard is None
+    with pytest.raises(ConfigError, match="glimpse_dashboard=40 rows, but the image is 32"):
+        build_recurrent(NetSpec("glimpse", hidden=(16,), glimpse_dashboard=40), (32, 48, 3))
+    with pytest.raises(ConfigError, match="glimpse_dashboard must be >= 0"):
+        NetSpec("glimpse", glimpse_dashboard=-1)

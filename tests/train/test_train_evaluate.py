@@ -144,6 +144,22 @@ def test_collisions_per_km_is_none_without_progress() -> None:
     out = summarize([record, record])
     assert out["distance_km"] == 0.0 and out["collisions"] == 6 and out["collision_events"] == 2
     assert out["collisions_per_km"] is None and out["collision_events_per_km"] is None
+    assert out["best_lap_s"] is None and out["best_flying_lap_s"] is None
+
+
+def test_best_and_flying_laps_are_over_every_episode() -> None:
+    record = {
+        "return": 0.0, "laps": 3, "off_track": False, "mean_abs_track_pos": 0.0,
+        "mean_speed_kmh": 90.0, "max_speed_kmh": 99.0, "steer_jerk": 0.0,
+        "lateral_accel_mean": 0.0, "distance_m": 9000.0, "collisions": 0, "collision_events": 0,
+    }  # fmt: skip
+    first = {**record, "lap_times_s": [40.5, 36.2, 36.9]}
+    second = {**record, "laps": 1, "lap_times_s": [39.0]}
+    out = summarize([first, second])
+    assert out["best_lap_s"] == 36.2 and out["best_flying_lap_s"] == 36.2
+    out = summarize([{**first, "lap_times_s": [35.0, 36.2]}, second])
+    # The standing-start lap is a best lap, never a flying one.
+    assert out["best_lap_s"] == 35.0 and out["best_flying_lap_s"] == 36.2
 
 
 def test_plot_writes_a_png(run_dirs, tmp_path) -> None:

@@ -101,6 +101,9 @@ class DAggerConfig:
     glimpse_start: tuple[float, ...] = (0.0, 0.0)
     """Where the first glimpse of an episode looks, (x, y) in (-1, 1) (``net=glimpse``; on
     the pixel env's ego view, (0, 0.6) is the ego car with the speed bar below it)."""
+    glimpse_dashboard: int = 0
+    """Bottom rows of the image the glimpse core reads whole at every step (``net=glimpse``;
+    6 reads the pixel env's speed bar, which a glimpse up the road would otherwise miss)."""
     attention_coords: bool = True
     """``net=soft_attention`` on images: the attended context carries the (x, y) of where the
     attention looked (two coordinate channels on the feature map)."""
@@ -154,6 +157,7 @@ class DAggerConfig:
                        glimpse_patch=self.glimpse_patch, glimpse_scales=self.glimpse_scales,
                        glimpse_loc_std=self.glimpse_loc_std,
                        glimpse_start=self.glimpse_start,
+                       glimpse_dashboard=self.glimpse_dashboard,
                        attention_coords=self.attention_coords)  # fmt: skip
 
     @property

@@ -106,6 +106,9 @@ class OffPolicyConfig:
     (``net=glimpse``)."""
     glimpse_start: tuple[float, ...] = (0.0, 0.0)
     """Where the first glimpse of an episode looks, (x, y) in (-1, 1) (``net=glimpse``)."""
+    glimpse_dashboard: int = 0
+    """Bottom rows of the image the glimpse core reads whole at every step (``net=glimpse``;
+    6: the pixel env's speed bar)."""
     attention_coords: bool = True
     """``net=soft_attention`` on images: the attended context carries the (x, y) of where the
     attention looked (two coordinate channels on the feature map)."""
@@ -163,6 +166,7 @@ class OffPolicyConfig:
             glimpse_scales=self.glimpse_scales,
             glimpse_loc_std=self.glimpse_loc_std,
             glimpse_start=self.glimpse_start,
+            glimpse_dashboard=self.glimpse_dashboard,
             attention_coords=self.attention_coords,
         )
 

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from kerb.envs.observations import ObservationSpec
-from kerb.envs.rewards import TERMS, RewardSpec
+from kerb.envs.rewards import BASE_WEIGHTS, TERMS, RewardSpec
 from kerb.envs.step_kernel import first_bad_action, task_outcome
 from kerb.sim import car as car_model
 from kerb.sim import render as sim_render
@@ -35,8 +35,12 @@ class TaskConfig:
     """Built-in layout, ``"random"`` (procedural, from the reset seed), TORCS name or XML path."""
     obs_keys: str | tuple[str, ...] = "default"
     """Observation preset (default, paper, traffic, full) or a tuple of SCR sensor names."""
+    reward: str = "lane_keeping"
+    """The reward weights ``reward_weights`` overrides: ``lane_keeping`` (speed along the
+    axis against sliding and leaving the centre) or ``racing`` (progress per unit time only,
+    penalties for leaving the road and collisions; :data:`kerb.envs.rewards.BASE_WEIGHTS`)."""
     reward_weights: tuple[tuple[str, float], ...] = ()
-    """Overrides of the default reward weights, as (term, weight) pairs or a mapping."""
+    """Overrides of the ``reward`` set's weights, as (term, weight) pairs or a mapping."""
     pedal: bool = False
     """One pedal axis instead of accel and brake: actions [steer, pedal] with pedal in [-1, 1],
     throttle = max(pedal, 0), brake = max(-pedal, 0) (throttle and brake never together)."""
@@ -114,6 +118,10 @@ class TaskConfig:
         return forced
 
     def __post_init__(self) -> None:
+        if self.reward not in BASE_WEIGHTS:
+            raise ValueError(
+                f"unknown reward {self.reward!r}; choose one of {', '.join(BASE_WEIGHTS)}"
+            )
         if self.gear not in ("auto", "manual"):
             raise ValueError(f"gear must be 'auto' or 'manual', got {self.gear!r}")
         if self.render_view not in ("chase", "scene"):
@@ -217,7 +225,7 @@ class DrivingTask:
         self.config = config
         self.num_envs = num_envs
         self.obs_spec = ObservationSpec.from_keys(config.obs_keys)
-        self.reward_spec = RewardSpec.from_weights(dict(config.reward_weights))
+        self.reward_spec = RewardSpec.from_weights(dict(config.reward_weights), config.reward)
         self.manual_gear = config.gear == "manual"
         if config.pedal:
             self.action_names = ["steer", "pedal"]

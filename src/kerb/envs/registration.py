@@ -9,6 +9,7 @@ ENV_IDS: dict[str, dict[str, object]] = {
     "kerb/LaneKeepingPixels-v0": {"pixels": True},
     "kerb/Traffic-v0": {"num_opponents": 5, "obs_keys": "traffic"},
     "kerb/LaneKeepingFlicker-v0": {"flicker_p": 0.5},
+    "kerb/Racing-v0": {"reward": "racing"},
 }
 """The single-car envs on the embedded simulator (each also natively batched through
 ``kerb.make_vec``)."""

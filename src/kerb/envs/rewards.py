@@ -32,6 +32,23 @@ DEFAULT_WEIGHTS: dict[str, float] = {
     "collision": 5.0,
 }
 
+RACING_WEIGHTS: dict[str, float] = {
+    "speed_along": 1.0,
+    "off_track": 10.0,
+    "backward": 10.0,
+    "collision": 5.0,
+}
+"""Racing: progress per unit time (the speed along the axis, summed over fixed steps, is the
+distance gained) with penalties for leaving the road, driving backwards and touching another
+car (damage); no pull towards the centre line or against sliding, so the whole width of the
+road is the racer's."""
+
+BASE_WEIGHTS: dict[str, dict[str, float]] = {
+    "lane_keeping": DEFAULT_WEIGHTS,
+    "racing": RACING_WEIGHTS,
+}
+"""The reward weight sets an env starts from (``TaskConfig.reward``), before its overrides."""
+
 
 @dataclass(frozen=True)
 class RewardSpec:
@@ -40,9 +57,14 @@ class RewardSpec:
     weights: tuple[tuple[str, float], ...]
 
     @classmethod
-    def from_weights(cls, weights: Mapping[str, float] | None = None) -> RewardSpec:
-        """Default weights updated with ``weights``; unknown term names are an error."""
-        merged = dict(DEFAULT_WEIGHTS)
+    def from_weights(
+        cls, weights: Mapping[str, float] | None = None, base: str = "lane_keeping"
+    ) -> RewardSpec:
+        """The ``base`` set of :data:`BASE_WEIGHTS` updated with ``weights``; unknown term
+        names are an error."""
+        if base not in BASE_WEIGHTS:
+            raise ValueError(f"unknown reward {base!r}; choose one of {', '.join(BASE_WEIGHTS)}")
+        merged = dict(BASE_WEIGHTS[base])
         for name, w in (weights or {}).items():
             if name not in TERMS:
                 raise ValueError(f"unknown reward term {name!r}; terms: {', '.join(TERMS)}")

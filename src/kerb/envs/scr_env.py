@@ -33,6 +33,7 @@ from kerb.sim.scr_fields import COL, DEFAULT_TRACK_ANGLES_DEG, N_SENSORS
 
 CLIENT_OPTIONS: tuple[str, ...] = (
     "obs_keys",
+    "reward",
     "reward_weights",
     "pedal",
     "gear",
@@ -110,7 +111,7 @@ class TorcsSCREnv(gym.Env):
             init_retry_s=init_retry_s,
         )
         self.obs_spec = ObservationSpec.from_keys(cfg.obs_keys)
-        self.reward_spec = RewardSpec.from_weights(dict(cfg.reward_weights))
+        self.reward_spec = RewardSpec.from_weights(dict(cfg.reward_weights), cfg.reward)
         self.manual_gear = cfg.gear == "manual"
         names, low, high = (
             (["steer", "pedal"], [-1.0, -1.0], [1.0, 1.0])

@@ -217,11 +217,18 @@ class GlimpseCore(nn.Module):
 
     ``start`` (x, y) is where the first glimpse of an episode looks (the centre by default; on an
     ego view, the ego car's surroundings); the location network's bias starts there too, so an
-    untrained core keeps looking there. State ``[h, c, l - start]`` (B, 2*hidden + 2), so the
-    zero state is the episode start. ``info``: ``"states"`` (T, B, S), ``"location"``
-    l_{t-1} used for the glimpse (T, B, 2), ``"next_location"`` l_t (T, B, 2), ``"log_prob"``
-    (T, B) of the unclamped sample under N(mu_t, loc_std) summed over (x, y), and
-    ``"baseline"`` b_t (T, B).
+    untrained core keeps looking there.
+
+    ``dashboard`` > 0 reads the bottom ``dashboard`` rows of every image whole, at every step,
+    besides the glimpse: their mean over rows and channels, one value per column in [0, 1],
+    enters g_t through its own linear layer (``W_d``): a fixed glance at an instrument such as
+    the pixel env's speed bar, which a glimpse looking up the road would otherwise lose. The
+    CNN still reads only the patches, and no pixel above those rows is read outside them.
+
+    State ``[h, c, l - start]`` (B, 2*hidden + 2), so the zero state is the episode start.
+    ``info``: ``"states"`` (T, B, S), ``"location"`` l_{t-1} used for the glimpse (T, B, 2),
+    ``"next_location"`` l_t (T, B, 2), ``"log_prob"`` (T, B) of the unclamped sample under
+    N(mu_t, loc_std) summed over (x, y), and ``"baseline"`` b_t (T, B).
     """
 
     def __init__(
@@ -235,6 +242,7 @@ class GlimpseCore(nn.Module):
         conv_channels: int = 16,
         generator: torch.Generator | None = None,
         start: Sequence[float] = (0.0, 0.0),
+        dashboard: int = 0,
     ) -> None:
         super().__init__()
         if len(image_shape) != 3 or min(image_shape) < 1:
@@ -243,6 +251,10 @@ class GlimpseCore(nn.Module):
             raise ValueError(f"loc_std must be positive, got {loc_std}")
         if len(start) != 2 or not all(-1.0 < float(v) < 1.0 for v in start):
             raise ValueError(f"start must be (x, y) inside (-1, 1), got {tuple(start)}")
+        if not 0 <= int(dashboard) <= image_shape[0]:
+            raise ValueError(
+                f"dashboard must be 0..{image_shape[0]} rows (the image's height), got {dashboard}"
+            )
         self.image_shape = tuple(int(d) for d in image_shape)
         self.patch = int(patch)
         self.scales = int(scales)
@@ -259,6 +271,8 @@ class GlimpseCore(nn.Module):
         self.conv = nn.Conv2d(self.scales * channels, conv_channels, 3, stride=1, padding=1)
         self.what = nn.Linear(conv_channels * self.patch * self.patch, glimpse_dim)
         self.where = nn.Linear(2, glimpse_dim)
+        self.dashboard_rows = int(dashboard)
+        self.dashboard = nn.Linear(width, glimpse_dim) if self.dashboard_rows else None
         self.cell = nn.LSTMCell(glimpse_dim, self.hidden)
         self.location = nn.Linear(self.hidden, 2)
         self.baseline = nn.Linear(self.hidden, 1)
@@ -346,7 +360,11 @@ class GlimpseCore(nn.Module):
             loc = offset.detach() + self.start if self._offset else offset.detach()
             patches = glimpse(images[t], loc, self.patch, self.scales, self._retina) * scale
             what = self.what(torch.relu(self.conv(patches)).flatten(1))
-            g = torch.relu(what + self.where(loc))
+            g = what + self.where(loc)
+            if self.dashboard is not None:
+                panel = images[t, :, :, -self.dashboard_rows :, :].mean(dim=(1, 2)) * scale
+                g = g + self.dashboard(panel)
+            g = torch.relu(g)
             h, c = self.cell(g, (h, c))
             mu = torch.tanh(self.location(h.detach()))
             if locations is not None:

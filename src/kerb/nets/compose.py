@@ -81,6 +81,9 @@ class NetSpec:
     """Standard deviation of the location policy (in image half-widths)."""
     glimpse_start: tuple[float, ...] = (0.0, 0.0)
     """Where the first glimpse of an episode looks, (x, y) in (-1, 1) (0: the centre)."""
+    glimpse_dashboard: int = 0
+    """Bottom rows of the image a glimpse core reads whole at every step (0: none; 6: the
+    speed bar of kerb/LaneKeepingPixels-v0)."""
     attention_coords: bool = True
     """``soft_attention`` on images: give every feature vector of the map its (x, y) position
     in [-1, 1] as two more channels, so the attended context says where it looked (the
@@ -98,6 +101,8 @@ class NetSpec:
         start = tuple(self.glimpse_start)
         if len(start) != 2 or not all(-1.0 < float(v) < 1.0 for v in start):
             raise ConfigError(f"glimpse_start must be [x, y] inside (-1, 1), got {list(start)}")
+        if self.glimpse_dashboard < 0:
+            raise ConfigError(f"glimpse_dashboard must be >= 0 rows, got {self.glimpse_dashboard}")
 
     @property
     def recurrent(self) -> bool:
@@ -217,6 +222,11 @@ def build_recurrent(spec: NetSpec, obs_shape: Sequence[int]) -> tuple[nn.Module,
     if spec.name == "glimpse":
         if not is_image(shape):
             raise ConfigError("net=glimpse needs an image observation (kerb/LaneKeepingPixels-v0)")
+        if spec.glimpse_dashboard > shape[0]:
+            raise ConfigError(
+                f"glimpse_dashboard={spec.glimpse_dashboard} rows, but the image is {shape[0]} "
+                "rows high"
+            )
         core = GlimpseCore(
             shape,
             patch=spec.glimpse_patch,
@@ -225,6 +235,7 @@ def build_recurrent(spec: NetSpec, obs_shape: Sequence[int]) -> tuple[nn.Module,
             hidden=spec.rnn_hidden,
             loc_std=spec.glimpse_loc_std,
             start=spec.glimpse_start,
+            dashboard=spec.glimpse_dashboard,
         )
         return nn.Identity(), core
     raise ValueError(f"net={spec.name} is feed-forward; use build_encoder")

@@ -190,6 +190,8 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
     ``overtakes_per_lap`` is the opponents passed over the laps completed (None without a lap),
     ``positions_gained`` the mean over episodes of opponents passed minus times passed, and
     ``headway_below_1s_share`` the mean share of moving steps closer than 1 s to a car ahead.
+    ``best_lap_s`` is the fastest lap of any episode, ``best_flying_lap_s`` the fastest after
+    an episode's first (which starts standing); None without such a lap.
     """
     n = len(records)
     # An episode that ends behind its start drove no distance (it must not cancel another's).
@@ -197,6 +199,8 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
     collisions = sum(r["collisions"] for r in records)
     events = sum(r["collision_events"] for r in records)
     laps = sum(r["laps"] for r in records)
+    all_laps = [t for r in records for t in r.get("lap_times_s", [])]
+    flying = [t for r in records for t in r.get("lap_times_s", [])[1:]]
     return {
         "mean_return": float(np.mean([r["return"] for r in records])),
         "laps_mean": float(np.mean([r["laps"] for r in records])),
@@ -221,6 +225,8 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
         "headway_below_1s_share": float(
             np.mean([r.get("headway_below_1s_share", 0.0) for r in records])
         ),
+        "best_lap_s": min(all_laps) if all_laps else None,
+        "best_flying_lap_s": min(flying) if flying else None,
     }
 
 
