@@ -4,6 +4,7 @@ file, and a real race of berniw on g-track-1."""
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -116,3 +117,21 @@ def test_berniw_laps_g_track_1_in_real_torcs(torcs_install: bridge.TorcsInstall)
     assert len(laps) == 2 and math.isclose(sum(laps), row["time_s"], abs_tol=0.02)
     assert math.isclose(min(laps), row["best_lap_s"], abs_tol=0.02) and laps[1] < laps[0]
     assert 2058 / row["best_lap_s"] * 3.6 < row["top_speed_kmh"]  # mean below top speed
+
+
+def test_kerb_torcs_race_without_a_policy_races_the_robots_alone(
+    torcs_install: bridge.TorcsInstall, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from kerb.apps.cli.main import main
+
+    argv = ["torcs", "race", "--track", "g-track-1", "--opponents", "berniw", "--laps", "2"]
+    assert main([*argv, "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["policy"] is None and report["robots"] == ["berniw:1"]
+    (car,) = report["cars"]
+    assert {"driver", "position", "lap_times_s", "best_lap_s", "damage", "off_track_s"} <= set(car)
+    assert car["position"] == 1 and car["laps"] == 2 and not car["kerb_car"]
+    assert len(car["lap_times_s"]) == 2 and car["best_lap_s"] == pytest.approx(
+        min(car["lap_times_s"]), abs=0.02
+    )
+    assert car["off_track_s"] is None

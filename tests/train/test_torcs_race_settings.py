@@ -192,3 +192,13 @@ def test_kerb_torcs_race_names_a_run_dir_that_is_not_one(
 ) -> None:
     assert main(["torcs", "race", "--policy", str(tmp_path / "nope")]) == 2
     assert "nope" in capsys.readouterr().err
+
+
+def test_kerb_torcs_race_without_a_policy_fields_robots_only(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    assert main(["torcs", "race", "--opponents", "berniw,pcontroller:2"]) == 2
+    err = capsys.readouterr().err
+    assert "without --policy the race is TORCS's robots alone" in err and "--policy DIR" in err
+    assert main(["torcs", "race", "--opponents", ""]) == 2
+    assert "no robots to race" in capsys.readouterr().err

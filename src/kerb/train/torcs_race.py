@@ -40,7 +40,7 @@ from kerb.envs.scr_env import CLIENT_OPTIONS
 from kerb.errors import ConfigError
 from kerb.sim.scr_fields import COL, SLICES
 from kerb.torcs import bridge
-from kerb.torcs.robots import STOCK_CAR, Robot, installed_robots
+from kerb.torcs.robots import STOCK_CAR, Robot, installed_robots, run_robot_race
 from kerb.train.config import env_spec_kwargs
 from kerb.train.evaluate import EVAL_STEPS_PER_LAP, check_observations, load_agent
 
@@ -57,6 +57,8 @@ OPPONENT_DRIVERS = ("pcontroller",)
 """SCR opponents ``kerb torcs race`` can field: the P-controller as an SCR client in a lane.
 Any other name is a TORCS robot module (:mod:`kerb.torcs.robots`), checked when the race
 starts against the installed robots."""
+ROBOTS_ALONE = ("berniw", "bt")
+"""The field of ``kerb torcs race`` without a policy and without ``--opponents``."""
 _ROBOT_NAME = re.compile(r"[a-z][a-z0-9_]*")
 DT_S = 0.02
 """Simulated time per SCR step [s]."""
@@ -460,5 +462,56 @@ def race_in_torcs(
         "torcs_race_laps": race.laps,
         "laps_done_on_the_road": me["laps"] >= cfg.laps and me["off_track_steps"] == 0,
         "cars": cars_out,
+        "wall_s": round(wall, 2),
+    }
+
+
+def race_robots_alone(cfg: TorcsRaceConfig) -> dict[str, Any]:
+    """TORCS's robots of ``cfg.opponents`` racing ``cfg.laps`` laps alone, no kerb car
+    (:func:`kerb.torcs.robots.run_robot_race`); the report in :func:`race_in_torcs`'s layout,
+    the cars in finishing order from TORCS's result table. ``lap_times_s`` is a robot's laps
+    when it races alone (TORCS prints only its leader's), else None; ``off_track_s`` is None
+    (only the bridge logs it, and the bridge drives kerb's car)."""
+    scripted = [o for o in cfg.opponents if o in OPPONENT_DRIVERS]
+    if scripted:
+        raise ValueError(
+            "without --policy the race is TORCS's robots alone, and pcontroller opponents are "
+            "SCR cars racing a kerb car: give --policy DIR (or --policy pcontroller), or only "
+            "robots in --opponents"
+        )
+    if not cfg.opponents:
+        raise ValueError("no robots to race: name them in --opponents, or give --policy DIR")
+    robots = field_robots(list(cfg.opponents), installed_robots())
+    t0 = time.perf_counter()
+    table = run_robot_race(cfg.track, robots, cfg.laps, timeout_s=cfg.wall_limit_s)
+    wall = time.perf_counter() - t0
+    cars = [
+        {
+            "driver": row["driver"],
+            "robot": f"{row['module']}:{row['idx']}",
+            "car": row["car"],
+            "position": row["position"],
+            "laps": row["laps"],
+            "lap_times_s": row["lap_times_s"],
+            "best_lap_s": row["best_lap_s"],
+            "time_s": round(row["time_s"], 3),
+            "top_speed_kmh": row["top_speed_kmh"],
+            "damage": row["damage"],
+            "off_track_s": None,
+            "error": None,
+            "kerb_car": False,
+        }
+        for row in table
+    ]
+    return {
+        "policy": None,
+        "track": cfg.track,
+        "laps_asked": cfg.laps,
+        "opponents": list(cfg.opponents),
+        "end": "race over",
+        "robots": [r.spec for r in robots],
+        "every_car_undamaged": all(c["damage"] == 0 for c in cars),
+        "torcs_race_laps": cfg.laps,
+        "cars": cars,
         "wall_s": round(wall, 2),
     }

@@ -4,9 +4,10 @@
 * ``kerb torcs install``: build the bridge (fetching the headers if needed) and install it.
 * ``kerb torcs run --track g-track-1 [--port 3001] [--laps L]``: run TORCS headless with the
   bridge until the race ends or Ctrl-C; SCR clients connect to the printed port(s).
-* ``kerb torcs race [--policy DIR] [--opponents pcontroller:4,berniw] [--laps 3]``: a trained
-  run's policy (or the P-controller) races among slower SCR cars and TORCS's own robots in real
-  TORCS (:mod:`kerb.train.torcs_race`).
+* ``kerb torcs race [--policy DIR|pcontroller] [--opponents pcontroller:4,berniw] [--laps 3]``:
+  a trained run's policy (or the P-controller) races among slower SCR cars and TORCS's own
+  robots in real TORCS (:mod:`kerb.train.torcs_race`); without ``--policy`` TORCS's robots
+  race alone (berniw and bt unless ``--opponents`` names others).
 """
 
 from __future__ import annotations
@@ -187,35 +188,52 @@ def cmd_torcs_run(args: argparse.Namespace) -> int:
 
 
 def cmd_torcs_race(args: argparse.Namespace) -> int:
-    from kerb.train.torcs_race import TorcsRaceConfig, parse_opponents, race_in_torcs
+    from kerb.train.torcs_race import (
+        ROBOTS_ALONE,
+        TorcsRaceConfig,
+        parse_opponents,
+        race_in_torcs,
+        race_robots_alone,
+    )
 
+    alone = args.policy is None
+    opponents = args.opponents
+    if opponents is None:
+        opponents = ",".join(ROBOTS_ALONE) if alone else "pcontroller:4"
     try:
         cfg = TorcsRaceConfig(
             track=args.track,
             laps=args.laps,
-            opponents=parse_opponents(args.opponents),
+            opponents=parse_opponents(opponents),
             opponent_speed_share=tuple(args.opponent_speed),
             seed=args.seed,
             port=args.port,
             wall_limit_s=args.wall_limit,
         )
-        report = race_in_torcs(cfg, args.policy, checkpoint=args.checkpoint)
+        if alone:
+            report = race_robots_alone(cfg)
+        else:
+            policy = None if str(args.policy) == "pcontroller" else args.policy
+            report = race_in_torcs(cfg, policy, checkpoint=args.checkpoint)
     except (bridge.TorcsError, ValueError) as err:
         return _fail(err)
     if args.json:
         print_json(report)
         return 0
+    field = "robot(s) alone" if alone else "opponent(s)"
     print(
-        f"kerb torcs race: {report['track']}, {len(report['opponents'])} opponent(s): "
+        f"kerb torcs race: {report['track']}, {len(report['opponents'])} {field}: "
         f"{report['end']} in {report['wall_s']} s"
     )
     for car in report["cars"]:
         if "robot" in car:
+            off = car["off_track_s"]
             print(
                 f"  P{car['position']} {car['driver']} (TORCS robot {car['robot']}, {car['car']}): "
                 f"{car['laps']} lap(s) {car['lap_times_s']}, best {car['best_lap_s']} s, "
-                f"damage {car['damage']}, {car['off_track_s']} s off the road"
-                + (f", error: {car['error']}" if car["error"] else "")
+                f"damage {car['damage']}"
+                + (f", {off} s off the road" if off is not None else "")
+                + (f", error: {car['error']}" if car.get("error") else "")
             )
             continue
         limit = f", limit {car['speed_limit_kmh']} km/h" if "speed_limit_kmh" in car else ""
@@ -274,19 +292,25 @@ def add_torcs_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
     run.set_defaults(func=cmd_torcs_run)
 
     race = tsub.add_parser(
-        "race", help="a trained policy (or the P-controller) races among slower cars in TORCS"
+        "race",
+        help="a trained policy (or the P-controller) races TORCS's robots and slower SCR cars; "
+        "without --policy the robots race alone",
     )
     race.add_argument(
-        "--policy", type=Path, default=None, help="a kerb train run (default: the P-controller)"
+        "--policy",
+        type=Path,
+        default=None,
+        help="a kerb train run, or pcontroller (the P-controller); left out: the robots alone",
     )
     race.add_argument("--checkpoint", default="auto", help="auto, latest, best or a step")
     race.add_argument("--track", default="g-track-1", help="an installed TORCS track")
     race.add_argument("--laps", type=int, default=3, help="laps kerb's car drives")
     race.add_argument(
         "--opponents",
-        default="pcontroller:4",
+        default=None,
         help="drivers ahead on the grid, NAME or NAME:COUNT, comma-separated: pcontroller (an "
-        "SCR car in a lane) or a TORCS robot (berniw, bt, inferno, ...: at the front of the grid)",
+        "SCR car in a lane) or a TORCS robot (berniw, bt, inferno, ...: at the front of the "
+        "grid); empty: a time trial; default: pcontroller:4 with --policy, berniw,bt without",
     )
     race.add_argument(
         "--opponent-speed",
