@@ -40,6 +40,7 @@ def _cars(n: int, params: car.CarParams, grip: float) -> dict:
         "actions": np.zeros((n, car.N_ACTION)),
         "grip": np.full(n, grip),
         "extra": np.zeros(n),
+        "grade": np.zeros(n),
         "auto": np.ones(n, dtype=np.bool_),
         "pa": params.to_array(),
     }
@@ -47,7 +48,8 @@ def _cars(n: int, params: car.CarParams, grip: float) -> dict:
 
 def _step(c: dict) -> None:
     car.step_cars_serial(
-        c["state"], c["gear"], c["actions"], c["grip"], c["extra"], c["auto"], c["pa"],
+        c["state"], c["gear"], c["actions"], c["grip"], c["extra"], c["grade"], c["auto"],
+        c["pa"],
         DT, SUBSTEPS,
     )  # fmt: skip
 

@@ -32,6 +32,7 @@ class Sim:
         self.actions = np.zeros((n, car.N_ACTION))
         self.grip = np.full(n, grip)
         self.extra = np.zeros(n)
+        self.grade = np.zeros(n)
         self.auto = np.full(n, auto, dtype=np.bool_)
 
     def place(self, speed: np.ndarray | float, x=0.0, y=0.0, yaw=0.0) -> None:
@@ -40,8 +41,8 @@ class Sim:
 
     def step(self, kernel=car.step_cars_serial, substeps: int = SUB) -> None:
         kernel(
-            self.state, self.gear, self.actions, self.grip, self.extra, self.auto, self.pa,
-            DT, substeps,
+            self.state, self.gear, self.actions, self.grip, self.extra, self.grade, self.auto,
+            self.pa, DT, substeps,
         )  # fmt: skip
 
     @property
@@ -313,6 +314,25 @@ def test_coasting_in_neutral_and_engine_braking() -> None:
     assert sim.state[1, car.ACCEL_X] < sim.state[0, car.ACCEL_X] - 0.5
 
 
+def test_a_grade_adds_m_g_sin_of_the_slope_against_the_car() -> None:
+    """Coasting in neutral at 30 m/s: uphill 10 % the car decelerates by g * 0.1 / sqrt(1.01)
+    more than on the flat, downhill as much less; at rest in neutral on the slope it rolls
+    back at that rate less rolling resistance."""
+    v0 = 30.0
+    sim = Sim(4, auto=False)
+    sim.place(np.array([v0, v0, v0, 0.0]))
+    sim.actions[:, car.A_GEAR] = 0.0
+    sim.grade[:] = [0.0, 0.1, -0.1, 0.1]
+    for _ in range(10):
+        sim.step()
+    ax = sim.state[:, car.ACCEL_X]
+    slope = G * 0.1 / math.sqrt(1.01)
+    assert ax[1] - ax[0] == pytest.approx(-slope, rel=0.01)
+    assert ax[2] - ax[0] == pytest.approx(slope, rel=0.01)
+    assert ax[3] == pytest.approx(-(slope - P.rolling_resistance * G), rel=0.02)
+    assert sim.state[3, car.VX] < 0.0
+
+
 def test_pull_away_and_wheelspin_on_low_grip() -> None:
     sim = Sim(2)
     sim.grip[1] = 0.4
@@ -562,7 +582,16 @@ def test_random_sweep_stays_finite_and_bounded() -> None:
         if k % 10 == 0:
             sim.actions[:100, car.A_STEER] *= -1.0
         car.step_cars(
-            sim.state, sim.gear, sim.actions, sim.grip, sim.extra, sim.auto, sim.pa, DT, SUB
+            sim.state,
+            sim.gear,
+            sim.actions,
+            sim.grip,
+            sim.extra,
+            sim.grade,
+            sim.auto,
+            sim.pa,
+            DT,
+            SUB,
         )
         s = sim.state
         assert np.all(np.isfinite(s))
@@ -603,7 +632,9 @@ def test_any_held_action_is_stable(steer, accel, brake, gear, clutch, speed, gri
 def test_step_cars_rejects_bad_substeps() -> None:
     sim = Sim(1)
     with pytest.raises(ValueError):
-        car.step_cars(sim.state, sim.gear, sim.actions, sim.grip, sim.extra, sim.auto, PA, DT, 0)
+        car.step_cars(
+            sim.state, sim.gear, sim.actions, sim.grip, sim.extra, sim.grade, sim.auto, PA, DT, 0
+        )
 
 
 def test_serial_and_parallel_identical() -> None:

@@ -16,7 +16,7 @@ from kerb.sim.torcs_xml import (
     torcs_data_dirs,
     unit_to_si,
 )
-from kerb.sim.track import Segment, Track, TrackError
+from kerb.sim.track import GRADE, Segment, Track, TrackError
 
 # Largest closure gap [m] of an installed track. The largest found is wheel-2's 0.26 m (then
 # forza's 0.15 m, whose arcs in the file add up to 359.984 degrees): small errors in the data
@@ -221,6 +221,34 @@ def test_synthetic_reads_exact_segments(tmp_path: Path) -> None:
     track_dir.mkdir()
     _write(track_dir, SYNTHETIC, "synthetic-dir.xml")
     assert read_torcs_track(track_dir).segments == track.segments
+
+
+def test_heights_chain_from_z_start_z_end_and_grade(tmp_path: Path) -> None:
+    """Each segment's grade is its height change over its length: ``grade`` in percent from
+    where the previous one ended, ``z end`` (or the mean of its sides) from ``z start``, and a
+    segment with neither stays level."""
+    body = """
+      <section name="up"><attstr name="type" val="str"/><attnum name="lg" val="200"/>
+        <attnum name="grade" unit="%" val="5"/></section>
+      <section name="flat"><attstr name="type" val="lft"/><attnum name="radius" val="50"/>
+        <attnum name="arc" unit="deg" val="180"/></section>
+      <section name="down"><attstr name="type" val="str"/><attnum name="lg" val="100"/>
+        <attnum name="z end left" val="2"/><attnum name="z end right" val="4"/></section>
+      <section name="rest"><attstr name="type" val="lft"/><attnum name="radius" val="50"/>
+        <attnum name="arc" unit="deg" val="90"/><attnum name="z start" val="3"/>
+        <attnum name="z end" val="0"/></section>
+      <section name="last"><attstr name="type" val="str"/><attnum name="lg" val="100"/></section>
+    """
+    track = read_torcs_track(_segments_file(tmp_path, body))
+    grades = [seg.grade for seg in track.segments]
+    assert grades == pytest.approx([0.05, 0.0, (3.0 - 10.0) / 100.0, -3.0 / (25.0 * math.pi), 0.0])
+    # The table carries each piece's grade for the simulator.
+    assert list(track.table[:, GRADE]) == pytest.approx(grades)
+    steep = '<section name="x"><attstr name="type" val="str"/><attnum name="lg" val="10"/>'
+    with pytest.raises(TrackError, match="grade >= 100 %"):
+        read_torcs_track(
+            _segments_file(tmp_path, steep + '<attnum name="z end" val="12"/></section>')
+        )
 
 
 def _spiral_file(tmp_path: Path, extra: str) -> Path:

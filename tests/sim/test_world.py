@@ -1,6 +1,7 @@
 """The batched world: track coordinates, laps, SCR scalars, groups."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -8,7 +9,7 @@ import pytest
 from kerb.agents.experts import PController
 from kerb.sim import car
 from kerb.sim.scr_fields import COL, SLICES
-from kerb.sim.track import Track
+from kerb.sim.track import Segment, Track
 from kerb.sim.track import oval as make_oval
 from kerb.sim.world import World
 
@@ -86,6 +87,27 @@ def test_off_track_lowers_grip_and_blanks_rangefinders() -> None:
     assert w.grip[0] == pytest.approx(w.config.offtrack_grip)
     assert np.all(w.sensors[0, SLICES["track"]] == -1.0)
     assert w.sensors[0, COL["trackPos"]] > 1.0
+
+
+def test_a_climb_slows_a_coasting_car_by_its_grade() -> None:
+    """Two groups, one on a level copy of a track, one on the same layout whose first straight
+    climbs 8 %: each car reads the grade of the piece it is on, and coasting up the climb for
+    1 s it loses g * 0.08 / sqrt(1.0064) m/s more than on the level."""
+    level = Track("level", [Segment("str", length=400.0), Segment("lft", radius=60.0, arc=math.pi),
+                            Segment("str", length=400.0), Segment("lft", radius=60.0, arc=math.pi)],
+                  width=12.0)  # fmt: skip
+    hill = Track("hill", [replace(level.segments[0], grade=0.08), *level.segments[1:2],
+                          replace(level.segments[2], grade=-0.08), *level.segments[3:]],
+                 width=12.0)  # fmt: skip
+    speeds = []
+    for track in (level, hill):
+        w = World(track)
+        w.place(np.array([0]), np.array([50.0]), np.array([0.0]), np.array([25.0]))
+        assert w.grade[0] == (0.08 if track is hill else 0.0)
+        for _ in range(50):
+            w.step(np.array([[0.0, 0.0, 0.0, 0.0, 1.0]]))
+        speeds.append(w.state[0, car.VX])
+    assert speeds[0] - speeds[1] == pytest.approx(9.80665 * 0.08 / math.sqrt(1.0064), rel=0.02)
 
 
 def test_groups_do_not_see_each_other() -> None:

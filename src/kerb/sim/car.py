@@ -24,6 +24,10 @@ Model
 * **Resistances.** Aerodynamic drag ``0.5 rho CdA |v| v`` on the velocity vector and rolling
   resistance ``(Crr + extra) m g`` on ``vx``. The caller gives, per car and control step, a grip
   multiplier (1 on tarmac) and the extra rolling-resistance coefficient (0 on tarmac).
+* **Grade.** On a road rising ``grade`` metres per metre gravity pulls the car back along its
+  length with ``m g grade / sqrt(1 + grade**2)`` (m g sin of the slope; the car taken as
+  heading along the road), given by the caller per car and control step (0 on the flat). The
+  tyres' loads keep m g (cos of a 10 % slope is 0.995).
 * **Brakes.** Full pedal gives ``brake_force_max_n`` at the contact patches, split by
   ``brake_front_bias`` and opposing each axle's rolling velocity. Close to rest the direction
   factor of brakes and rolling resistance ramps linearly over ``stop_speed_mps`` (raised when a
@@ -486,6 +490,7 @@ def _step_car(
     actions: np.ndarray,
     grip_arr: np.ndarray,
     extra_arr: np.ndarray,
+    grade_arr: np.ndarray,
     auto_arr: np.ndarray,
     p: np.ndarray,
     dt: float,
@@ -518,6 +523,8 @@ def _step_car(
     clutch = _clip(actions[i, A_CLUTCH], 0.0, 1.0)
     grip = _clip(grip_arr[i], 0.0, 2.0)
     extra = _clip(extra_arr[i], 0.0, 5.0)
+    grade = _clip(grade_arr[i], -0.9, 0.9)
+    slope_n = mg * grade / math.sqrt(1.0 + grade * grade)
 
     vx = state[i, VX]
     vy = state[i, VY]
@@ -658,6 +665,7 @@ def _step_car(
             + fxr
             - k_drag * speed * vx
             - rolling_n * _clip(vx * inv_v_stop, -1.0, 1.0)
+            - slope_n
         )
         fy = fyf_body + fyr - k_drag * speed * vy
         ax = fx * inv_m
@@ -717,13 +725,16 @@ def _step_cars_impl(
     actions: np.ndarray,
     grip: np.ndarray,
     extra_rolling: np.ndarray,
+    grade: np.ndarray,
     auto_gear: np.ndarray,
     params_arr: np.ndarray,
     dt: float,
     substeps: int,
 ) -> None:
     for i in numba.prange(state.shape[0]):
-        _step_car(i, state, gear, actions, grip, extra_rolling, auto_gear, params_arr, dt, substeps)
+        _step_car(
+            i, state, gear, actions, grip, extra_rolling, grade, auto_gear, params_arr, dt, substeps
+        )
 
 
 step_cars_serial, step_cars_parallel = serial_and_parallel(_step_cars_impl)
@@ -736,6 +747,7 @@ def step_cars(
     actions: np.ndarray,
     grip: np.ndarray,
     extra_rolling: np.ndarray,
+    grade: np.ndarray,
     auto_gear: np.ndarray,
     params_arr: np.ndarray,
     dt: float,
@@ -745,14 +757,17 @@ def step_cars(
 
     ``state`` float64 (N, N_STATE) and ``gear`` int64 (N,) are updated; ``actions`` float64
     (N, N_ACTION); ``grip`` float64 (N,) tyre grip multiplier [-] (1 on tarmac); ``extra_rolling``
-    float64 (N,) extra rolling-resistance coefficient [-] (0 on tarmac); ``auto_gear`` bool or
+    float64 (N,) extra rolling-resistance coefficient [-] (0 on tarmac); ``grade`` float64 (N,)
+    the road's rise per metre under each car [-] (0 flat); ``auto_gear`` bool or
     uint8 (N,) (automatic gearbox where nonzero); ``params_arr`` from :meth:`CarParams.to_array`.
     Runs :data:`step_cars_parallel` from :data:`PARALLEL_MIN_CARS` cars on, else the serial one.
     """
     if substeps < 1 or not dt > 0.0:
         raise ValueError(f"step_cars needs dt > 0 and substeps >= 1, got {dt}, {substeps}")
     kernel = step_cars_parallel if state.shape[0] >= PARALLEL_MIN_CARS else step_cars_serial
-    kernel(state, gear, actions, grip, extra_rolling, auto_gear, params_arr, dt, int(substeps))
+    kernel(
+        state, gear, actions, grip, extra_rolling, grade, auto_gear, params_arr, dt, int(substeps)
+    )
 
 
 # --- construction -------------------------------------------------------------------------

@@ -49,7 +49,7 @@ N_SECTORS = 36
 MISSING = -1.0
 """The value SCR sends for a reading it does not have (off track, focus cool-down)."""
 
-# Extra columns of sensor_table(table), after the N_COLS columns of Track.table.
+# Extra columns of sensor_table(table), after the N_COLS columns of Track.table (grade included).
 TAN0_X = N_COLS  # cos of the heading at the piece's start
 TAN0_Y = N_COLS + 1  # sin of the heading at the piece's start
 X1 = N_COLS + 2  # centreline end, world x [m]

@@ -2,10 +2,11 @@
 
 Only the centreline geometry is read: the ordered segments of ``Main Track / Track Segments``
 (``Main Track / segments`` in version 0-3 files), their type (``str``, ``lft``, ``rgt``), length,
-radius, end radius and arc, and the road width. Elevation, banking, sides, barriers, pits and
-surfaces are ignored. The standard library parses the file; the ``<!DOCTYPE ... [<!ENTITY ...>]>``
-preamble and the entity references it declares (``&default-surfaces;`` etc.) are removed before
-parsing, so nothing outside the file is ever read or fetched.
+radius, end radius and arc, the road width and each segment's mean grade. Banking, sides,
+barriers, pits and surfaces are ignored. The standard library parses the file; the
+``<!DOCTYPE ... [<!ENTITY ...>]>`` preamble and the entity references it declares
+(``&default-surfaces;`` etc.) are removed before parsing, so nothing outside the file is ever
+read or fetched.
 
 How this follows TORCS 1.3 (``src/modules/track/track3.cpp`` / ``track4.cpp`` and
 ``src/libs/tgf/params.cpp``):
@@ -30,6 +31,13 @@ How this follows TORCS 1.3 (``src/modules/track/track3.cpp`` / ``track4.cpp`` an
   rather than ``arc``. The reader emits these sub-segments (constant-radius :class:`Segment`
   objects carrying the TORCS segment's name), so the lap length and the closure of the layout
   are those of TORCS.
+* **Elevation.** A segment starts at ``z start`` (or the mean of ``z start left`` and
+  ``z start right``) when given, else where the previous one ended (0 m for the first), and ends
+  at ``z end`` (or the mean of its left and right), else ``z start + grade * length`` when a
+  ``grade`` is given, else at its start height, as TORCS's ``track4.cpp`` chains the heights.
+  Its :attr:`~kerb.sim.track.Segment.grade` is (end - start) / length (the sub-segments of a
+  spiral share it). TORCS smooths the height between segments with a spline (``profil``); kerb
+  keeps each segment's mean slope, so the height climbed over each segment is TORCS's.
 * A segment section without a ``type`` is skipped, as TORCS does.
 
 Bad input raises :class:`~kerb.sim.track.TrackError` naming the file and the problem.
@@ -37,6 +45,7 @@ Bad input raises :class:`~kerb.sim.track.TrackError` naming the file and the pro
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import re
@@ -292,11 +301,50 @@ def _spiral_pieces(
     return [(r, cur_length / r) for r in radii]
 
 
+def _side_mean(sec: ET.Element, name: str, where: str) -> float | None:
+    """``name`` (``z start``, ``z end``) of a section [m], else the mean of its ``left`` and
+    ``right`` values when both are given, else the one given; None without any."""
+    both = _num(sec, name, None, where, _LENGTH_UNITS)
+    if both is not None:
+        return both
+    sides = [_num(sec, f"{name} {side}", None, where, _LENGTH_UNITS) for side in ("left", "right")]
+    given = [z for z in sides if z is not None]
+    return sum(given) / len(given) if given else None
+
+
+def _heights(sec: ET.Element, where: str, z_prev: float, length: float) -> tuple[float, float]:
+    """(start, end) height [m] of a segment section that follows one ending at ``z_prev``
+    (see the module docstring)."""
+    z0 = _side_mean(sec, "z start", where)
+    z0 = z_prev if z0 is None else z0
+    z1 = _side_mean(sec, "z end", where)
+    if z1 is None:
+        grade = _num(sec, "grade", None, where, _RATIO_UNITS)
+        z1 = z0 + grade * length if grade is not None else z0
+    return z0, z1
+
+
 def _read_segment(
+    sec: ET.Element, where: str, width: float | None, global_step_len: float, z_prev: float = 0.0
+) -> tuple[list[Segment], float]:
+    """The :class:`Segment` objects of one segment section (none for a section without type;
+    several for a spiral), with road ``width`` [m] (``None``: the track's), and the height [m]
+    at its end, the previous section ending at ``z_prev``."""
+    pieces = _segment_shapes(sec, where, width, global_step_len)
+    if not pieces:
+        return [], z_prev
+    length = sum(p.centre_length for p in pieces)
+    z0, z1 = _heights(sec, where, z_prev, length)
+    grade = (z1 - z0) / length
+    if not abs(grade) < 1.0:
+        raise TrackError(f"{where}: climbs {z1 - z0:.1f} m over {length:.1f} m (grade >= 100 %)")
+    return [dataclasses.replace(p, grade=grade) for p in pieces], z1
+
+
+def _segment_shapes(
     sec: ET.Element, where: str, width: float | None, global_step_len: float
 ) -> list[Segment]:
-    """The :class:`Segment` objects of one segment section (none for a section without type;
-    several for a spiral), with road ``width`` [m] (``None``: the track's)."""
+    """The flat :class:`Segment` objects of one segment section (see :func:`_read_segment`)."""
     name = sec.get("name", "")
     kind = _str(sec, "type", "")
     if not kind:
@@ -392,6 +440,7 @@ def read_torcs_track(path: str | Path) -> Track:
 
     segments: list[Segment] = []
     current_width: float | None = None
+    z_end = 0.0
     for sec in seg_list:
         if sec.tag != "section":
             continue
@@ -402,7 +451,8 @@ def read_torcs_track(path: str | Path) -> Track:
                 raise TrackError(f"{where}: width must be > 0, got {seg_width}")
             current_width = seg_width
         try:
-            segments.extend(_read_segment(sec, where, current_width, global_step_len))
+            read, z_end = _read_segment(sec, where, current_width, global_step_len, z_end)
+            segments.extend(read)
         except TrackError as exc:
             if str(exc).startswith(file_label):
                 raise

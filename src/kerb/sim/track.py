@@ -39,7 +39,8 @@ WIDTH = 6  # road width [m]
 CX = 7  # arc centre, world x [m] (0 for a straight)
 CY = 8  # arc centre, world y [m] (0 for a straight)
 SEG = 9  # index of the Segment this piece belongs to
-N_COLS = 10
+GRADE = 10  # road grade along the piece, rise per metre of centreline [-] (+ uphill)
+N_COLS = 11
 
 SPIRAL_STEP_RAD = math.radians(5.0)
 """A spiral (radius != end radius) is cut into constant-radius pieces of at most this arc."""
@@ -65,6 +66,8 @@ class Segment:
     width: float | None = None
     """Road width [m]; ``None`` means the track's default width."""
     name: str = ""
+    grade: float = 0.0
+    """Mean road grade: height gained per metre of centreline [-] (0.1 is TORCS's 10 %)."""
 
     def __post_init__(self) -> None:
         label = self.name or self.kind
@@ -87,6 +90,10 @@ class Segment:
                 raise TrackError(f"segment {label!r}: arc must be in (0, 2 pi] rad, got {self.arc}")
         if self.width is not None and not (math.isfinite(self.width) and self.width > 0.0):
             raise TrackError(f"segment {label!r}: width must be > 0, got {self.width}")
+        if not (math.isfinite(self.grade) and abs(self.grade) < 1.0):
+            raise TrackError(
+                f"segment {label!r}: grade must be a rise per metre in (-1, 1), got {self.grade}"
+            )
 
     @property
     def centre_length(self) -> float:
@@ -135,7 +142,7 @@ def _layout(segments: tuple[Segment, ...], width: float) -> np.ndarray:
                 cx, cy = x - math.sin(h) / k, y + math.cos(h) / k
                 h1 = h + k * length
                 x1, y1 = cx + math.sin(h1) / k, cy - math.cos(h1) / k
-            rows.append([s, length, x, y, h, k, w, cx, cy, float(si)])
+            rows.append([s, length, x, y, h, k, w, cx, cy, float(si), seg.grade])
             x, y, h, s = x1, y1, h1, s + length
     return np.asarray(rows, dtype=np.float64).reshape(-1, N_COLS)
 

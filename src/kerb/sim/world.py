@@ -74,7 +74,8 @@ class WorldConfig:
 
 def _track_update_impl(  # noqa: PLR0913
     table, length, state, piece, s, t, prev_s, dist_raced, laps, best_laps, cur_lap_time,
-    last_lap_time, grip, rolling, offtrack_grip, offtrack_rolling, dt, lap_done, lap_started,
+    last_lap_time, grip, rolling, grade, offtrack_grip, offtrack_rolling, dt, lap_done,
+    lap_started,
 ):  # fmt: skip
     for i in prange(state.shape[0]):
         p, si, ti = trk.locate(table, state[i, car_model.X], state[i, car_model.Y], piece[i])
@@ -103,6 +104,7 @@ def _track_update_impl(  # noqa: PLR0913
         piece[i] = p
         s[i] = si
         t[i] = ti
+        grade[i] = table[p, trk.GRADE]
         if abs(ti) > 0.5 * table[p, trk.WIDTH]:
             grip[i] = offtrack_grip
             rolling[i] = offtrack_rolling
@@ -201,6 +203,8 @@ class World:
         self.damage = np.zeros(n)
         self.grip = np.ones(n)
         self.rolling = np.zeros(n)
+        self.grade = np.zeros(n)
+        """Road grade under each car, rise per metre [-] (the track's, at its piece)."""
         self.collided = np.zeros(n, dtype=np.bool_)
         self.collided_with = np.full(n, -1, dtype=np.int64)
         self.focus_request_deg = np.full(n, 360.0)
@@ -271,6 +275,7 @@ class World:
         off = np.abs(t) > half
         self.grip[idx] = np.where(off, self.config.offtrack_grip, 1.0)
         self.rolling[idx] = np.where(off, self.config.offtrack_rolling, 0.0)
+        self.grade[idx] = self.track.table[self.piece[idx], trk.GRADE]
         self.compute_sensors(idx)
 
     # --- stepping -----------------------------------------------------------------------
@@ -282,15 +287,15 @@ class World:
             np.clip(actions, ACTION_LOW, ACTION_HIGH, out=self.actions)
         cfg = self.config
         self._step_cars(
-            self.state, self.gear, self.actions, self.grip, self.rolling, self.auto_gear,
-            self.params_arr, cfg.dt_s, cfg.substeps,
+            self.state, self.gear, self.actions, self.grip, self.rolling, self.grade,
+            self.auto_gear, self.params_arr, cfg.dt_s, cfg.substeps,
         )  # fmt: skip
         if cfg.collisions and self.cars_per_group > 1:
             self._collide()
         self._track_update(
             self.track.table, self.track.length, self.state, self.piece, self.s, self.t,
             self.prev_s, self.dist_raced, self.laps, self.best_laps, self.cur_lap_time,
-            self.last_lap_time, self.grip, self.rolling, cfg.offtrack_grip,
+            self.last_lap_time, self.grip, self.rolling, self.grade, cfg.offtrack_grip,
             cfg.offtrack_rolling, cfg.dt_s, self.lap_done, self.lap_started,
         )  # fmt: skip
         self.time_s += cfg.dt_s
