@@ -10,6 +10,7 @@ import pytest
 from train_helpers import small_run
 
 from kerb.agents.experts import PController
+from kerb.sim import car
 from kerb.sim.scr_fields import COL
 from kerb.train.evaluate import METRIC_KEYS, evaluate, load_agent, summarize
 from kerb.train.logger import Logger, read_metrics
@@ -84,6 +85,20 @@ def test_evaluate_the_expert_gives_sane_driving_metrics() -> None:
     assert result["collisions"] == 0 and result["collisions_per_km"] == 0.0
     assert result["collision_events"] == 0 and result["collision_events_per_km"] == 0.0
     assert "collisions_per_km" not in METRIC_KEYS  # it can be None; the loop logs floats
+
+
+def test_judged_episodes_start_at_rest_whatever_the_training_started_at() -> None:
+    from kerb.train.evaluate import make_eval_env
+
+    trained = {"track": "random", "new_track_every": 500, "tracks_at_once": 4,
+               "initial_speed_kmh": 120.0, "speed_limit_kmh": 90.0}  # fmt: skip
+    env = make_eval_env("kerb/LaneKeeping-v0", env_kwargs=trained, track="oval", max_laps=1,
+                        agent=ExpertAgent(None))  # fmt: skip
+    cfg = env.unwrapped.config
+    assert cfg.initial_speed_kmh == 0.0 and cfg.start == "start_line" and cfg.track == "oval"
+    assert cfg.speed_limit_kmh == 90.0 and cfg.new_track_every == 0
+    env.reset(seed=0)
+    assert env.unwrapped.world.state[0, car.VX] == 0.0
 
 
 class RamAgent:

@@ -87,14 +87,15 @@ def make_eval_env(
     render: bool = False,
     max_steps: int | None = None,
 ) -> gym.Env:
-    """A single env of ``env_id`` starting on the start line of ``track`` (tiled for a discrete
-    agent), with the training env options otherwise; episodes end after ``max_steps`` steps
+    """A single env of ``env_id`` starting at rest on the start line of ``track`` (tiled for a
+    discrete agent), with the training env options otherwise; episodes end after ``max_steps`` steps
     (default: 3 minutes of simulated time per lap, at least 15,000 steps)."""
     from kerb.envs.actions import TiledActions
 
     # Laps, not a clock, end an evaluation: allow 3 minutes of simulated time per lap.
-    # Training-only options: a held-out track is fixed and never rotated.
-    train_only = {"new_track_every", "tracks_at_once"}
+    # Training-only options: a held-out track is fixed and never rotated, and every judged
+    # episode starts at rest on the start line, whatever speeds the training started at.
+    train_only = {"new_track_every", "tracks_at_once", "initial_speed_kmh"}
     kwargs = {
         **{k: v for k, v in (env_kwargs or {}).items() if k not in train_only},
         "track": track,
