@@ -93,3 +93,14 @@ def test_glimpse_squares_are_centred_on_the_location() -> None:
     # Centre at x = 0.75 * 64 = 48, y = 0.25 * 64 = 16 (panel pixels); square side 16 px.
     assert abs((xs.min() + xs.max()) / 2 - 48) <= 1 and abs((ys.min() + ys.max()) / 2 - 16) <= 1
     assert xs.max() - xs.min() == pytest.approx(16, abs=1)
+
+
+def test_the_dashboard_rows_are_framed_in_white_at_the_bottom() -> None:
+    chase = np.zeros((64, 64, 3), np.uint8)
+    ego = np.zeros((16, 16, 3), np.uint8)
+    layout = AttentionLayout("glimpse", patch=4, scales=1, dashboard=2)
+    frame = attention_frame(chase, ego, {"location": np.array([0.0, -0.5])}, layout)
+    white = np.nonzero((frame[:, 64:] == 255).all(axis=2))
+    # 16 px at 4x: the frame spans the whole width and the bottom 2 rows (panel y 56..63).
+    assert white[0].min() == 56 and white[0].max() == 63
+    assert white[1].min() == 0 and white[1].max() == 63

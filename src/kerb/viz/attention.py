@@ -6,7 +6,8 @@ observation, or the ego view rendered for a sensor-vector agent) with, drawn ove
 - soft attention over a CNN feature map: the weights, upsampled to the image, as a red heat map
   (brightest = most weight);
 - soft attention over sensor groups: one bar per group (rangefinders, car state, ...);
-- glimpses: the squares of every glimpse scale at the location the agent glimpsed.
+- glimpses: the squares of every glimpse scale at the location the agent glimpsed, and a white
+  frame round the bottom rows a glimpse core reads whole at every step (``glimpse_dashboard``).
 """
 
 from __future__ import annotations
@@ -33,6 +34,8 @@ class AttentionLayout:
     names: tuple[str, ...] = ()
     patch: int = 0
     scales: int = 0
+    dashboard: int = 0
+    """Bottom rows a glimpse core reads whole at every step."""
 
 
 def attention_layout(agent: object) -> AttentionLayout:
@@ -41,7 +44,12 @@ def attention_layout(agent: object) -> AttentionLayout:
     cfg = getattr(agent, "config", None)
     net = getattr(cfg, "net", "mlp")
     if net == "glimpse":
-        return AttentionLayout("glimpse", patch=cfg.glimpse_patch, scales=cfg.glimpse_scales)
+        return AttentionLayout(
+            "glimpse",
+            patch=cfg.glimpse_patch,
+            scales=cfg.glimpse_scales,
+            dashboard=getattr(cfg, "glimpse_dashboard", 0),
+        )
     network = getattr(agent, "q_net", None) or getattr(agent, "model", None)
     if net != "soft_attention" or network is None:
         raise ConfigError(
@@ -73,11 +81,17 @@ def _heat(ego: np.ndarray, weights: np.ndarray, map_shape: tuple[int, int]) -> n
     return out.clip(0, 255).astype(np.uint8)
 
 
-def _glimpses(ego: np.ndarray, loc: np.ndarray, patch: int, scales: int) -> np.ndarray:
-    """The image with a square per glimpse scale centred at ``loc`` (x, y in [-1, 1])."""
+def _glimpses(
+    ego: np.ndarray, loc: np.ndarray, patch: int, scales: int, dashboard: int = 0
+) -> np.ndarray:
+    """The image with a square per glimpse scale centred at ``loc`` (x, y in [-1, 1]) and a
+    frame round its bottom ``dashboard`` rows."""
     h, w = ego.shape[:2]
     img = Image.fromarray(_upscaled(ego))
     draw = ImageDraw.Draw(img)
+    if dashboard:
+        top = (h - dashboard) * SCALE
+        draw.rectangle((0, top, w * SCALE - 1, h * SCALE - 1), outline=(255, 255, 255), width=2)
     cx = (float(loc[0]) + 1.0) / 2.0 * w * SCALE
     cy = (float(loc[1]) + 1.0) / 2.0 * h * SCALE
     colours = [(255, 40, 40), (255, 170, 0), (255, 255, 80), (80, 200, 255)]
@@ -110,7 +124,7 @@ def attention_frame(
     """One frame (H, W, 3) uint8: ``chase`` beside ``ego`` (H', W', 3) with the attention of
     one step (``attention["attention"]`` (N,) weights or ``attention["location"]`` (2,))."""
     if layout.kind == "glimpse":
-        right = _glimpses(ego, attention["location"], layout.patch, layout.scales)
+        right = _glimpses(ego, attention["location"], layout.patch, layout.scales, layout.dashboard)
     elif layout.kind == "map":
         right = _heat(ego, attention["attention"], layout.map_shape)
     else:
