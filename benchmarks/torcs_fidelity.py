@@ -310,8 +310,9 @@ def lap_rows(rows: np.ndarray, lap: int) -> np.ndarray:
 
 def sensor_agreement(torcs_rows: np.ndarray, kerb_rows: np.ndarray, lap: int) -> dict[str, Any]:
     """The two flying laps compared at the same distFromStart (kerb's sensors interpolated onto
-    TORCS's positions): median and 95th percentile of abs(TORCS - kerb) per sensor, and the
-    TORCS / kerb ratio of wheelSpinVel and rpm (same speed, different car)."""
+    TORCS's positions): median, 95th percentile and root mean square of TORCS - kerb per sensor
+    (the speed trace's RMS difference among them), and the TORCS / kerb ratio of wheelSpinVel
+    and rpm (same speed, different car)."""
     t, k = lap_rows(torcs_rows, lap), lap_rows(kerb_rows, lap)
     if len(t) < 10 or len(k) < 10:
         return {"error": "lap missing"}
@@ -331,6 +332,7 @@ def sensor_agreement(torcs_rows: np.ndarray, kerb_rows: np.ndarray, lap: int) ->
         out[name] = {
             "median_abs_diff": _r(np.median(d), 4),
             "p95_abs_diff": _r(np.percentile(d, 95), 4),
+            "rms_diff": _r(float(np.sqrt(np.mean(d * d))), 4),
             "unit": unit,
         }
     sl = SLICES["track"]
@@ -974,16 +976,21 @@ def _print_tables(result: dict[str, Any]) -> None:
     fid = result.get("fidelity", {})
     if fid:
         print("\nflying lap (lap 2), expert, TORCS vs kerb")
-        print(f"{'track':<12}{'lap s T/k':>18}{'rel':>8}{'km/h T/k':>16}{'|pos| T/k':>16}")
+        print(
+            f"{'track':<12}{'lap s T/k':>18}{'rel':>8}{'km/h T/k':>16}{'|pos| T/k':>16}"
+            f"{'RMS dv km/h':>13}"
+        )
         for track, res in fid.items():
             c = res.get("flying_lap") or {}
             if "lap_time_s" not in c:
                 print(f"{track:<12} {c.get('error') or res.get('error')}")
                 continue
             lt, sp, tp = c["lap_time_s"], c["mean_speed_kmh"], c["mean_abs_track_pos"]
+            rms = (res.get("sensors_at_same_distance") or {}).get("speedX", {}).get("rms_diff")
             print(
                 f"{track:<12}{lt['torcs']:>9.2f}/{lt['kerb']:<8.2f}{c['lap_time_rel_diff']:>+8.1%}"
                 f"{sp['torcs']:>8.1f}/{sp['kerb']:<7.1f}{tp['torcs']:>8.3f}/{tp['kerb']:<7.3f}"
+                f"{rms if rms is not None else float('nan'):>13.2f}"
             )
     thr = result.get("throughput", {})
     if thr:
