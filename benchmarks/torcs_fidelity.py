@@ -10,8 +10,10 @@ brake while ``curLapTime`` < 0, :func:`hold_until_start`).
 
 1. **Sim fidelity.** kerb's P-controller expert (``PController``, limit ``--speed-limit``, 90
    km/h by default, rangefinders at -90..90 every 10 degrees, kerb/TorcsSCR-v0's client-side rpm
-   gearbox) drives 2 laps of each track in real TORCS (``kerb/TorcsSCR-v0`` on the bridge) and
-   in kerb's simulator (the set-up of ``kerb.train.rollout.expert_drive``: from the start line,
+   gearbox), or with ``--expert speedprofile`` the speed-profile driver near the grip limit
+   (:mod:`kerb.agents.speed_profile`, no limit, the track's map from its TORCS XML), drives 2
+   laps of each track in real TORCS (``kerb/TorcsSCR-v0`` on the bridge) and in kerb's
+   simulator (the set-up of ``kerb.train.rollout.expert_drive``: from the start line,
    at rest; expert_drive's own summary is kept as a cross-check). Lap 1 starts differently in
    the two, so the comparison is lap 2, the flying lap: lap time, time-mean speedX, mean and max
    abs(trackPos), with the relative lap-time difference (TORCS - kerb) / TORCS. Both are cut
@@ -82,6 +84,9 @@ from kerb.torcs import bridge  # noqa: E402
 from kerb.train.torcs_race import held_at_start, scr_env  # noqa: E402
 
 SPEED_LIMIT_KMH = 90.0
+EXPERT = "pcontroller"
+"""The fidelity part's controller (``--expert``): the P-controller at ``--speed-limit``, or the
+speed-profile driver (:mod:`kerb.agents.speed_profile`, near the grip limit; no limit)."""
 DEFAULT_TRACKS = ("g-track-1", "aalborg", "e-track-2")
 IDLE_EXIT_S = 30.0
 """TORCS quits by itself this long after the last client datagram (against orphans)."""
@@ -147,6 +152,21 @@ def _race(track: str, laps: int, port: int) -> bridge.HeadlessRace:
 
 def _expert() -> PController:
     return PController(PControllerConfig(speed_limit_kmh=SPEED_LIMIT_KMH))
+
+
+def _fidelity_expert(track: str) -> Any:
+    """The fidelity part's controller on ``track`` (:data:`EXPERT`)."""
+    if EXPERT == "speedprofile":
+        from kerb.agents.speed_profile import SpeedProfileDriver
+        from kerb.sim.track import Track
+
+        return SpeedProfileDriver(Track.load(track))
+    return _expert()
+
+
+def _fidelity_limit() -> float | None:
+    """The speed limit of the fidelity part's envs: none for the speed-profile driver."""
+    return None if EXPERT == "speedprofile" else SPEED_LIMIT_KMH
 
 
 hold_until_start = held_at_start
@@ -234,15 +254,15 @@ def expert_in_kerb(track: str, laps: int) -> dict[str, Any]:
     (same env, same controller), plus that function's own summary as a cross-check."""
     from kerb.train.rollout import expert_drive
 
-    summary, _ = expert_drive(track, laps, SPEED_LIMIT_KMH, None)
+    summary, _ = expert_drive(track, laps, _fidelity_limit(), None, expert=EXPERT)
     env = DrivingEnv(
         track=track,
         start="start_line",
         max_laps=laps,
         max_steps=max(15000, int(laps * 400 * 50)),
-        speed_limit_kmh=SPEED_LIMIT_KMH,
+        speed_limit_kmh=_fidelity_limit(),
     )
-    expert = _expert()
+    expert = _fidelity_expert(track)
     try:
         ep = _run_episode(env, lambda _o, e: expert.act(e.scr_sensors()), deadline_s=300.0)
     finally:
@@ -269,10 +289,10 @@ def expert_in_kerb(track: str, laps: int) -> dict[str, Any]:
 def expert_in_torcs(track: str, laps: int, port: int) -> dict[str, Any]:
     """The expert through ``kerb/TorcsSCR-v0`` on real TORCS (race of laps + 1 laps, so that
     the env's ``max_laps`` ends the episode rather than TORCS's end of race)."""
-    expert = _expert()
+    expert = _fidelity_expert(track)
     with _race(track, laps + 1, port) as race:
         env = scr_env(
-            race.ports[0], max_laps=laps, max_steps=60000, speed_limit_kmh=SPEED_LIMIT_KMH
+            race.ports[0], max_laps=laps, max_steps=60000, speed_limit_kmh=_fidelity_limit()
         )
         try:
             ep = _run_episode(
@@ -1026,7 +1046,7 @@ def _print_tables(result: dict[str, Any]) -> None:
 
 
 def main() -> None:
-    global SPEED_LIMIT_KMH
+    global SPEED_LIMIT_KMH, EXPERT
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -1052,8 +1072,15 @@ def main() -> None:
     parser.add_argument(
         "--speed-limit", type=float, default=SPEED_LIMIT_KMH, help="the expert's limit [km/h]"
     )
+    parser.add_argument(
+        "--expert",
+        choices=("pcontroller", "speedprofile"),
+        default=EXPERT,
+        help="the fidelity part's controller (speedprofile: no limit, --speed-limit unused)",
+    )
     args = parser.parse_args()
     SPEED_LIMIT_KMH = float(args.speed_limit)
+    EXPERT = args.expert
     signal.signal(signal.SIGTERM, _on_sigterm)
     parts = [p.strip() for p in args.parts.split(",") if p.strip()]
     if "transfer" in parts and args.run_dir is None:
@@ -1085,7 +1112,8 @@ def main() -> None:
             "load_avg_at_start": [round(x, 2) for x in os.getloadavg()],
             "commit": commit,
             "torcs": str(install.launcher),
-            "speed_limit_kmh": SPEED_LIMIT_KMH,
+            "speed_limit_kmh": _fidelity_limit(),
+            "expert": EXPERT,
             "args": {k: str(v) for k, v in vars(args).items()},
         }
     }

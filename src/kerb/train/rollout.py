@@ -194,26 +194,54 @@ def drive(
     )
 
 
-EXPERTS = ("pcontroller", "traffic", "follower", "convoy")
+EXPERTS = ("pcontroller", "speedprofile", "traffic", "follower", "convoy")
 """The demonstrators ``kerb drive --expert`` drives: the paper's P-controller (SCR sensors
-only), the traffic driver (:class:`kerb.agents.traffic_expert.TrafficExpert`, privileged) and
-the traffic driver kept in its lane (``follower``: it follows, never passes) and on the centre
+only), the speed-profile driver (:class:`kerb.agents.speed_profile.SpeedProfileDriver`: the
+track's map and the SCR sensors, near the grip limit), the traffic driver
+(:class:`kerb.agents.traffic_expert.TrafficExpert`, privileged) and the traffic driver kept
+in its lane (``follower``: it follows, never passes) and on the centre
 line (``convoy``, for cars in single file); see :meth:`TrafficExpertConfig.named`."""
 
 OPPONENT_SPEED_SHARE = (0.6, 0.8)
 """Opponents' target speeds in a drive, as shares of the speed limit (the traffic target)."""
 
 
-def demonstrator(expert: str, speed_limit_kmh: float) -> Controller:
-    """The controller of demonstrator ``expert`` (:data:`EXPERTS`) at ``speed_limit_kmh``:
-    (observation, env) -> the env's action, in its layout (the P-controller reads the env's SCR
-    sensors, the traffic drivers its task)."""
+DEFAULT_SPEED_LIMIT_KMH = 90.0
+"""The limit of every demonstrator but the speed-profile driver when none is given [km/h]."""
+
+
+def demonstrator(expert: str, speed_limit_kmh: float | None) -> Controller:
+    """The controller of demonstrator ``expert`` (:data:`EXPERTS`) at ``speed_limit_kmh``
+    (None: :data:`DEFAULT_SPEED_LIMIT_KMH`, and for the speed-profile driver its top speed):
+    (observation, env) -> the env's action, in its layout (the P-controller and the
+    speed-profile driver read the env's SCR sensors, the latter also its track; the traffic
+    drivers its task)."""
     from kerb.agents.demos import expert_to_env_actions
     from kerb.agents.experts import PController, PControllerConfig
+    from kerb.agents.speed_profile import SpeedProfileConfig, SpeedProfileDriver
     from kerb.agents.traffic_expert import TrafficExpert, TrafficExpertConfig
 
     if expert not in EXPERTS:
         raise ValueError(f"unknown expert {expert!r}; the experts: {', '.join(EXPERTS)}")
+    if expert == "speedprofile":
+        config = (
+            SpeedProfileConfig()
+            if speed_limit_kmh is None
+            else SpeedProfileConfig(top_speed_kmh=speed_limit_kmh)
+        )
+        drivers: dict[int, SpeedProfileDriver] = {}
+
+        def follow_profile(_obs: np.ndarray, e: DrivingEnv) -> np.ndarray:
+            track = e.world.track
+            driver = drivers.get(id(track))
+            if driver is None or driver.track is not track:
+                driver = drivers[id(track)] = SpeedProfileDriver(track, config)
+            rows = driver.act(e.scr_sensors()[None])
+            return expert_to_env_actions(rows, pedal=bool(e.task.config.pedal))[0]
+
+        return follow_profile
+    if speed_limit_kmh is None:
+        speed_limit_kmh = DEFAULT_SPEED_LIMIT_KMH
     if expert != "pcontroller":
         driver = TrafficExpert(TrafficExpertConfig.named(expert, speed_limit_kmh))
         return lambda _obs, e: driver.act(e.task)[0]
@@ -229,7 +257,7 @@ def demonstrator(expert: str, speed_limit_kmh: float) -> Controller:
 def expert_drive(
     track: str,
     laps: int,
-    speed_limit_kmh: float,
+    speed_limit_kmh: float | None,
     render: Path | None,
     seed: int = 0,
     *,
@@ -238,15 +266,18 @@ def expert_drive(
     opponent_speed_kmh: tuple[float, float] | None = None,
 ) -> tuple[dict, DriveRecord]:
     """Drive a demonstrator (:data:`EXPERTS`) for ``laps`` laps from the start line of
-    ``track`` in env ``env_id``; (summary, record). Among opponents (an env with
-    ``num_opponents``) their target speeds are drawn in ``opponent_speed_kmh`` [km/h], by
-    default :data:`OPPONENT_SPEED_SHARE` of the limit."""
+    ``track`` in env ``env_id``; (summary, record). ``speed_limit_kmh`` None: no limit for the
+    speed-profile driver, :data:`DEFAULT_SPEED_LIMIT_KMH` for the others. Among opponents (an
+    env with ``num_opponents``) their target speeds are drawn in ``opponent_speed_kmh`` [km/h],
+    by default :data:`OPPONENT_SPEED_SHARE` of the limit."""
     from kerb.train.config import env_spec_kwargs
 
     if expert not in EXPERTS:
         raise ValueError(f"unknown expert {expert!r}; the experts: {', '.join(EXPERTS)}")
     kwargs = {k: v for k, v in env_spec_kwargs(env_id).items() if k != "pixels"}
-    if kwargs.get("num_opponents"):
+    if speed_limit_kmh is None and expert != "speedprofile":
+        speed_limit_kmh = DEFAULT_SPEED_LIMIT_KMH
+    if kwargs.get("num_opponents") and speed_limit_kmh is not None:
         lo, hi = OPPONENT_SPEED_SHARE
         kwargs["opponent_speed_kmh"] = opponent_speed_kmh or (
             lo * speed_limit_kmh,

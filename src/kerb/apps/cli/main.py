@@ -82,8 +82,8 @@ def cmd_tracks_show(args: argparse.Namespace) -> int:
 def cmd_drive(args: argparse.Namespace) -> int:
     if args.expert is None:
         print(
-            "kerb drive: name a demonstrator with --expert (pcontroller, traffic, follower, "
-            "convoy); "
+            "kerb drive: name a demonstrator with --expert (pcontroller, speedprofile, traffic, "
+            "follower, convoy); "
             "trained policies: kerb eval DIR",
             file=sys.stderr,
         )
@@ -112,8 +112,13 @@ def cmd_drive(args: argparse.Namespace) -> int:
         lap_time = summary["lap_time_s"]
         print(
             f"{summary['track']}: {summary['laps']} lap(s), last lap {lap_time} s, "
-            f"mean speed {summary['mean_speed_kmh']} km/h (limit {summary['speed_limit_kmh']}), "
-            f"mean |trackPos| {summary['mean_abs_track_pos']}, "
+            f"mean speed {summary['mean_speed_kmh']} km/h "
+            + (
+                f"(limit {summary['speed_limit_kmh']}), "
+                if summary["speed_limit_kmh"] is not None
+                else "(no limit), "
+            )
+            + f"mean |trackPos| {summary['mean_abs_track_pos']}, "
             f"off track: {summary['off_track']}"
         )
         if summary["overtakes"] or summary["collision_events"] or "Traffic" in args.env:
@@ -505,8 +510,9 @@ def build_parser() -> argparse.ArgumentParser:
         nargs="?",
         const="pcontroller",
         default=None,
-        choices=("pcontroller", "traffic", "follower", "convoy"),  # kerb.train.rollout.EXPERTS
-        help="the demonstrator: pcontroller (SCR sensors only, the default), traffic "
+        choices=("pcontroller", "speedprofile", "traffic", "follower", "convoy"),  # EXPERTS
+        help="the demonstrator: pcontroller (SCR sensors only, the default), speedprofile (a "
+        "speed profile of the track near the grip limit, on the centre line), traffic "
         "(follows and overtakes, reads the simulator's state), follower (the same, kept in "
         "its lane) or convoy (the follower on the centre line)",
     )
@@ -521,7 +527,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     drv.add_argument("--track", default=DEFAULT_TRACK)
     drv.add_argument("--laps", type=_positive_int, default=1)
-    drv.add_argument("--speed-limit", type=_positive_float, default=90.0, help="[km/h]")
+    drv.add_argument(
+        "--speed-limit",
+        type=_positive_float,
+        default=None,
+        help="[km/h] (default 90; for speedprofile: none, its profile's top speed)",
+    )
     drv.add_argument("--render", type=Path, default=None, help="write a GIF of the drive")
     drv.add_argument("--seed", type=int, default=0)
     drv.add_argument("--json", action="store_true")
