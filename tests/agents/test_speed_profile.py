@@ -84,3 +84,21 @@ def test_each_track_of_a_vector_of_drives_gets_its_own_profile() -> None:
     for env in (first, second):
         env.reset(seed=0)
         assert drive(None, env).shape == env.action_space.shape
+
+
+def test_dagger_labels_every_track_of_a_vector_env_with_its_own_profile() -> None:
+    import kerb
+    from kerb.agents.dagger import expert_source
+    from kerb.agents.demos import expert_to_env_actions
+
+    venv = kerb.make_vec("kerb/Racing-v0", 6, track="random", tracks_at_once=2, pedal=True)
+    venv.reset(seed=0)
+    label = expert_source("speedprofile", venv)
+    actions = label()
+    assert actions.shape == (6, 2)
+    first, second = venv.tasks
+    assert first.world.track.length != second.world.track.length
+    for task, rows in zip(venv.tasks, (actions[:3], actions[3:]), strict=True):
+        own = SpeedProfileDriver(task.world.track).act(task.world.sensors[task.ego])
+        assert np.allclose(rows, expert_to_env_actions(own, pedal=True))
+    assert np.all(actions[:, 1] > 0.0)  # at rest at the start: every car accelerates

@@ -557,7 +557,10 @@ def build_parser() -> argparse.ArgumentParser:
     trn.add_argument("--out", type=Path, default=None, help="new run directory")
     trn.add_argument("--resume", type=Path, default=None, metavar="DIR", help="continue a run")
     trn.add_argument(
-        "--expert", default=None, help="demonstrator of bc/dagger (pcontroller, the default)"
+        "--expert",
+        default=None,
+        help="demonstrator of bc/dagger: pcontroller (the default), speedprofile, traffic, "
+        "follower or convoy",
     )
     trn.add_argument(
         "--teacher",

@@ -26,3 +26,17 @@ algos:
       minibatches: 8
       lr: 0.001
       gamma: 0.995
+  dagger:
+    # The racer from a teacher: DAgger from the speed-profile driver (kerb.agents.speed_profile:
+    # it knows each circuit's map; the student reads only the SCR sensors), 8 rounds of 20,000
+    # labelled steps over 8 cars on procedural circuits.
+    steps: 160000
+    train: {num_envs: 8, eval_every: 0, keep_best: false}
+    env:
+      track: random
+      new_track_every: 500
+      pedal: true
+    agent:
+      expert: speedprofile
+      rounds: 8
+      round_steps: 20000
