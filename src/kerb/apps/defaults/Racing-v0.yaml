@@ -29,7 +29,8 @@ algos:
   dagger:
     # The racer from a teacher: DAgger from the speed-profile driver (kerb.agents.speed_profile:
     # it knows each circuit's map; the student reads only the SCR sensors), 8 rounds of 20,000
-    # labelled steps over 8 cars on procedural circuits.
+    # labelled steps over 8 cars on procedural circuits. Chosen by hand, not yet shown to race
+    # (no evidence file).
     steps: 160000
     train: {num_envs: 8, eval_every: 0, keep_best: false}
     env:
