@@ -206,17 +206,14 @@ OPPONENT_SPEED_SHARE = (0.6, 0.8)
 """Opponents' target speeds in a drive, as shares of the speed limit (the traffic target)."""
 
 
-DEFAULT_SPEED_LIMIT_KMH = 90.0
-"""The limit of every demonstrator but the speed-profile driver when none is given [km/h]."""
-
-
 def demonstrator(expert: str, speed_limit_kmh: float | None) -> Controller:
     """The controller of demonstrator ``expert`` (:data:`EXPERTS`) at ``speed_limit_kmh``
-    (None: :data:`DEFAULT_SPEED_LIMIT_KMH`, and for the speed-profile driver its top speed):
+    (None: :data:`kerb.agents.demos.DEFAULT_SPEED_LIMIT_KMH`, and for the speed-profile
+    driver its top speed):
     (observation, env) -> the env's action, in its layout (the P-controller and the
     speed-profile driver read the env's SCR sensors, the latter also its track; the traffic
     drivers its task)."""
-    from kerb.agents.demos import expert_to_env_actions
+    from kerb.agents.demos import DEFAULT_SPEED_LIMIT_KMH, expert_to_env_actions
     from kerb.agents.experts import PController, PControllerConfig
     from kerb.agents.speed_profile import SpeedProfileConfig, SpeedProfileDriver
     from kerb.agents.traffic_expert import TrafficExpert, TrafficExpertConfig
@@ -229,14 +226,13 @@ def demonstrator(expert: str, speed_limit_kmh: float | None) -> Controller:
             if speed_limit_kmh is None
             else SpeedProfileConfig(top_speed_kmh=speed_limit_kmh)
         )
-        drivers: dict[int, SpeedProfileDriver] = {}
+        current: list[SpeedProfileDriver] = []
 
         def follow_profile(_obs: np.ndarray, e: DrivingEnv) -> np.ndarray:
             track = e.world.track
-            driver = drivers.get(id(track))
-            if driver is None or driver.track is not track:
-                driver = drivers[id(track)] = SpeedProfileDriver(track, config)
-            rows = driver.act(e.scr_sensors()[None])
+            if not current or current[0].track is not track:
+                current[:] = [SpeedProfileDriver(track, config)]  # a new track: its profile
+            rows = current[0].act(e.scr_sensors()[None])
             return expert_to_env_actions(rows, pedal=bool(e.task.config.pedal))[0]
 
         return follow_profile
@@ -267,15 +263,17 @@ def expert_drive(
 ) -> tuple[dict, DriveRecord]:
     """Drive a demonstrator (:data:`EXPERTS`) for ``laps`` laps from the start line of
     ``track`` in env ``env_id``; (summary, record). ``speed_limit_kmh`` None: no limit for the
-    speed-profile driver, :data:`DEFAULT_SPEED_LIMIT_KMH` for the others. Among opponents (an
-    env with ``num_opponents``) their target speeds are drawn in ``opponent_speed_kmh`` [km/h],
-    by default :data:`OPPONENT_SPEED_SHARE` of the limit."""
+    speed-profile driver, :data:`kerb.agents.demos.DEFAULT_SPEED_LIMIT_KMH` for the others.
+    Among opponents (an env with ``num_opponents``) their target speeds are drawn in
+    ``opponent_speed_kmh`` [km/h], by default :data:`OPPONENT_SPEED_SHARE` of the limit."""
     from kerb.train.config import env_spec_kwargs
 
     if expert not in EXPERTS:
         raise ValueError(f"unknown expert {expert!r}; the experts: {', '.join(EXPERTS)}")
     kwargs = {k: v for k, v in env_spec_kwargs(env_id).items() if k != "pixels"}
     if speed_limit_kmh is None and expert != "speedprofile":
+        from kerb.agents.demos import DEFAULT_SPEED_LIMIT_KMH
+
         speed_limit_kmh = DEFAULT_SPEED_LIMIT_KMH
     if kwargs.get("num_opponents") and speed_limit_kmh is not None:
         lo, hi = OPPONENT_SPEED_SHARE
