@@ -213,7 +213,8 @@ def cmd_torcs_race(args: argparse.Namespace) -> int:
         if alone:
             report = race_robots_alone(cfg)
         else:
-            policy = None if str(args.policy) == "pcontroller" else args.policy
+            named = str(args.policy) == "pcontroller" and not args.policy.is_dir()
+            policy = None if named else args.policy
             report = race_in_torcs(cfg, policy, checkpoint=args.checkpoint)
     except (bridge.TorcsError, ValueError) as err:
         return _fail(err)
