@@ -177,6 +177,39 @@ def test_env_snapshot_restores_several_tracks_at_once_across_their_redraws() -> 
     np.testing.assert_array_equal(ra, rb)
 
 
+HILL = """<params name="hill"><section name="Main Track"><section name="Track Segments">
+  <section name="up"><attstr name="type" val="str"/><attnum name="lg" val="300"/>
+    <attnum name="grade" unit="%" val="6"/></section>
+  <section name="b1"><attstr name="type" val="lft"/><attnum name="radius" val="60"/>
+    <attnum name="arc" unit="deg" val="180"/></section>
+  <section name="down"><attstr name="type" val="str"/><attnum name="lg" val="300"/>
+    <attnum name="z end" val="0"/></section>
+  <section name="b2"><attstr name="type" val="lft"/><attnum name="radius" val="60"/>
+    <attnum name="arc" unit="deg" val="180"/></section>
+</section></section></params>"""
+
+
+def test_a_snapshot_from_before_grades_restores_with_the_grade_recomputed(tmp_path) -> None:
+    path = tmp_path / "hill.xml"
+    path.write_text(HILL)
+    a = kerb.make_vec("kerb/LaneKeeping-v0", 3, track=str(path), pedal=True)
+    b = kerb.make_vec("kerb/LaneKeeping-v0", 3, track=str(path), pedal=True)
+    a.reset(seed=1)
+    act = np.tile(np.array([0.0, 0.6], np.float32), (3, 1))
+    for _ in range(30):
+        a.step(act)
+    arrays, plain = snapshot_env(a)
+    assert np.abs(a.task.world.grade).max() == pytest.approx(0.06)  # a car on a slope
+    old = {k: v for k, v in arrays.items() if k != "world.grade"}  # written before grades
+    b.reset(seed=5)
+    assert restore_env(b, old, json.loads(json.dumps(plain))) == []
+    np.testing.assert_array_equal(b.task.world.grade, a.task.world.grade)
+    for _ in range(50):
+        oa, *_ = a.step(act)
+        ob, *_ = b.step(act)
+    np.testing.assert_array_equal(oa, ob)
+
+
 def test_an_orphan_checkpoint_of_a_killed_run_is_replaced(tmp_path) -> None:
     agent = _trained_agent()
     _save(tmp_path, 10, agent)

@@ -278,6 +278,10 @@ class World:
         self.grade[idx] = self.track.table[self.piece[idx], trk.GRADE]
         self.compute_sensors(idx)
 
+    def update_grade(self) -> None:
+        """Set every car's road grade from the piece it is on (after its state was restored)."""
+        self.grade[:] = self.track.table[self.piece, trk.GRADE]
+
     # --- stepping -----------------------------------------------------------------------
 
     def step(self, actions: np.ndarray | None = None) -> None:

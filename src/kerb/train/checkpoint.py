@@ -168,6 +168,11 @@ def snapshot_env(venv: Any) -> tuple[dict[str, np.ndarray], dict[str, Any]] | No
     return arrays, plain
 
 
+DERIVED_WORLD_ARRAYS = frozenset({"grade"})
+"""World arrays a snapshot may lack (written by a kerb before them): recomputed from the rest
+after a restore."""
+
+
 def restore_env(venv: Any, arrays: dict[str, np.ndarray], plain: dict[str, Any]) -> list[str]:
     """Put a :func:`snapshot_env` back into an env built and reset the same way; the list of
     differences found (empty when the env was restored completely)."""
@@ -188,7 +193,8 @@ def restore_env(venv: Any, arrays: dict[str, np.ndarray], plain: dict[str, Any])
     assert current is not None
     now_arrays, now_plain = current
     for key in sorted(set(now_arrays) - set(arrays)):
-        problems.append(f"{key} is not in the snapshot")
+        if key.split(".", 1)[1] not in DERIVED_WORLD_ARRAYS:
+            problems.append(f"{key} is not in the snapshot")
     for key, saved in arrays.items():
         now = now_arrays.get(key)
         if now is None:
@@ -205,6 +211,9 @@ def restore_env(venv: Any, arrays: dict[str, np.ndarray], plain: dict[str, Any])
     for key, saved in arrays.items():
         part, name = key.split(".", 1)
         np.copyto(getattr(parts[part], name), saved)
+    for part, obj in parts.items():
+        if part.startswith("world"):
+            obj.update_grade()
     for key, state in plain.get("rngs", {}).items():
         part, name = key.split(".", 1)
         getattr(parts[part], name).bit_generator.state = state
