@@ -200,7 +200,7 @@ DETERMINISM = {
     "kerb/LaneKeepingPixels-v0": {"track": "random", "noisy": True, "initial_speed_kmh": 60.0},
     "kerb/Traffic-v0": {"track": "training", "num_opponents": 5, "initial_speed_kmh": 60.0},
     "kerb/LaneKeepingFlicker-v0": {"track": "random", "noisy": True, "initial_speed_kmh": 60.0},
-    "kerb/Racing-v0": {"track": "g-track-1", "initial_speed_kmh": 150.0},
+    "kerb/Racing-v0": {"track": "test", "initial_speed_kmh": 150.0},
     SCR_ENV_ID: {"gear": "manual"},
 }
 
