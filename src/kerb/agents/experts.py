@@ -77,12 +77,26 @@ class PController:
         """Actions (G, 3) [steer, accel, brake] from SCR sensor rows (G, 79) or one row (79,)."""
         rows = np.atleast_2d(np.asarray(sensors, dtype=np.float64))
         cfg = self.config
-        angle = rows[:, COL["angle"]]
-        pos = rows[:, COL["trackPos"]] - cfg.track_pos_target
-        speed = rows[:, COL["speedX"]]
-        steer = np.clip((cfg.k_angle * angle - cfg.k_track_pos * pos) / STEER_LOCK_RAD, -1, 1)
-        err = self.target_speed_kmh(rows) - speed
-        accel = np.clip(cfg.k_speed * err, 0.0, 1.0)
-        brake = np.clip(-cfg.k_speed * err, 0.0, 1.0)
-        out = np.stack([steer, accel, brake], axis=1)
+        out = steer_and_pedals(rows, self.target_speed_kmh(rows), cfg.k_angle, cfg.k_track_pos,
+                               cfg.k_speed, cfg.track_pos_target)  # fmt: skip
         return out if np.ndim(sensors) == 2 else out[0]
+
+
+def steer_and_pedals(
+    rows: np.ndarray,
+    target_kmh: np.ndarray,
+    k_angle: float,
+    k_track_pos: float,
+    k_speed: float,
+    track_pos_target: float = 0.0,
+) -> np.ndarray:
+    """The P-controller's actions (G, 3) [steer, accel, brake] for sensor rows (G, 79): steer
+    from the heading error and the offset from ``track_pos_target``, throttle or brake in
+    proportion to the error to ``target_kmh`` (G,) [km/h]."""
+    angle = rows[:, COL["angle"]]
+    pos = rows[:, COL["trackPos"]] - track_pos_target
+    steer = np.clip((k_angle * angle - k_track_pos * pos) / STEER_LOCK_RAD, -1, 1)
+    err = target_kmh - rows[:, COL["speedX"]]
+    accel = np.clip(k_speed * err, 0.0, 1.0)
+    brake = np.clip(-k_speed * err, 0.0, 1.0)
+    return np.stack([steer, accel, brake], axis=1)

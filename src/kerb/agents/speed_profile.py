@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kerb.sim.car import STEER_LOCK_RAD
+from kerb.agents.experts import steer_and_pedals
 from kerb.sim.scr_fields import COL
 from kerb.sim.track import Track
 
@@ -96,11 +96,6 @@ class SpeedProfileDriver:
         """Actions (G, 3) [steer, accel, brake] from SCR sensor rows (G, 79) or one row (79,)."""
         rows = np.atleast_2d(np.asarray(sensors, dtype=np.float64))
         cfg = self.config
-        angle = rows[:, COL["angle"]]
-        pos = rows[:, COL["trackPos"]]
-        steer = np.clip((cfg.k_angle * angle - cfg.k_track_pos * pos) / STEER_LOCK_RAD, -1, 1)
-        err = self.target_speed_kmh(rows) - rows[:, COL["speedX"]]
-        accel = np.clip(cfg.k_speed * err, 0.0, 1.0)
-        brake = np.clip(-cfg.k_speed * err, 0.0, 1.0)
-        out = np.stack([steer, accel, brake], axis=1)
+        out = steer_and_pedals(rows, self.target_speed_kmh(rows), cfg.k_angle, cfg.k_track_pos,
+                               cfg.k_speed)  # fmt: skip
         return out if np.ndim(sensors) == 2 else out[0]
