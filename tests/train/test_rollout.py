@@ -8,7 +8,7 @@ import pytest
 
 import kerb  # noqa: F401  (registers the env ids)
 from kerb.sim.scr_fields import COL
-from kerb.train.rollout import drive
+from kerb.train.rollout import demonstrator, drive
 
 SPEED_KMH = 72.0  # 20 m/s
 DT_S = 0.02  # the world's control period
@@ -102,3 +102,40 @@ def test_the_first_contact_comes_where_the_bumpers_meet() -> None:
     gap = env.ahead_m - env.unwrapped.world.params.length_m
     assert rec.distance_m == pytest.approx(gap, abs=0.5)
     assert rec.steps == pytest.approx(gap / (SPEED_KMH / 3.6) / DT_S, abs=2)
+
+
+def lane_env(**kwargs) -> gym.Env:
+    return gym.make("kerb/LaneKeeping-v0", disable_env_checker=True, **{**STRAIGHT, **kwargs})
+
+
+def standing(_obs: np.ndarray, _base) -> np.ndarray:
+    return np.array([0.0, 0.0, 1.0])
+
+
+def full_left(_obs: np.ndarray, _base) -> np.ndarray:
+    return np.array([1.0, 1.0, 0.0])
+
+
+def test_a_car_standing_still_ends_stalled_after_the_no_progress_steps() -> None:
+    rec = drive(lane_env(no_progress_steps=100), standing, seed=0)
+    assert (rec.end, rec.steps, rec.laps) == ("stalled", 100, 0)
+    assert rec.end_at_m == pytest.approx(0.0, abs=0.5)
+
+
+def test_steering_off_the_road_ends_off_track_and_a_step_limit_ends_max_steps() -> None:
+    rec = drive(lane_env(), full_left, seed=0)
+    assert rec.end == "off_track" and rec.terminated
+    assert 0.0 < rec.end_at_m < 100.0
+    held = drive(lane_env(max_steps=50), hold_speed, seed=0)
+    assert (held.end, held.steps, held.truncated) == ("max_steps", 50, True)
+
+
+def test_reversing_ends_backward_and_a_finished_lap_ends_laps() -> None:
+    def reverse(_obs: np.ndarray, _base) -> np.ndarray:
+        return np.array([0.0, 1.0, 0.0, -1.0])
+
+    rec = drive(lane_env(gear="manual"), reverse, seed=0)
+    assert rec.end == "backward" and rec.terminated
+    lap = drive(lane_env(max_laps=1), demonstrator("pcontroller", 60.0), seed=0)
+    assert (lap.end, lap.laps) == ("laps", 1)
+    assert lap.summary()["end"] == "laps"

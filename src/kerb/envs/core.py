@@ -6,6 +6,7 @@ batched vector env (one group per sub-environment): the logic lives here once.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
@@ -546,6 +547,32 @@ class DrivingTask:
         if self.config.speed_bar:
             draw_speed_bar(out, w.sensors[self.ego, COL["speedX"]])
         return out
+
+    def end_reason(self, env: int, terminated: bool, truncated: bool) -> str:
+        """Why group ``env``'s episode ended on the step that returned ``terminated`` /
+        ``truncated``: ``off_track``, ``backward``, ``collision``, ``stalled`` (less than
+        ``min_progress_m`` in ``no_progress_steps`` steps), ``laps`` (``max_laps`` done),
+        ``max_steps``; ``running`` when it did not end. Read before the next reset."""
+        if not (terminated or truncated):
+            return "running"
+        cfg = self.config
+        i = int(self.ego[env])
+        w = self.world
+        row = w.sensors[i]
+        v_along = float(row[COL["speedX"]]) / 3.6 * math.cos(float(row[COL["angle"]]))
+        if abs(float(row[COL["trackPos"]])) > 1.0 and cfg.terminate_off_track:
+            return "off_track"
+        if v_along < -cfg.backward_speed_kmh / 3.6:
+            return "backward"
+        if terminated and cfg.terminate_on_collision and bool(w.collided[i]):
+            return "collision"
+        if cfg.max_laps is not None and int(w.best_laps[i]) >= cfg.max_laps:
+            return "laps"
+        if int(self.no_progress[env]) >= cfg.no_progress_steps:
+            return "stalled"
+        if int(self.steps[env]) >= cfg.max_steps:
+            return "max_steps"
+        return "truncated"
 
     def info(self, env: int | None = None) -> dict[str, Any]:
         """Diagnostics per group (arrays over groups, or plain scalars for one group ``env``)."""

@@ -162,6 +162,8 @@ def run_episode(
         "off_track": rec.off_track_steps > 0,
         "terminated": rec.terminated,
         "truncated": rec.truncated,
+        "end": rec.end,
+        "end_at_m": round(rec.end_at_m, 1),
         "mean_abs_track_pos": rec.mean_abs_track_pos,
         "mean_speed_kmh": rec.mean_speed_kmh,
         "max_speed_kmh": rec.max_speed_kmh,
@@ -192,7 +194,10 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
     ``positions_gained`` the mean over episodes of opponents passed minus times passed, and
     ``headway_below_1s_share`` the mean share of moving steps closer than 1 s to a car ahead.
     ``best_lap_s`` is the fastest lap of any episode, ``best_flying_lap_s`` the fastest after
-    an episode's first (which starts standing); None without such a lap.
+    an episode's first (which starts standing); None without such a lap. ``episode_ends``
+    says, per episode, why it ended (``laps``, ``off_track``, ``stalled``, ``backward``, ...;
+    :meth:`kerb.envs.core.DrivingTask.end_reason`), where (``at_m`` from the start line) and
+    after how many laps.
     """
     n = len(records)
     # An episode that ends behind its start drove no distance (it must not cancel another's).
@@ -228,6 +233,11 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
         ),
         "best_lap_s": min(all_laps) if all_laps else None,
         "best_flying_lap_s": min(flying) if flying else None,
+        "episode_ends": [
+            {"reason": r["end"], "at_m": r["end_at_m"], "laps": r["laps"]}
+            for r in records
+            if "end" in r
+        ],
     }
 
 

@@ -66,6 +66,10 @@ class DriveRecord:
     overtakes: int = 0
     overtaken: int = 0
     headway_below_1s_share: float = 0.0
+    end: str = "running"
+    """Why the episode ended (:meth:`kerb.envs.core.DrivingTask.end_reason`)."""
+    end_at_m: float = 0.0
+    """Distance from the start line where it ended [m]."""
     trajectory: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 2)))
     speeds_kmh: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
     frames: list[np.ndarray] = field(repr=False, default_factory=list)
@@ -91,6 +95,8 @@ class DriveRecord:
             "wall_time_s": round(self.wall_time_s, 3),
             "terminated": self.terminated,
             "truncated": self.truncated,
+            "end": self.end,
+            "end_at_m": round(self.end_at_m, 1),
             "total_reward": round(self.total_reward, 3),
             "distance_m": round(self.distance_m, 2),
             "collisions": self.collisions,
@@ -160,6 +166,7 @@ def drive(
         if record_every and steps % record_every == 0:
             frames.append(base.render())
     wall = time.perf_counter() - start
+    end = base.task.end_reason(0, terminated, truncated) if steps else "running"
     speeds_a = np.asarray(speeds)
     pos_a = np.abs(np.asarray(track_pos))
     steer_a = np.asarray(steers)
@@ -188,6 +195,8 @@ def drive(
         overtakes=tally.overtakes if tally else 0,
         overtaken=tally.overtaken if tally else 0,
         headway_below_1s_share=tally.close_share if tally else 0.0,
+        end=end,
+        end_at_m=float(info["dist_from_start_m"]) if steps else 0.0,
         trajectory=np.asarray(xs).reshape(-1, 2),
         speeds_kmh=speeds_a,
         frames=frames,

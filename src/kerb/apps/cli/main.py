@@ -348,6 +348,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
             f"steer jerk {result['steer_jerk']:.4f}, "
             f"mean |lateral accel| {result['lateral_accel_mean']:.2f} m/s^2"
         )
+        ends = result.get("episode_ends") or []
+        if ends:
+            said = (f"{e['reason']} at {e['at_m']:.0f} m after {e['laps']} lap(s)" for e in ends)
+            print("  ended: " + "; ".join(said))
         if many or result["collision_events"] or result["overtakes_per_lap"]:
             per_km = result["collision_events_per_km"]
             line = (
