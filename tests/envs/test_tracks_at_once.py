@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import kerb
+from kerb.sim.track import WIDTH
 
 KW = {"track": "random", "pedal": True}
 
@@ -67,3 +68,25 @@ def test_bad_settings_are_named() -> None:
         venv = kerb.make_vec("kerb/LaneKeeping-v0", 4, tracks_at_once=2, **KW)
         venv.reset(seed=0)
         venv.step(np.zeros((3, 2), np.float32))
+
+
+def test_procedural_widths_are_drawn_in_the_range_from_each_tracks_seed() -> None:
+    venv = kerb.make_vec(
+        "kerb/LaneKeeping-v0", 8, tracks_at_once=8, track_width_m=(10.0, 16.0), **KW
+    )
+    venv.reset(seed=0)
+    widths = [t.track.width for t in venv.tasks]
+    assert all(10.0 <= w <= 16.0 for w in widths) and len(set(widths)) == 8
+    # The width belongs to the track: the same seed gives the same width on any task.
+    again = kerb.make_vec("kerb/LaneKeeping-v0", 1, track_width_m=(10.0, 16.0), **KW).tasks[0]
+    again.use_procedural_track(venv.tasks[3].track_seed)
+    assert again.track.width == widths[3]
+    np.testing.assert_allclose(again.track.table[:, WIDTH], widths[3])
+
+
+def test_the_default_width_is_twelve_metres_and_bad_ranges_are_named() -> None:
+    venv = kerb.make_vec("kerb/LaneKeeping-v0", 4, tracks_at_once=4, **KW)
+    venv.reset(seed=0)
+    assert {t.track.width for t in venv.tasks} == {12.0}
+    with pytest.raises(ValueError, match="track_width_m"):
+        kerb.make_vec("kerb/LaneKeeping-v0", 2, track_width_m=(16.0, 10.0), **KW)

@@ -91,12 +91,14 @@ def test_judged_episodes_start_at_rest_whatever_the_training_started_at() -> Non
     from kerb.train.evaluate import make_eval_env
 
     trained = {"track": "random", "new_track_every": 500, "tracks_at_once": 4,
-               "initial_speed_kmh": 120.0, "speed_limit_kmh": 90.0}  # fmt: skip
+               "initial_speed_kmh": 120.0, "speed_limit_kmh": 90.0,
+               "track_width_m": (10.0, 16.0)}  # fmt: skip
     env = make_eval_env("kerb/LaneKeeping-v0", env_kwargs=trained, track="oval", max_laps=1,
                         agent=ExpertAgent(None))  # fmt: skip
     cfg = env.unwrapped.config
     assert cfg.initial_speed_kmh == 0.0 and cfg.start == "start_line" and cfg.track == "oval"
     assert cfg.speed_limit_kmh == 90.0 and cfg.new_track_every == 0
+    assert cfg.track_width_m == (12.0, 12.0)
     env.reset(seed=0)
     assert env.unwrapped.world.state[0, car.VX] == 0.0
 

@@ -101,6 +101,9 @@ class TaskConfig:
     """With ``track="random"`` in a vector env: this many procedural tracks driven at once,
     each by an equal share of the sub-environments (with ``new_track_every`` their redraws
     are staggered), so a wide batch sees several tracks per update."""
+    track_width_m: tuple[float, float] = (12.0, 12.0)
+    """With ``track="random"``: the width of each procedural track is drawn uniformly in this
+    range, from the track's own seed (the same track always has the same width) [m]."""
     render_view: str = "chase"
     """``render()`` frames: ``"chase"`` (a camera following the ego car) or ``"scene"`` (the
     whole track from above with every car and the ego's trail)."""
@@ -116,6 +119,9 @@ class TaskConfig:
             forced["new_track_every"] = (0, f"track={values.get('track')!r} is not redrawn")
         if values.get("track") != "random" and (values.get("tracks_at_once") or 1) > 1:
             forced["tracks_at_once"] = (1, f"track={values.get('track')!r} is one track")
+        width = values.get("track_width_m")
+        if values.get("track") != "random" and width is not None and tuple(width) != (12.0, 12.0):
+            forced["track_width_m"] = ((12.0, 12.0), f"track={values.get('track')!r} has its own")
         return forced
 
     def __post_init__(self) -> None:
@@ -141,6 +147,10 @@ class TaskConfig:
             raise ValueError(f"tracks_at_once must be >= 1, got {self.tracks_at_once}")
         if self.tracks_at_once > 1 and self.track != "random":
             raise ValueError("tracks_at_once > 1 needs track='random' (procedural tracks)")
+        low, high = (float(w) for w in self.track_width_m)
+        if not (math.isfinite(low) and math.isfinite(high) and 0.0 < low <= high):
+            raise ValueError(f"track_width_m must be [low, high] with 0 < low <= high, got "
+                             f"{self.track_width_m}")  # fmt: skip
         if self.no_progress_steps < 1:
             raise ValueError(f"no_progress_steps must be >= 1, got {self.no_progress_steps}")
         if not self.min_progress_m >= 0:
@@ -210,6 +220,14 @@ class StepResult:
     truncated: np.ndarray
     terms: dict[str, np.ndarray] = field(default_factory=dict)
 
+
+TRAIN_ONLY_OPTIONS = frozenset(
+    {"new_track_every", "tracks_at_once", "track_width_m", "initial_speed_kmh"}
+)
+"""Options that shape training only: an evaluation on a fixed track drops them (a held-out
+track is never redrawn, has its own width, and every judged episode starts at rest)."""
+WIDTH_STREAM = 7
+"""Second key of the generator that draws a procedural track's width from its seed."""
 
 GRID_GAP = 16.0
 """Distance along s between grid rows of a group with several learnt cars [m]."""
@@ -306,9 +324,16 @@ class DrivingTask:
     def _load_track(self, seed: int | None) -> Track:
         if self.config.track == "random":
             self.track_seed = int(self.rng.integers(2**31)) if seed is None else int(seed)
-            return Track.procedural(self.track_seed)
+            return Track.procedural(self.track_seed, width=self.procedural_width(self.track_seed))
         self.track_seed = -1
         return Track.load(self.config.track)
+
+    def procedural_width(self, track_seed: int) -> float:
+        """The width of the procedural track of ``track_seed`` (``track_width_m``) [m]."""
+        low, high = (float(w) for w in self.config.track_width_m)
+        if low == high:
+            return low
+        return float(np.random.default_rng([track_seed, WIDTH_STREAM]).uniform(low, high))
 
     def _make_world(self) -> World:
         angles = self.config.track_angles_deg

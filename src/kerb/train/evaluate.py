@@ -16,6 +16,7 @@ import gymnasium as gym
 import numpy as np
 
 from kerb.agents.base import Agent
+from kerb.envs.core import TRAIN_ONLY_OPTIONS
 from kerb.envs.vector_env import env_spaces
 from kerb.errors import ConfigError
 from kerb.sim.layouts import HELD_OUT_TRACK
@@ -95,9 +96,8 @@ def make_eval_env(
     # Laps, not a clock, end an evaluation: allow 3 minutes of simulated time per lap.
     # Training-only options: a held-out track is fixed and never rotated, and every judged
     # episode starts at rest on the start line, whatever speeds the training started at.
-    train_only = {"new_track_every", "tracks_at_once", "initial_speed_kmh"}
     kwargs = {
-        **{k: v for k, v in (env_kwargs or {}).items() if k not in train_only},
+        **{k: v for k, v in (env_kwargs or {}).items() if k not in TRAIN_ONLY_OPTIONS},
         "track": track,
         "start": "start_line",
         "max_laps": max_laps,

@@ -16,11 +16,9 @@ from typing import Any
 import numpy as np
 
 from kerb.agents.base import Agent
+from kerb.envs.core import TRAIN_ONLY_OPTIONS
 from kerb.errors import ConfigError
 from kerb.sim.car import ACCEL_Y
-
-TRAIN_ONLY = ("new_track_every", "tracks_at_once")
-"""Env options of training that an evaluation on a fixed track drops."""
 
 
 def is_many_car(env_id: str, env_kwargs: Mapping[str, Any] | None) -> bool:
@@ -50,7 +48,7 @@ def evaluate_cars(
     kwargs = {
         k: v
         for k, v in {**env_spec_kwargs(env_id), **(env_kwargs or {})}.items()
-        if k not in TRAIN_ONLY
+        if k not in TRAIN_ONLY_OPTIONS
     }
     cars = int(kwargs.pop("learnt_cars", 1))
     scripted = int(kwargs.pop("num_opponents", 0))

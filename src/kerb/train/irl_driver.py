@@ -26,6 +26,7 @@ import gymnasium as gym
 import numpy as np
 
 from kerb.agents.irl import WARM_STARTS, IRLConfig, ProjectionIRL
+from kerb.envs.core import TRAIN_ONLY_OPTIONS
 from kerb.envs.rewards import TERMS
 from kerb.fileio import atomic_write_text
 from kerb.train.checkpoint import CHECKPOINTS_DIR
@@ -59,9 +60,7 @@ def rollout_features(
     """Discounted sums (k,) of the IRL features over one deterministic rollout of ``act(obs,
     base_env)`` from the start line of ``track``."""
     kwargs = {
-        k: v
-        for k, v in env_kwargs.items()
-        if k not in ("new_track_every", "tracks_at_once", "reward_weights")
+        k: v for k, v in env_kwargs.items() if k not in TRAIN_ONLY_OPTIONS and k != "reward_weights"
     }
     kwargs.update(track=track, start="start_line", max_steps=steps)
     env = gym.make(env_id, disable_env_checker=True, **kwargs)
