@@ -187,6 +187,23 @@ class CarParams:
     tyre_c: float = 1.45
     """Pacejka shape factor C [-] in (1, 2): peak at B tan(alpha) = tan(pi / 2C), sliding at
     sin(C pi / 2) of the peak."""
+    tyre_e: float = 0.0
+    """Pacejka curvature factor E [-] in [0, 1) (TORCS's tyre ``elasticity``): the curve is taken
+    at ``z (1 - E) + E atan(z)``; 0 leaves it as it is."""
+    tyre_skid_gain: float = 0.0
+    """TORCS's skid factor [-] (0.3 for its robots' default skill level): the tyre force grows by
+    ``1 + gain * min(s, 1.5)`` with the slip ``s`` (sine of the slip angle, 1 for a locked or
+    spinning axle); 0 leaves the curve's peak as the limit."""
+    tyre_load_factor_min: float = 1.0
+    """Load sensitivity: friction multiplier at very large load [-] (TORCS's lfMin, <= 1)."""
+    tyre_load_factor_max: float = 1.0
+    """Load sensitivity: friction multiplier at zero load [-] (TORCS's lfMax, >= 1); equal to
+    ``tyre_load_factor_min`` (both 1): no load sensitivity."""
+    tyre_ref_load_front_n: float = 0.0
+    """Load sensitivity: front axle load at which the multiplier is 1 [N] (TORCS's opLoad of
+    both front wheels); unused without load sensitivity."""
+    tyre_ref_load_rear_n: float = 0.0
+    """Load sensitivity: rear axle load at which the multiplier is 1 [N]."""
     steer_lock_rad: float = STEER_LOCK_RAD
     """Front wheel angle at full steering command."""
     brake_force_max_n: float = 28000.0
@@ -194,7 +211,11 @@ class CarParams:
     brake_front_bias: float = 0.6
     """Fraction of the brake force on the front axle."""
     drag_area_m2: float = 0.8
-    """Drag coefficient times frontal area, Cd*A."""
+    """Drag coefficient times frontal area, Cd*A [m^2] (wings included)."""
+    lift_area_front_m2: float = 0.0
+    """Downforce coefficient times area on the front axle [m^2]: ``0.5 rho ClA vx^2`` [N]."""
+    lift_area_rear_m2: float = 0.0
+    """Downforce coefficient times area on the rear axle [m^2]."""
     air_density_kgm3: float = 1.2
     """Air density."""
     rolling_resistance: float = 0.015
@@ -225,6 +246,12 @@ class CarParams:
     """Final drive ratio [-]."""
     driveline_efficiency: float = 0.9
     """Fraction of engine torque reaching the rear wheels [-]."""
+    engine_inertia_kgm2: float = 0.0
+    """Rotating inertia on the engine side of the gearbox [kg m^2]: adds ``I (ratio / r)^2`` to
+    the mass the forward force accelerates while a gear is engaged."""
+    wheel_inertia_kgm2: float = 0.0
+    """Rotating inertia of the four wheels and what turns with them [kg m^2]: adds ``I / r^2``
+    to the mass the forward force accelerates."""
     shift_time_s: float = 0.1
     """Drive cut at each gear change."""
     shift_hold_s: float = 0.5
@@ -260,6 +287,27 @@ class CarParams:
             raise ValueError("CarParams.cg_to_front_m must lie strictly inside the wheelbase")
         if not 1.0 < self.tyre_c < 2.0:
             raise ValueError(f"CarParams.tyre_c must be in (1, 2), got {self.tyre_c}")
+        if not 0.0 <= self.tyre_e < 1.0:
+            raise ValueError(f"CarParams.tyre_e must be in [0, 1), got {self.tyre_e}")
+        nonnegative = (
+            "tyre_skid_gain", "lift_area_front_m2", "lift_area_rear_m2", "engine_inertia_kgm2",
+            "wheel_inertia_kgm2",
+        )  # fmt: skip
+        for name in nonnegative:
+            if not getattr(self, name) >= 0.0:
+                raise ValueError(f"CarParams.{name} must be >= 0, got {getattr(self, name)}")
+        lf_min, lf_max = self.tyre_load_factor_min, self.tyre_load_factor_max
+        if not 0.0 < lf_min <= 1.0 <= lf_max:
+            raise ValueError(
+                "CarParams needs 0 < tyre_load_factor_min <= 1 <= tyre_load_factor_max"
+            )
+        if lf_max > lf_min and not (
+            lf_min < 1.0 and self.tyre_ref_load_front_n > 0.0 and self.tyre_ref_load_rear_n > 0.0
+        ):
+            raise ValueError(
+                "CarParams load sensitivity needs tyre_load_factor_min < 1 and positive "
+                "tyre_ref_load_front_n and tyre_ref_load_rear_n"
+            )
         if not 0.0 <= self.brake_front_bias <= 1.0:
             raise ValueError("CarParams.brake_front_bias must be in [0, 1]")
         if not self.idle_rpm < self.launch_rpm < self.redline_rpm:
@@ -287,6 +335,8 @@ class CarParams:
         steps = np.diff(np.asarray(self.torque_curve_rpm, dtype=np.float64))
         even = np.allclose(steps, steps[0], rtol=1e-12, atol=0.0)
         tyre_p, tyre_q, tyre_r = tyre_curve_coefficients(self.tyre_c)
+        lf_span = self.tyre_load_factor_max - self.tyre_load_factor_min
+        lf_k = math.log((1.0 - self.tyre_load_factor_min) / lf_span) if lf_span > 0.0 else 0.0
         return PARAMS.pack(
             self,
             tyre_p=tyre_p,
@@ -294,7 +344,21 @@ class CarParams:
             tyre_r=tyre_r,
             tq_inv_step=1.0 / steps[0] if even else 0.0,
             tq_n=len(self.torque_curve_rpm),
+            lf_span=lf_span,
+            lf_k_front=lf_k / self.tyre_ref_load_front_n if lf_span > 0.0 else 0.0,
+            lf_k_rear=lf_k / self.tyre_ref_load_rear_n if lf_span > 0.0 else 0.0,
         )
+
+    def load_factor(self, load_n: float, front: bool) -> float:
+        """Friction multiplier [-] of an axle carrying ``load_n`` [N]: TORCS's load sensitivity
+        ``min + (max - min) exp(ln((1 - min) / (max - min)) load / ref)`` (1 at the reference
+        load; 1 everywhere without load sensitivity)."""
+        lf_min, lf_max = self.tyre_load_factor_min, self.tyre_load_factor_max
+        if lf_max <= lf_min:
+            return lf_min
+        ref = self.tyre_ref_load_front_n if front else self.tyre_ref_load_rear_n
+        k = math.log((1.0 - lf_min) / (lf_max - lf_min))
+        return lf_min + (lf_max - lf_min) * math.exp(k * load_n / ref)
 
 
 # --- parameter vector layout (CarParams.to_array) ----------------------------------------
@@ -305,7 +369,16 @@ PARAMS = ParamLayout(
         "torque_curve_rpm": MAX_TORQUE_POINTS,
         "torque_curve_nm": MAX_TORQUE_POINTS,
     },
-    derived=("tyre_p", "tyre_q", "tyre_r", "tq_inv_step", "tq_n"),
+    derived=(
+        "tyre_p",
+        "tyre_q",
+        "tyre_r",
+        "tq_inv_step",
+        "tq_n",
+        "lf_span",
+        "lf_k_front",
+        "lf_k_rear",
+    ),  # fmt: skip
 )
 """Columns of the parameter vector: every field of :class:`CarParams` in field order (the gear
 ratios and the torque curve in blocks of N_GEARS and MAX_TORQUE_POINTS), then the derived
@@ -321,6 +394,13 @@ P_MU = PARAMS["tyre_mu"]
 P_B_FRONT = PARAMS["tyre_b_front"]
 P_B_REAR = PARAMS["tyre_b_rear"]
 P_C = PARAMS["tyre_c"]
+P_TYRE_E = PARAMS["tyre_e"]
+P_SKID_GAIN = PARAMS["tyre_skid_gain"]
+P_LF_MIN = PARAMS["tyre_load_factor_min"]
+P_LIFT_FRONT = PARAMS["lift_area_front_m2"]
+P_LIFT_REAR = PARAMS["lift_area_rear_m2"]
+P_ENGINE_INERTIA = PARAMS["engine_inertia_kgm2"]
+P_WHEEL_INERTIA = PARAMS["wheel_inertia_kgm2"]
 P_STEER_LOCK = PARAMS["steer_lock_rad"]
 P_BRAKE_FORCE = PARAMS["brake_force_max_n"]
 P_BRAKE_BIAS = PARAMS["brake_front_bias"]
@@ -361,6 +441,12 @@ P_TQ_INV_STEP = PARAMS["tq_inv_step"]
 """1 / spacing [min/rev] of the torque table when its speeds are evenly spaced, else 0."""
 P_TQ_N = PARAMS["tq_n"]
 """Number of torque-curve points used."""
+P_LF_SPAN = PARAMS["lf_span"]
+"""Load sensitivity: ``tyre_load_factor_max - tyre_load_factor_min`` (0: none)."""
+P_LF_K_FRONT = PARAMS["lf_k_front"]
+"""Load sensitivity: ``ln((1 - min) / (max - min)) / tyre_ref_load_front_n`` [1/N]."""
+P_LF_K_REAR = PARAMS["lf_k_rear"]
+"""Load sensitivity: the same for the rear axle [1/N]."""
 N_PARAMS = PARAMS.size
 
 
@@ -515,6 +601,14 @@ def _step_car(
     cq = p[P_TYRE_Q]
     cr = p[P_TYRE_R]
     k_drag = 0.5 * p[P_AIR_DENSITY] * p[P_DRAG_AREA]
+    k_lift_f = 0.5 * p[P_AIR_DENSITY] * p[P_LIFT_FRONT]
+    k_lift_r = 0.5 * p[P_AIR_DENSITY] * p[P_LIFT_REAR]
+    e_curv = p[P_TYRE_E]
+    skid = p[P_SKID_GAIN]
+    lf_min = p[P_LF_MIN]
+    lf_span = p[P_LF_SPAN]
+    lf_kf = p[P_LF_K_FRONT]
+    lf_kr = p[P_LF_K_REAR]
     radius = p[P_TYRE_RADIUS]
 
     steer_cmd = _clip(actions[i, A_STEER], -1.0, 1.0)
@@ -558,6 +652,9 @@ def _step_car(
     engaged = ratio != 0.0 and conn > 0.0
     k_rpm = ratio / radius * RAD_PER_S_TO_RPM
     k_force = conn * ratio * p[P_EFFICIENCY] / radius
+    # Forward inertia: the body plus the wheels' and (gear engaged) the engine's rotating inertia.
+    i_rot = p[P_WHEEL_INERTIA] + (p[P_ENGINE_INERTIA] * ratio * ratio if engaged else 0.0)
+    inv_mx = 1.0 / (m + i_rot / (radius * radius))
     idle = p[P_IDLE_RPM]
     redline = p[P_REDLINE_RPM]
     rpm_free = idle + throttle * (redline - idle)
@@ -568,7 +665,8 @@ def _step_car(
     brake_n = brake * p[P_BRAKE_FORCE]
     brake_f = brake_n * p[P_BRAKE_BIAS]
     brake_r = brake_n - brake_f
-    rolling_n = (p[P_CRR] + extra) * mg
+    crr = p[P_CRR] + extra
+    rolling_n = crr * mg
     yaw = state[i, YAW]
     cpsi = math.cos(yaw)
     spsi = math.sin(yaw)
@@ -597,10 +695,18 @@ def _step_car(
     d_f = 0.0
     d_r = 0.0
     for _ in range(substeps):
-        # Axle loads with longitudinal load transfer.
+        # Axle loads: static, longitudinal load transfer, downforce (forward motion only).
         fz_f = _clip(fz_front_static - transfer_k * ax_lt, 0.05 * mg, 0.95 * mg)
+        vx2 = vx * vx if vx > 0.0 else 0.0
+        df_f = k_lift_f * vx2
+        df_r = k_lift_r * vx2
+        fz_r = mg - fz_f + df_r
+        fz_f += df_f
         d_f = grip_mu * fz_f
-        d_r = grip_mu * (mg - fz_f)
+        d_r = grip_mu * fz_r
+        if lf_span > 0.0:
+            d_f *= lf_min + lf_span * math.exp(lf_kf * fz_f)
+            d_r *= lf_min + lf_span * math.exp(lf_kr * fz_r)
         # Wheel-frame velocities and lateral forces.
         vy_f = vy + lf * r
         u_f = vx * cd + vy_f * sd
@@ -613,6 +719,9 @@ def _step_car(
         inv = 1.0 / (m_f * m_r)
         z_f = -b_f * w_f * m_r * inv
         z_r = -b_r * w_r * m_f * inv
+        if e_curv > 0.0:
+            z_f = z_f * (1.0 - e_curv) + e_curv * math.atan(z_f)
+            z_r = z_r * (1.0 - e_curv) + e_curv * math.atan(z_r)
         a_f = abs(z_f)
         a_r = abs(z_r)
         den_f = 1.0 + cp * a_f + cr * z_f * z_f
@@ -632,6 +741,19 @@ def _step_car(
             power = 0.0
         fxf_d = -brake_f * _clip(u_f * inv_v_stop, -1.0, 1.0)
         fxr_d = f_drive - brake_r * _clip(vx * inv_v_stop, -1.0, 1.0)
+        if skid > 0.0:
+            # TORCS's skid factor: force and friction circle grow with the slip (the sine of
+            # the slip angle; a longitudinal demand beyond grip locks or spins the axle: 1).
+            t2 = w_f * w_f / (m_f * m_f)
+            s2 = t2 / (1.0 + t2) + (1.0 if abs(fxf_d) > d_f else 0.0)
+            gain = 1.0 + skid * min(math.sqrt(s2), 1.5)
+            d_f *= gain
+            fyf *= gain
+            t2 = w_r * w_r / (m_r * m_r)
+            s2 = t2 / (1.0 + t2) + (1.0 if abs(fxr_d) > d_r else 0.0)
+            gain = 1.0 + skid * min(math.sqrt(s2), 1.5)
+            d_r *= gain
+            fyr *= gain
         # Friction circles. A braking demand (opposing the wheel's motion) and the lateral force
         # are scaled down together along their direction; a drive demand is served first and
         # the lateral force gets what is left, so a drive demand beyond grip (wheel spin) leaves
@@ -664,11 +786,11 @@ def _step_car(
             - fyf * sd
             + fxr
             - k_drag * speed * vx
-            - rolling_n * _clip(vx * inv_v_stop, -1.0, 1.0)
+            - (rolling_n + crr * (df_f + df_r)) * _clip(vx * inv_v_stop, -1.0, 1.0)
             - slope_n
         )
         fy = fyf_body + fyr - k_drag * speed * vy
-        ax = fx * inv_m
+        ax = fx * inv_mx
         ay = fy * inv_m
         # Semi-implicit Euler: velocities, frame rotation (Cayley), then pose.
         r_new = r + h * (lf * fyf_body - lr * fyr) * inv_iz
@@ -841,16 +963,26 @@ def place_cars(
 # --- closed forms -------------------------------------------------------------------------
 
 
+def downforce_n(params: CarParams, speed_mps: float) -> tuple[float, float]:
+    """Downforce [N] on the (front, rear) axle at forward speed ``speed_mps`` [m/s]:
+    ``0.5 rho ClA v^2`` per axle (0 when moving backward)."""
+    q = 0.5 * params.air_density_kgm3 * max(speed_mps, 0.0) ** 2
+    return q * params.lift_area_front_m2, q * params.lift_area_rear_m2
+
+
 def _resistance_n(params: CarParams, speed_mps: float, extra_rolling: float = 0.0) -> float:
-    """Drag plus rolling resistance [N] at ``speed_mps`` [m/s] straight ahead on the flat."""
+    """Drag plus rolling resistance [N] at ``speed_mps`` [m/s] straight ahead on the flat (the
+    rolling resistance on the weight plus the downforce)."""
     drag = 0.5 * params.air_density_kgm3 * params.drag_area_m2 * speed_mps * speed_mps
-    return drag + (params.rolling_resistance + extra_rolling) * params.mass_kg * params.gravity_mps2
+    load = params.mass_kg * params.gravity_mps2 + sum(downforce_n(params, speed_mps))
+    return drag + (params.rolling_resistance + extra_rolling) * load
 
 
 def closed_form_top_speed_mps(params: CarParams) -> float:
     """Top speed [m/s] on the flat at full throttle: in each forward gear, the first speed where
     the drive force (torque curve, rev limiter, ratios, efficiency) falls to drag plus rolling
-    resistance; the best gear's. Solved by a scan and bisection on the same drivetrain model."""
+    resistance (on the weight plus the downforce); the best gear's. Solved by a scan and
+    bisection on the same drivetrain model."""
     p = params.to_array()
     best = 0.0
     for g in range(1, N_GEARS + 1):
@@ -881,10 +1013,26 @@ def closed_form_top_speed_mps(params: CarParams) -> float:
     return best
 
 
-def max_lateral_accel_mps2(params: CarParams, grip: float = 1.0) -> float:
-    """Largest steady lateral acceleration [m/s^2]: ``grip * mu * g`` (both axles saturated, no
-    downforce; drag and the drive force that balances it are neglected)."""
-    return grip * params.tyre_mu * params.gravity_mps2
+def max_lateral_accel_mps2(params: CarParams, grip: float = 1.0, speed_mps: float = 0.0) -> float:
+    """Largest steady lateral acceleration [m/s^2] at forward speed ``speed_mps`` [m/s].
+
+    In a steady turn the axles carry ``m a lr / L`` (front) and ``m a lf / L`` (rear); each
+    axle's limit is ``grip mu Fz`` times its load factor (:meth:`CarParams.load_factor`), with
+    ``Fz`` the static load plus the axle's downforce. The first axle to saturate sets
+    ``a = min(D_f L / lr, D_r L / lf) / m``: ``grip * mu * g`` without downforce and load
+    sensitivity. The tyre curve's peak is the limit (the skid gain, which grows the force
+    beyond it in a slide, is left out); drag and the drive force that balances it are
+    neglected."""
+    m, g, wb = params.mass_kg, params.gravity_mps2, params.wheelbase_m
+    lf, lr = params.cg_to_front_m, params.cg_to_rear_m
+    down_f, down_r = downforce_n(params, speed_mps)
+    fz_f = m * g * lr / wb + down_f
+    fz_r = m * g * lf / wb + down_r
+    d_f = grip * params.tyre_mu * fz_f * params.load_factor(fz_f, front=True)
+    d_r = grip * params.tyre_mu * fz_r * params.load_factor(fz_r, front=False)
+    if down_f == 0.0 and down_r == 0.0 and params.tyre_load_factor_max <= 1.0:
+        return grip * params.tyre_mu * g
+    return min(d_f * wb / lr, d_r * wb / lf) / m
 
 
 def closed_form_braking_distance_m(
@@ -892,9 +1040,13 @@ def closed_form_braking_distance_m(
 ) -> float:
     """Distance [m] to stop from ``speed_mps`` [m/s] with full brake on the flat, both axles at
     the grip limit: ``v dv/dx = -(a0 + k v^2)`` with ``a0 = (grip mu + Crr + extra) g`` and
-    ``k = rho CdA / (2 m)`` gives ``ln(1 + k v0^2 / a0) / (2 k)``."""
-    a0 = (grip * params.tyre_mu + params.rolling_resistance + extra_rolling) * params.gravity_mps2
-    k = 0.5 * params.air_density_kgm3 * params.drag_area_m2 / params.mass_kg
+    ``k = (rho CdA + (grip mu + Crr + extra) rho ClA) / (2 m)`` (``ClA`` of both axles: the
+    downforce loads the tyres) gives ``ln(1 + k v0^2 / a0) / (2 k)``. Without load sensitivity,
+    skid gain and rotating inertia (they break the closed form)."""
+    mu_total = grip * params.tyre_mu + params.rolling_resistance + extra_rolling
+    a0 = mu_total * params.gravity_mps2
+    lift = params.lift_area_front_m2 + params.lift_area_rear_m2
+    k = 0.5 * params.air_density_kgm3 * (params.drag_area_m2 + mu_total * lift) / params.mass_kg
     if k == 0.0:
         return speed_mps * speed_mps / (2.0 * a0)
     return math.log1p(k * speed_mps * speed_mps / a0) / (2.0 * k)
