@@ -14,7 +14,8 @@ brake while ``curLapTime`` < 0, :func:`hold_until_start`).
    (:mod:`kerb.agents.speed_profile`, no limit, the track's map from its TORCS XML), drives 2
    laps of each track in real TORCS (``kerb/TorcsSCR-v0`` on the bridge) and in kerb's
    simulator (the set-up of ``kerb.train.rollout.expert_drive``: from the start line,
-   at rest; expert_drive's own summary is kept as a cross-check). Lap 1 starts differently in
+   at rest; expert_drive's own summary is kept as a cross-check), there with kerb's own car or,
+   with ``--car car1-stock1``, TORCS's car mapped by :mod:`kerb.sim.torcs_car`. Lap 1 starts differently in
    the two, so the comparison is lap 2, the flying lap: lap time, time-mean speedX, mean and max
    abs(trackPos), with the relative lap-time difference (TORCS - kerb) / TORCS. Both are cut
    into laps the same way, from the sensor rows after every step (a lap ends where
@@ -87,6 +88,9 @@ SPEED_LIMIT_KMH = 90.0
 EXPERT = "pcontroller"
 """The fidelity part's controller (``--expert``): the P-controller at ``--speed-limit``, or the
 speed-profile driver (:mod:`kerb.agents.speed_profile`, near the grip limit; no limit)."""
+CAR = "kerb"
+"""kerb's side of the fidelity part (``--car``): its own car, or a TORCS car (``car1-stock1``,
+the car the bridge drives in TORCS) mapped by :mod:`kerb.sim.torcs_car`."""
 DEFAULT_TRACKS = ("g-track-1", "aalborg", "e-track-2")
 IDLE_EXIT_S = 30.0
 """TORCS quits by itself this long after the last client datagram (against orphans)."""
@@ -254,13 +258,14 @@ def expert_in_kerb(track: str, laps: int) -> dict[str, Any]:
     (same env, same controller), plus that function's own summary as a cross-check."""
     from kerb.train.rollout import expert_drive
 
-    summary, _ = expert_drive(track, laps, _fidelity_limit(), None, expert=EXPERT)
+    summary, _ = expert_drive(track, laps, _fidelity_limit(), None, expert=EXPERT, car=CAR)
     env = DrivingEnv(
         track=track,
         start="start_line",
         max_laps=laps,
         max_steps=max(15000, int(laps * 400 * 50)),
         speed_limit_kmh=_fidelity_limit(),
+        car=CAR,
     )
     expert = _fidelity_expert(track)
     try:
@@ -1046,7 +1051,7 @@ def _print_tables(result: dict[str, Any]) -> None:
 
 
 def main() -> None:
-    global SPEED_LIMIT_KMH, EXPERT
+    global SPEED_LIMIT_KMH, EXPERT, CAR
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -1078,9 +1083,16 @@ def main() -> None:
         default=EXPERT,
         help="the fidelity part's controller (speedprofile: no limit, --speed-limit unused)",
     )
+    parser.add_argument(
+        "--car",
+        default=CAR,
+        help="kerb's car in the fidelity part: kerb (its own) or a TORCS car name or XML path "
+        "(car1-stock1: the bridge's car, from the installed torcs-data)",
+    )
     args = parser.parse_args()
     SPEED_LIMIT_KMH = float(args.speed_limit)
     EXPERT = args.expert
+    CAR = args.car
     signal.signal(signal.SIGTERM, _on_sigterm)
     parts = [p.strip() for p in args.parts.split(",") if p.strip()]
     if "transfer" in parts and args.run_dir is None:
@@ -1114,6 +1126,7 @@ def main() -> None:
             "torcs": str(install.launcher),
             "speed_limit_kmh": _fidelity_limit(),
             "expert": EXPERT,
+            "kerb_car": CAR,
             "args": {k: str(v) for k, v in vars(args).items()},
         }
     }

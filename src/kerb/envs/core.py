@@ -20,6 +20,7 @@ from kerb.sim import render as sim_render
 from kerb.sim import traffic
 from kerb.sim.layouts import DEFAULT_TRACK
 from kerb.sim.scr_fields import COL
+from kerb.sim.torcs_car import KERB_CAR, resolve_car
 from kerb.sim.track import Track
 from kerb.sim.world import World, WorldConfig
 
@@ -105,6 +106,10 @@ class TaskConfig:
     whole track from above with every car and the ego's trail)."""
     track_angles_deg: tuple[float, ...] | None = None
     """Rangefinder angles [deg, SCR convention]; None: -90..90 every 10 degrees."""
+    car: str = KERB_CAR
+    """The car model: ``"kerb"`` (kerb's own, :class:`kerb.sim.car.CarParams` defaults), or a
+    TORCS car read from its XML (:func:`kerb.sim.torcs_car.car_params_from_torcs_xml`): the
+    name of an installed one (``"car1-stock1"``, the SCR car) or a path."""
 
     @classmethod
     def implied(cls, values: Mapping[str, Any]) -> dict[str, tuple[Any, str]]:
@@ -173,6 +178,8 @@ class TaskConfig:
             raise ValueError(f"speed_limit_kmh must be > 0, got {self.speed_limit_kmh}")
         if not isinstance(self.track, str):
             raise ValueError(f"track must be a name or a path string, got {self.track!r}")
+        if not isinstance(self.car, str) or not self.car:
+            raise ValueError(f"car must be 'kerb', a TORCS car name or a path, got {self.car!r}")
 
     @classmethod
     def from_kwargs(cls, **kwargs: Any) -> TaskConfig:
@@ -184,8 +191,9 @@ class TaskConfig:
                 f"unknown kerb env option(s) {', '.join(unknown)}; "
                 f"options: {', '.join(sorted(names))}"
             )
-        if "track" in kwargs and kwargs["track"] is not None:
-            kwargs["track"] = str(kwargs["track"])
+        for key in ("track", "car"):
+            if key in kwargs and kwargs[key] is not None:
+                kwargs[key] = str(kwargs[key])
         if isinstance(kwargs.get("reward_weights"), Mapping):
             kwargs["reward_weights"] = tuple(kwargs["reward_weights"].items())
         if isinstance(kwargs.get("obs_keys"), Sequence) and not isinstance(
@@ -261,6 +269,8 @@ class DrivingTask:
         ).ravel()
         """The learnt cars' rows in the world, one per sub-environment (group-major)."""
         self.ego_view = sim_render.EgoView(height_px=config.image_size, width_px=config.image_size)
+        self.car_params = resolve_car(config.car)
+        """The car model of every car in the world (``TaskConfig.car``)."""
         self.rng = np.random.default_rng(seed)
         self.track = self._load_track(seed)
         self.world = self._make_world()
@@ -311,7 +321,7 @@ class DrivingTask:
 
     def _make_world(self) -> World:
         angles = self.config.track_angles_deg
-        wcfg = WorldConfig(noisy=self.config.noisy)
+        wcfg = WorldConfig(noisy=self.config.noisy, car=self.car_params)
         if angles is not None:
             wcfg = replace(wcfg, track_angles_deg=angles)
         seed = int(self.rng.integers(2**63))

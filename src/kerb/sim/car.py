@@ -254,6 +254,10 @@ class CarParams:
     to the mass the forward force accelerates."""
     shift_time_s: float = 0.1
     """Drive cut at each gear change."""
+    rpm_follows_wheel_spin: bool = False
+    """Engine speed (reported, and seen by the automatic gearbox) follows the driven wheels'
+    estimated spin with a gear engaged, as TORCS's engine follows its rear wheels: wheel spin
+    revs the engine and the gearbox upshifts. The torque stays that of the rolling speed."""
     shift_hold_s: float = 0.5
     """Automatic gearbox: least time between two shifts."""
     upshift_rpm: float = 8200.0
@@ -416,6 +420,7 @@ P_FINAL_DRIVE = PARAMS["final_drive"]
 P_EFFICIENCY = PARAMS["driveline_efficiency"]
 P_REVERSE_RATIO = PARAMS["reverse_ratio"]
 P_SHIFT_TIME = PARAMS["shift_time_s"]
+P_RPM_SPIN = PARAMS["rpm_follows_wheel_spin"]
 P_SHIFT_HOLD = PARAMS["shift_hold_s"]
 P_UPSHIFT_RPM = PARAMS["upshift_rpm"]
 P_DOWNSHIFT_RPM = PARAMS["downshift_rpm"]
@@ -635,6 +640,8 @@ def _step_car(
             timer = 0.0
         elif timer >= p[P_SHIFT_HOLD]:
             rpm_fwd = max(vx, 0.0) * _total_ratio(g, p) / radius * RAD_PER_S_TO_RPM
+            if p[P_RPM_SPIN] != 0.0:
+                rpm_fwd = max(rpm_fwd, state[i, RPM])
             if g < N_GEARS and rpm_fwd > p[P_UPSHIFT_RPM]:
                 g += 1
                 timer = 0.0
@@ -832,6 +839,10 @@ def _step_car(
     state[i, SPIN_FR] = _wheel_speed(u_f + r * half, fxf_d, fxf, d_f) * inv_rad
     state[i, SPIN_RL] = _wheel_speed(vx - r * half, fxr_d, fxr, d_r) * inv_rad
     state[i, SPIN_RR] = _wheel_speed(vx + r * half, fxr_d, fxr, d_r) * inv_rad
+    if p[P_RPM_SPIN] != 0.0 and engaged:
+        rpm_spin = 0.5 * (state[i, SPIN_RL] + state[i, SPIN_RR]) * radius * k_rpm
+        rpm = max(rpm, _clip(conn * rpm_spin + (1.0 - conn) * rpm_free, idle, redline))
+        state[i, RPM] = rpm
     state[i, FUEL] = fuel
     state[i, STEER] = delta
     state[i, ACCEL_X] = sum_ax / substeps

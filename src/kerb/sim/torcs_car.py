@@ -38,6 +38,8 @@ result onto kerb's car model the way TORCS's ``simuv2`` uses each value:
 * **Brakes** (``brake.cpp``). Per wheel ``disk diameter / 2 * piston area * mu * pressure`` at
   the tyre radius, the front pressure ``max pressure * front-rear brake repartition``.
 * **Steering.** ``steer lock``.
+* **Engine speed.** TORCS's engine turns with the rear wheels, spin included (its rpm sensor,
+  which the SCR client's gearbox reads, shows it): ``rpm_follows_wheel_spin``.
 
 Only rear-wheel drive with 6 forward gears maps onto kerb's car (an error names anything else).
 Bad input raises :class:`TorcsCarError` naming the file and the problem.
@@ -57,6 +59,8 @@ from kerb.sim.car import N_GEARS, RAD_PER_S_TO_RPM, CarParams
 from kerb.sim.torcs_xml import _num, _parse, torcs_data_dirs, unit_to_si
 from kerb.sim.track import TrackError
 
+KERB_CAR = "kerb"
+"""The name of kerb's own car (:class:`CarParams` defaults) where a car is chosen by name."""
 TORCS_AIR_DENSITY = 1.23
 """Air density [kg/m^3] of TORCS's wing forces (its body drag uses 0.645 = 1.29 / 2)."""
 TORCS_GRAVITY = 9.80665
@@ -439,6 +443,7 @@ def car_params_from_torcs_xml(
             engine_inertia_kgm2=tp.num("Engine", "inertia", 0.2423),
             wheel_inertia_kgm2=wheel_inertia,
             shift_time_s=tp.num("Gearbox", "shift time", 0.2),
+            rpm_follows_wheel_spin=True,
             upshift_rpm=upshift,
             downshift_rpm=downshift,
             fuel_tank_l=fuel,
@@ -447,6 +452,14 @@ def car_params_from_torcs_xml(
         )
     except ValueError as exc:
         raise TorcsCarError(f"{label}: {exc}") from None
+
+
+def resolve_car(spec: str | Path) -> CarParams:
+    """The car named ``spec``: :data:`KERB_CAR` is kerb's own (``CarParams()``), anything else
+    a TORCS car name or XML path (:func:`car_params_from_torcs_xml`, its defaults)."""
+    if str(spec) == KERB_CAR:
+        return CarParams()
+    return car_params_from_torcs_xml(spec)
 
 
 def _track_width(tp: TorcsParams) -> float:

@@ -260,12 +260,14 @@ def expert_drive(
     expert: str = "pcontroller",
     env_id: str = "kerb/LaneKeeping-v0",
     opponent_speed_kmh: tuple[float, float] | None = None,
+    car: str | None = None,
 ) -> tuple[dict, DriveRecord]:
     """Drive a demonstrator (:data:`EXPERTS`) for ``laps`` laps from the start line of
     ``track`` in env ``env_id``; (summary, record). ``speed_limit_kmh`` None: no limit for the
     speed-profile driver, :data:`kerb.agents.demos.DEFAULT_SPEED_LIMIT_KMH` for the others.
     Among opponents (an env with ``num_opponents``) their target speeds are drawn in
-    ``opponent_speed_kmh`` [km/h], by default :data:`OPPONENT_SPEED_SHARE` of the limit."""
+    ``opponent_speed_kmh`` [km/h], by default :data:`OPPONENT_SPEED_SHARE` of the limit.
+    ``car`` picks the car model (the env's ``car`` keyword; None: the env id's)."""
     from kerb.train.config import env_spec_kwargs
 
     if expert not in EXPERTS:
@@ -275,6 +277,8 @@ def expert_drive(
         from kerb.agents.demos import DEFAULT_SPEED_LIMIT_KMH
 
         speed_limit_kmh = DEFAULT_SPEED_LIMIT_KMH
+    if car is not None:
+        kwargs["car"] = car
     if kwargs.get("num_opponents") and speed_limit_kmh is not None:
         lo, hi = OPPONENT_SPEED_SHARE
         kwargs["opponent_speed_kmh"] = opponent_speed_kmh or (
@@ -304,5 +308,5 @@ def expert_drive(
         from kerb.sim.render import write_gif
 
         write_gif(record.frames, render, fps=12)
-    summary = {"expert": expert, "env": env_id, **record.summary()}
+    summary = {"expert": expert, "env": env_id, "car": env.task.config.car, **record.summary()}
     return summary, record

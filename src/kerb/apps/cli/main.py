@@ -103,6 +103,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
         expert=args.expert,
         env_id=args.env,
         opponent_speed_kmh=tuple(args.opponent_speed) if args.opponent_speed else None,
+        car=args.car,
     )
     if args.render:
         summary["render"] = str(args.render)
@@ -526,6 +527,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="range of the opponents' target speeds [km/h] (default 60-80%% of the limit)",
     )
     drv.add_argument("--track", default=DEFAULT_TRACK)
+    drv.add_argument(
+        "--car",
+        default=None,
+        help="the car model: kerb (its own, the default) or a TORCS car, e.g. car1-stock1 "
+        "(the SCR car; read from the installed torcs-data) or a car XML path",
+    )
     drv.add_argument("--laps", type=_positive_int, default=1)
     drv.add_argument(
         "--speed-limit",
