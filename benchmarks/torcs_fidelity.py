@@ -11,17 +11,16 @@ brake while ``curLapTime`` < 0, :func:`hold_until_start`).
 1. **Sim fidelity.** kerb's P-controller expert (``PController``, limit ``--speed-limit``, 90
    km/h by default, rangefinders at -90..90 every 10 degrees, kerb/TorcsSCR-v0's client-side rpm
    gearbox), or with ``--expert speedprofile`` the speed-profile driver near the grip limit
-   (:mod:`kerb.agents.speed_profile`, no limit, the track's map from its TORCS XML), drives 2
-   laps of each track in real TORCS (``kerb/TorcsSCR-v0`` on the bridge) and in kerb's
-   simulator (the set-up of ``kerb.train.rollout.expert_drive``: from the start line,
-   at rest; expert_drive's own summary is kept as a cross-check), there with kerb's own car or,
-   with ``--car car1-stock1``, TORCS's car mapped by :mod:`kerb.sim.torcs_car`. Lap 1 starts differently in
-   the two, so the comparison is lap 2, the flying lap: lap time, time-mean speedX, mean and max
-   abs(trackPos), with the relative lap-time difference (TORCS - kerb) / TORCS. Both are cut
-   into laps the same way, from the sensor rows after every step (a lap ends where
-   ``curLapTime`` drops; its time is the next row's ``lastLapTime``; its length the
-   ``distRaced`` difference). The two flying laps are also compared sensor by sensor at the same
-   ``distFromStart``.
+   (:mod:`kerb.agents.speed_profile`, no limit, the track's map from its TORCS XML), drives 2 laps
+   of each track in real TORCS (``kerb/TorcsSCR-v0`` on the bridge) and in kerb's simulator (the
+   set-up of ``kerb.train.rollout.expert_drive``: from the start line, at rest; expert_drive's own
+   summary is kept as a cross-check), there with kerb's own car or, with ``--car car1-stock1``,
+   TORCS's car mapped by :mod:`kerb.sim.torcs_car`. Lap 1 starts differently in the two, so the
+   comparison is lap 2, the flying lap: lap time, time-mean speedX, mean and max abs(trackPos), with
+   the relative lap-time difference (TORCS - kerb) / TORCS. Both are cut into laps the same way,
+   from the sensor rows after every step (a lap ends where ``curLapTime`` drops; its time is the
+   next row's ``lastLapTime``; its length the ``distRaced`` difference). The two flying laps are
+   also compared sensor by sensor at the same ``distFromStart``.
 2. **SCR throughput.** Env steps/s of ``kerb/TorcsSCR-v0`` (``gymnasium.make``) driven by the
    expert on g-track-1 for ``--throughput-steps`` steps after 200 warm-up steps, against (a)
    kerb's own SCR server (``kerb serve`` in a subprocess, lockstep) and (b) real TORCS through

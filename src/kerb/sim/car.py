@@ -18,11 +18,20 @@ Model
   in a turn understeers and flooring the throttle in a low gear mid-corner spins the car.
   Longitudinal slip is not integrated: tyre forces follow the demand up to the grip limit and
   the wheel spin velocities are an estimate from the demand and the grip it exceeded.
+  Optional, as TORCS's tyres (all off by default): a curvature factor ``tyre_e`` takes the
+  curve at ``z (1 - E) + E atan z``; a skid gain grows force and circle by ``1 + gain *
+  min(s, 1.5)`` with the slip ``s`` (the sine of the slip angle, 1 added for an axle whose
+  longitudinal demand exceeds its grip: locked or spinning); load sensitivity multiplies ``D``
+  by ``min + (max - min) exp(ln((1 - min) / (max - min)) Fz / ref)`` per axle (1 at the
+  reference load ``ref``).
 * **Loads.** Static axle loads from the centre-of-gravity position plus longitudinal load
   transfer ``m * ax * h / L`` with ``ax`` low-pass filtered (``load_transfer_tau_s``, pitch of
-  the suspension). No lateral load transfer (single-track model), no downforce.
-* **Resistances.** Aerodynamic drag ``0.5 rho CdA |v| v`` on the velocity vector and rolling
-  resistance ``(Crr + extra) m g`` on ``vx``. The caller gives, per car and control step, a grip
+  the suspension), plus each axle's downforce ``0.5 rho ClA vx^2`` (``lift_area_*_m2``, 0 by
+  default; none moving backward), which raises that axle's grip. No lateral load transfer
+  (single-track model).
+* **Resistances.** Aerodynamic drag ``0.5 rho CdA |v| v`` on the velocity vector (wings'
+  drag included in ``CdA``) and rolling resistance ``(Crr + extra) (m g + downforce)`` on
+  ``vx``. The caller gives, per car and control step, a grip
   multiplier (1 on tarmac) and the extra rolling-resistance coefficient (0 on tarmac).
 * **Grade.** On a road rising ``grade`` metres per metre gravity pulls the car back along its
   length with ``m g grade / sqrt(1 + grade**2)`` (m g sin of the slope; the car taken as
@@ -44,7 +53,12 @@ Model
   can stop a car rolling forward). Engine rpm otherwise follows the rear axle's rolling speed
   through the gear and is reported clamped to [idle, redline]; wheel spin does not feed back on
   it. The clutch action (1 = disengaged) scales the transmitted torque; in neutral or with the
-  clutch out the engine free-revs to ``idle + throttle * (redline - idle)``.
+  clutch out the engine free-revs to ``idle + throttle * (redline - idle)``. With
+  ``rpm_follows_wheel_spin`` (TORCS's engine turns with its rear wheels) the reported rpm, and
+  the automatic gearbox's, follow the rear wheels' estimated spin instead, so wheel spin revs
+  the engine and upshifts. Rotating inertia (``engine_inertia_kgm2`` through the gear, and
+  ``wheel_inertia_kgm2``; 0 by default) adds ``I / r^2`` to the mass the forward force
+  accelerates.
 * **Shifting.** Every gear change cuts the drive for ``shift_time_s``. Automatic mode uses gears
   1..6 only (never reverse or neutral): it upshifts above ``upshift_rpm`` and downshifts below
   ``downshift_rpm``, at most once per ``shift_hold_s``; with the default ratios a downshift lands
@@ -62,10 +76,12 @@ Model
   stay stable too (checked down to one sub-step per control step).
 
 Defaults: 1150 kg, 2.6 m wheelbase, 2000 kg m^2 yaw inertia, 0.33 m tyres, peak friction 1.9,
-top speed about 280 km/h on the flat (drag limited in 6th). TORCS's ``car1-stock1`` is heavier
-and stronger (1550 kg, 710 N m, 0.355 m tyres); the P-controller's flying laps agree within 2%
-on g-track-1, aalborg and e-track-2 (``benchmarks/torcs_fidelity.py``), but wheelSpinVel reads
-7% lower in TORCS at the same speed (its larger tyres).
+top speed about 280 km/h on the flat (drag limited in 6th), no downforce. TORCS's
+``car1-stock1`` is heavier and stronger (1550 kg, 710 N m, 0.355 m tyres, wings and
+downforce); the P-controller's flying laps agree within 2% on g-track-1, aalborg and e-track-2
+(``benchmarks/torcs_fidelity.py``), but wheelSpinVel reads 7% lower in TORCS at the same speed
+(its larger tyres). :func:`kerb.sim.torcs_car.car_params_from_torcs_xml` reads a TORCS car
+(``car1-stock1`` itself) into these parameters.
 
 Arrays
 ------

@@ -111,7 +111,8 @@ class TorcsParams:
         return self.strs.get((section, name), (default, ()))[0]
 
     def sections(self, parent: str) -> list[str]:
-        """The names of the direct sub-sections of ``parent`` holding any value, in file order."""
+        """The names of the direct sub-sections of ``parent`` holding any value (the category's
+        first, then those only in the car)."""
         out: list[str] = []
         prefix = parent + "/"
         for sec, _ in (*self.nums, *self.strs):
