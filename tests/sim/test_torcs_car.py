@@ -177,7 +177,7 @@ def test_merge_follows_torcs(data_dir: Path) -> None:
     # GC height 0.4 (no range of its own: 0.4..0.4) against 0.1..0.3 -> the max, 0.3
     assert tp.num("Car", "GC height") == pytest.approx(0.3)
     # a string the category does not allow takes the category's value
-    assert tp.str("Rear Differential", "type", "") == "FREE"
+    assert tp.string("Rear Differential", "type", "") == "FREE"
     # values only in the category are kept, units converted
     assert tp.num("Front Right Brake", "piston area") == pytest.approx(50e-4)
     assert tp.num("Engine", "inertia") == 0.25

@@ -1053,12 +1053,12 @@ def max_lateral_accel_mps2(params: CarParams, grip: float = 1.0, speed_mps: floa
     m, g, wb = params.mass_kg, params.gravity_mps2, params.wheelbase_m
     lf, lr = params.cg_to_front_m, params.cg_to_rear_m
     down_f, down_r = downforce_n(params, speed_mps)
+    if down_f == 0.0 and down_r == 0.0 and params.tyre_load_factor_max <= 1.0:
+        return grip * params.tyre_mu * g  # the same, exactly
     fz_f = m * g * lr / wb + down_f
     fz_r = m * g * lf / wb + down_r
     d_f = grip * params.tyre_mu * fz_f * params.load_factor(fz_f, front=True)
     d_r = grip * params.tyre_mu * fz_r * params.load_factor(fz_r, front=False)
-    if down_f == 0.0 and down_r == 0.0 and params.tyre_load_factor_max <= 1.0:
-        return grip * params.tyre_mu * g
     return min(d_f * wb / lr, d_r * wb / lf) / m
 
 

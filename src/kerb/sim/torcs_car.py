@@ -106,7 +106,7 @@ class TorcsParams:
             raise TorcsCarError(f"{self.label}: no {section!r} / {name!r}")
         return default
 
-    def str(self, section: str, name: str, default: str) -> str:
+    def string(self, section: str, name: str, default: str) -> str:
         """The value of the ``attstr`` ``section / name``, ``default`` when absent."""
         return self.strs.get((section, name), (default, ()))[0]
 
@@ -213,7 +213,7 @@ def read_torcs_car(path_or_name: str | Path, category: str | Path | None = None)
         path = found
     car = _read(path)
     if category is None:
-        name = car.str("Car", "category", "")
+        name = car.string("Car", "category", "")
         if not name:
             return car
         cat_path = Path(car.label).parent.parent.parent / "categories" / f"{name}.xml"
@@ -271,7 +271,7 @@ def car_params_from_torcs_xml(
         raise TorcsCarError(f"skill must be one of {', '.join(SKID_FACTORS)}, got {skill!r}")
     tp = read_torcs_car(path_or_name, category)
     label = tp.label
-    if tp.str("Drivetrain", "type", "RWD") != "RWD":
+    if tp.string("Drivetrain", "type", "RWD") != "RWD":
         raise TorcsCarError(f"{label}: only rear-wheel drive (RWD) maps onto kerb's car")
     g = TORCS_GRAVITY
     body_mass = tp.num("Car", "mass", 1500.0)
