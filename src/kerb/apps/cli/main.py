@@ -120,7 +120,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
                 else "(no limit), "
             )
             + f"mean |trackPos| {summary['mean_abs_track_pos']}, "
-            f"off track: {summary['off_track']}"
+            f"off track: {summary['off_track']}, ended: {summary['end']} at {summary['end_at_m']} m"
         )
         if summary["overtakes"] or summary["collision_events"] or "Traffic" in args.env:
             print(
