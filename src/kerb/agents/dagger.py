@@ -41,10 +41,11 @@ from kerb.agents.sequence_imitation import SequenceFit, train_sequence_regressio
 from kerb.errors import ConfigError
 from kerb.nets.compose import NETS, NetSpec, RecurrentPolicy, build_actor
 
-EXPERTS = ("pcontroller", "speedprofile", "traffic", "follower", "convoy")
+EXPERTS = ("pcontroller", "speedprofile", "racingline", "traffic", "follower", "convoy")
 """Demonstrators ``--expert`` accepts: the paper's P-controller (SCR sensors), the
 speed-profile driver (:mod:`kerb.agents.speed_profile`: SCR sensors and the track's map, near
-the grip limit, for racing), the traffic driver
+the grip limit, for racing), its sibling on a racing line (``racingline``:
+:mod:`kerb.agents.racing_line`, faster), the traffic driver
 (:class:`kerb.agents.traffic_expert.TrafficExpert`: privileged simulator state) and the traffic
 driver kept in its lane (``follower``: it follows, never passes) and on the centre
 line (``convoy``, for cars in single file); see :meth:`TrafficExpertConfig.named`."""
@@ -196,8 +197,8 @@ def expert_source(name: str, venv: object) -> Callable[[], np.ndarray]:
     if name not in EXPERTS:
         raise ConfigError(f"unknown expert {name!r}; choose one of {', '.join(EXPERTS)}")
     task_config = venv.task.config
-    if name == "speedprofile":
-        return _speed_profile_source(venv)
+    if name in ("speedprofile", "racingline"):
+        return _speed_profile_source(venv, name)
     limit = task_config.speed_limit_kmh
     limit = limit if limit and math.isfinite(limit) else DEFAULT_SPEED_LIMIT_KMH
     if name != "pcontroller":
@@ -217,24 +218,26 @@ def expert_source(name: str, venv: object) -> Callable[[], np.ndarray]:
     return actions
 
 
-def _speed_profile_source(venv: object) -> Callable[[], np.ndarray]:
-    """The speed-profile driver on every track of a kerb vector env (its profile rebuilt when a
-    task draws a new track), capped at the env's speed limit if it has one."""
+def _speed_profile_source(venv: object, name: str = "speedprofile") -> Callable[[], np.ndarray]:
+    """The map driver ``name`` (speedprofile or racingline) on every track of a kerb vector
+    env (its profile rebuilt when a task draws a new track), capped at the env's speed limit if
+    it has one."""
     from kerb.agents.demos import expert_to_env_actions
-    from kerb.agents.speed_profile import SpeedProfileConfig, SpeedProfileDriver
+    from kerb.agents.speed_profile import map_driver
 
     task_config = venv.task.config
     limit = task_config.speed_limit_kmh
-    config = SpeedProfileConfig(top_speed_kmh=limit) if limit else SpeedProfileConfig()
     pedal = bool(task_config.pedal)
-    drivers: list[SpeedProfileDriver | None] = [None] * len(venv.tasks)
+    drivers: list = [None] * len(venv.tasks)
 
     def actions() -> np.ndarray:
         rows = []
         for k, task in enumerate(venv.tasks):
             driver = drivers[k]
             if driver is None or driver.track is not task.world.track:
-                driver = drivers[k] = SpeedProfileDriver(task.world.track, config)
+                driver = drivers[k] = map_driver(
+                    name, task.world.track, task.car_params, limit or None
+                )
             rows.append(driver.act(task.world.sensors[task.ego]))
         return expert_to_env_actions(np.concatenate(rows), pedal=pedal)
 

@@ -10,6 +10,9 @@ it knows the map, as a racing driver who has learnt the circuit), looks ``lookah
 on the profile, throttles or brakes in proportion to the speed error and steers to the centre
 line as the P-controller does. It is the speed-profile controller of the racing issue's
 fidelity measurements, in kerb's simulator and in real TORCS alike.
+
+:func:`map_driver` builds it or its faster sibling on a racing line
+(:mod:`kerb.agents.racing_line`, expert ``racingline``) by name.
 """
 
 from __future__ import annotations
@@ -20,6 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from kerb.agents.experts import steer_and_pedals
+from kerb.agents.racing_line import RacingLineConfig, RacingLineDriver
+from kerb.sim.car import CarParams
 from kerb.sim.scr_fields import COL
 from kerb.sim.track import Track
 
@@ -99,3 +104,26 @@ class SpeedProfileDriver:
         out = steer_and_pedals(rows, self.target_speed_kmh(rows), cfg.k_angle, cfg.k_track_pos,
                                cfg.k_speed)  # fmt: skip
         return out if np.ndim(sensors) == 2 else out[0]
+
+
+MAP_DRIVERS = ("speedprofile", "racingline")
+"""The demonstrators that know the track's map: :class:`SpeedProfileDriver` (the centre line)
+and :class:`kerb.agents.racing_line.RacingLineDriver` (a minimum-curvature line, for the car's
+grip and downforce)."""
+
+
+def map_driver(
+    name: str,
+    track: Track,
+    car: CarParams | None = None,
+    top_speed_kmh: float | None = None,
+) -> SpeedProfileDriver | RacingLineDriver:
+    """The map driver ``name`` (:data:`MAP_DRIVERS`) on ``track`` for ``car`` (the racing line
+    plans with its grip; None: kerb's own car), capped at ``top_speed_kmh`` (None: its
+    default cap)."""
+    cap = {} if top_speed_kmh is None else {"top_speed_kmh": top_speed_kmh}
+    if name == "speedprofile":
+        return SpeedProfileDriver(track, SpeedProfileConfig(**cap))
+    if name == "racingline":
+        return RacingLineDriver(track, RacingLineConfig(**cap), car)
+    raise ValueError(f"unknown map driver {name!r}; choose one of {', '.join(MAP_DRIVERS)}")

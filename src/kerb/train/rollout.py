@@ -203,10 +203,11 @@ def drive(
     )
 
 
-EXPERTS = ("pcontroller", "speedprofile", "traffic", "follower", "convoy")
+EXPERTS = ("pcontroller", "speedprofile", "racingline", "traffic", "follower", "convoy")
 """The demonstrators ``kerb drive --expert`` drives: the paper's P-controller (SCR sensors
 only), the speed-profile driver (:class:`kerb.agents.speed_profile.SpeedProfileDriver`: the
-track's map and the SCR sensors, near the grip limit), the traffic driver
+track's map and the SCR sensors, near the grip limit), its sibling on a racing line
+(:class:`kerb.agents.racing_line.RacingLineDriver`, faster), the traffic driver
 (:class:`kerb.agents.traffic_expert.TrafficExpert`, privileged) and the traffic driver kept
 in its lane (``follower``: it follows, never passes) and on the centre
 line (``convoy``, for cars in single file); see :meth:`TrafficExpertConfig.named`."""
@@ -224,23 +225,18 @@ def demonstrator(expert: str, speed_limit_kmh: float | None) -> Controller:
     drivers its task)."""
     from kerb.agents.demos import DEFAULT_SPEED_LIMIT_KMH, expert_to_env_actions
     from kerb.agents.experts import PController, PControllerConfig
-    from kerb.agents.speed_profile import SpeedProfileConfig, SpeedProfileDriver
+    from kerb.agents.speed_profile import MAP_DRIVERS, map_driver
     from kerb.agents.traffic_expert import TrafficExpert, TrafficExpertConfig
 
     if expert not in EXPERTS:
         raise ValueError(f"unknown expert {expert!r}; the experts: {', '.join(EXPERTS)}")
-    if expert == "speedprofile":
-        config = (
-            SpeedProfileConfig()
-            if speed_limit_kmh is None
-            else SpeedProfileConfig(top_speed_kmh=speed_limit_kmh)
-        )
-        current: list[SpeedProfileDriver] = []
+    if expert in MAP_DRIVERS:
+        current: list = []
 
         def follow_profile(_obs: np.ndarray, e: DrivingEnv) -> np.ndarray:
             track = e.world.track
-            if not current or current[0].track is not track:
-                current[:] = [SpeedProfileDriver(track, config)]  # a new track: its profile
+            if not current or current[0].track is not track:  # a new track: its profile
+                current[:] = [map_driver(expert, track, e.task.car_params, speed_limit_kmh)]
             rows = current[0].act(e.scr_sensors()[None])
             return expert_to_env_actions(rows, pedal=bool(e.task.config.pedal))[0]
 
@@ -282,7 +278,7 @@ def expert_drive(
     if expert not in EXPERTS:
         raise ValueError(f"unknown expert {expert!r}; the experts: {', '.join(EXPERTS)}")
     kwargs = {k: v for k, v in env_spec_kwargs(env_id).items() if k != "pixels"}
-    if speed_limit_kmh is None and expert != "speedprofile":
+    if speed_limit_kmh is None and expert not in ("speedprofile", "racingline"):
         from kerb.agents.demos import DEFAULT_SPEED_LIMIT_KMH
 
         speed_limit_kmh = DEFAULT_SPEED_LIMIT_KMH

@@ -82,8 +82,8 @@ def cmd_tracks_show(args: argparse.Namespace) -> int:
 def cmd_drive(args: argparse.Namespace) -> int:
     if args.expert is None:
         print(
-            "kerb drive: name a demonstrator with --expert (pcontroller, speedprofile, traffic, "
-            "follower, convoy); "
+            "kerb drive: name a demonstrator with --expert (pcontroller, speedprofile, "
+            "racingline, traffic, follower, convoy); "
             "trained policies: kerb eval DIR",
             file=sys.stderr,
         )
@@ -515,9 +515,10 @@ def build_parser() -> argparse.ArgumentParser:
         nargs="?",
         const="pcontroller",
         default=None,
-        choices=("pcontroller", "speedprofile", "traffic", "follower", "convoy"),  # EXPERTS
+        choices=("pcontroller", "speedprofile", "racingline", "traffic", "follower", "convoy"),
         help="the demonstrator: pcontroller (SCR sensors only, the default), speedprofile (a "
-        "speed profile of the track near the grip limit, on the centre line), traffic "
+        "speed profile of the track near the grip limit, on the centre line), racingline (the "
+        "same on a minimum-curvature line, with the car's grip and downforce), traffic "
         "(follows and overtakes, reads the simulator's state), follower (the same, kept in "
         "its lane) or convoy (the follower on the centre line)",
     )
@@ -542,7 +543,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--speed-limit",
         type=_positive_float,
         default=None,
-        help="[km/h] (default 90; for speedprofile: none, its profile's top speed)",
+        help="[km/h] (default 90; for speedprofile, racingline: none, the profile's top speed)",
     )
     drv.add_argument("--render", type=Path, default=None, help="write a GIF of the drive")
     drv.add_argument("--seed", type=int, default=0)
@@ -570,8 +571,8 @@ def build_parser() -> argparse.ArgumentParser:
     trn.add_argument(
         "--expert",
         default=None,
-        help="demonstrator of bc/dagger: pcontroller (the default), speedprofile, traffic, "
-        "follower or convoy",
+        help="demonstrator of bc/dagger: pcontroller (the default), speedprofile, racingline, "
+        "traffic, follower or convoy",
     )
     trn.add_argument(
         "--teacher",

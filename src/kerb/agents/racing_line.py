@@ -1,0 +1,333 @@
+"""A racing line and a driver that follows it near the grip limit.
+
+* **Line.** Lateral offsets ``n(s)`` [m, + left] from the centreline on a grid of centreline
+  distances ``s``, within ``+-(width / 2 - margin_m)``, that minimise the integral of the
+  path's curvature squared over the closed lap (the classic minimum-curvature line). The
+  path's discrete curvature (turning angle of the polyline over its mean edge length) is
+  linearised round the current offsets (its Jacobian is tridiagonal, periodic) and each
+  Gauss-Newton step is a box-constrained sparse quadratic programme (:func:`box_qp`, a
+  primal-dual active-set method); a few steps converge.
+* **Speed.** On the line's curvature ``k``, grip rises with the downforce:
+  ``a_max(v) = mu (g + q v^2 / m)`` with ``mu = grip_scale * tyre_mu`` and
+  ``q = 0.5 rho (ClA_front + ClA_rear)`` of the car, so the corner speed solves
+  ``v^2 k = a_max(v)``. A forward pass accelerates by the engine's force in the best gear
+  (capped by the driven axle's grip), a backward pass brakes by ``brake_decel_mps2`` at most,
+  both within the friction circle left by the lateral acceleration ``v^2 k`` and with the
+  aerodynamic drag.
+* **Driver.** From ``distFromStart`` (privileged map knowledge) it reads the line's offset,
+  heading and curvature a short preview ahead and steers by curvature feed-forward
+  (``atan(wheelbase k)``), the heading error to the line and ``atan(k_offset e / v)`` of the
+  lateral error ``e`` [m] to it (Stanley's law); it throttles or brakes to the profile
+  ``lookahead_s`` ahead as :class:`kerb.agents.speed_profile.SpeedProfileDriver` does.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import sparse
+from scipy.sparse.linalg import spsolve
+
+from kerb.sim.car import STEER_LOCK_RAD, CarParams
+from kerb.sim.scr_fields import COL
+from kerb.sim.track import Track
+
+
+@dataclass(frozen=True)
+class RacingLineConfig:
+    """The line's bounds, the profile's grip and the gains of :class:`RacingLineDriver`."""
+
+    margin_m: float = 1.6
+    """Distance kept between the car's centre and each road edge on the line [m]."""
+    step_m: float = 3.0
+    """Grid spacing of the line along the centreline [m]."""
+    iterations: int = 30
+    """Gauss-Newton steps of the minimum-curvature solve."""
+    grip_scale: float = 0.55
+    """Share of the car's peak tyre friction the profile plans with [-]."""
+    downforce_scale: float = 1.0
+    """Share of the car's downforce the profile counts on [-]."""
+    accel_scale: float = 1.0
+    """Share of the engine's force (in the best gear) the forward pass plans with [-]."""
+    brake_decel_mps2: float = 14.0
+    """Deceleration cap of the braking zones (grip permitting) [m/s^2]."""
+    top_speed_kmh: float = 330.0
+    """Cap of the profile [km/h]."""
+    lookahead_s: float = 0.3
+    """The speed target is the profile this far ahead at the current speed [s]."""
+    preview_s: float = 0.1
+    """The steering reads the line this far ahead at the current speed [s]."""
+    k_speed: float = 0.1
+    """Throttle/brake gain on the speed error [1 per km/h]."""
+    k_heading: float = 1.0
+    """Steering gain on the heading error to the line [rad of wheel angle per rad]."""
+    k_offset_mps: float = 2.0
+    """Stanley gain on the lateral error to the line: ``atan(k e / v)`` [m/s per m]."""
+    k_feedforward: float = 1.0
+    """Gain on the curvature feed-forward ``atan(wheelbase k)`` [-]."""
+
+    def __post_init__(self) -> None:
+        for name in ("step_m", "grip_scale", "brake_decel_mps2", "top_speed_kmh", "accel_scale"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be > 0, got {value}")
+        for name in ("margin_m", "downforce_scale", "lookahead_s", "preview_s", "k_offset_mps"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be >= 0, got {value}")
+        if self.iterations < 0:
+            raise ValueError(f"iterations must be >= 0, got {self.iterations}")
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return (a + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def path_curvature(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Of the closed polyline through points (x, y) (M,) [m]: curvature at each point [1/m,
+    + left] (the turning angle over the mean length of its two edges), heading at each point
+    [rad] (the mean of its edges') and the length of the edge from each point to the next
+    [m]."""
+    dx, dy = np.roll(x, -1) - x, np.roll(y, -1) - y
+    edge = np.hypot(dx, dy)
+    phi = np.arctan2(dy, dx)
+    turn = _wrap(phi - np.roll(phi, 1))
+    mean_edge = 0.5 * (edge + np.roll(edge, 1))
+    heading = np.roll(phi, 1) + 0.5 * turn
+    return turn / mean_edge, heading, edge
+
+
+def box_qp(
+    hessian: sparse.csc_matrix,
+    gradient: np.ndarray,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    max_iter: int = 100,
+) -> np.ndarray:
+    """The minimiser of ``x H x / 2 + g x`` within ``lower <= x <= upper`` for a sparse
+    positive-definite ``hessian`` H (the primal-dual active-set method: the bounds held where
+    the multiplier or the violation says so, a sparse solve on the free rest, until the sets
+    stop changing; clipped if they never do)."""
+    m = gradient.size
+    x = np.clip(np.zeros(m), lower, upper)
+    mult = np.zeros(m)
+    c = float(hessian.diagonal().mean())
+    at_up = np.zeros(m, dtype=bool)
+    at_lo = np.zeros(m, dtype=bool)
+    for _ in range(max_iter):
+        new_up = mult + c * (x - upper) > 0
+        new_lo = (mult + c * (x - lower) < 0) & ~new_up
+        if _ > 0 and np.array_equal(new_up, at_up) and np.array_equal(new_lo, at_lo):
+            break
+        at_up, at_lo = new_up, new_lo
+        held = at_up | at_lo
+        x = np.where(at_up, upper, np.where(at_lo, lower, 0.0))
+        free = np.flatnonzero(~held)
+        if free.size:
+            rhs = -gradient[free] - hessian[free][:, np.flatnonzero(held)] @ x[held]
+            x[free] = spsolve(hessian[free][:, free].tocsc(), rhs)
+        mult = np.where(held, -(hessian @ x + gradient), 0.0)
+    return np.clip(x, lower, upper)
+
+
+def min_curvature_offsets(
+    track: Track, step_m: float = 3.0, margin_m: float = 1.6, iterations: int = 30
+) -> tuple[np.ndarray, np.ndarray]:
+    """The grid (M,) [m] of centreline distances and the minimum-curvature line's offsets
+    (M,) [m, + left] at them, within ``+-(width / 2 - margin_m)`` (see the module
+    docstring). M is a multiple of 3 (the Jacobian's colouring)."""
+    m = max(3 * int(math.ceil(track.length / (3.0 * step_m))), 6)
+    s = np.linspace(0.0, track.length, m, endpoint=False)
+    half = np.maximum(np.asarray(track.width_at(s), dtype=np.float64) / 2.0 - margin_m, 0.0)
+    cx, cy, h = track.pose(s)
+    nx, ny = -np.sin(h), np.cos(h)
+    offsets = np.zeros(m)
+
+    def curvature(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        k, _, edge = path_curvature(cx + n * nx, cy + n * ny)
+        return k, 0.5 * (edge + np.roll(edge, 1))
+
+    eps = 1e-4
+    rows = np.concatenate([np.arange(m)] * 3)
+    cols = np.concatenate([(np.arange(m) + d) % m for d in (-1, 0, 1)])
+    for _ in range(iterations):
+        k0, length = curvature(offsets)
+        # Curvature at i depends on offsets i-1, i, i+1: three perturbations (every third
+        # offset at a time) give the whole tridiagonal, periodic Jacobian.
+        values = np.zeros(3 * m)
+        for colour in range(3):
+            bump = np.zeros(m)
+            bump[colour::3] = eps
+            dk = (curvature(offsets + bump)[0] - k0) / eps
+            for d_i, d in enumerate((-1, 0, 1)):
+                j = (np.arange(m) + d) % m
+                values[d_i * m : (d_i + 1) * m] += np.where(j % 3 == colour, dk, 0.0)
+        j_mat = sparse.coo_matrix((values, (rows, cols)), shape=(m, m)).tocsr()
+        weighted = sparse.diags(np.sqrt(length)) @ j_mat
+        hessian = (weighted.T @ weighted).tocsc()
+        damping = 1e-6 * float(hessian.diagonal().mean())
+        hessian = hessian + damping * sparse.identity(m, format="csc")
+        gradient = weighted.T @ (np.sqrt(length) * k0)
+        step = box_qp(hessian, gradient, -half - offsets, half - offsets)
+        offsets = np.clip(offsets + step, -half, half)
+        if float(np.max(np.abs(step))) < 1e-4:
+            break
+    return s, offsets
+
+
+def engine_accel_mps2(car: CarParams, v: np.ndarray) -> np.ndarray:
+    """The car's forward acceleration from the engine at full load in its best gear at speeds
+    ``v`` [m/s] (no drag, no grip limit) [m/s^2]."""
+    v = np.asarray(v, dtype=np.float64)
+    rpm_tab = np.asarray(car.torque_curve_rpm)
+    nm_tab = np.asarray(car.torque_curve_nm)
+    mass = car.mass_kg + car.wheel_inertia_kgm2 / car.tyre_radius_m**2
+    best = np.zeros_like(v)
+    for ratio in car.gear_ratios:
+        total = ratio * car.final_drive
+        rpm = np.maximum(v / car.tyre_radius_m * total * 60.0 / (2.0 * math.pi), car.launch_rpm)
+        torque = np.where(rpm < car.redline_rpm, np.interp(rpm, rpm_tab, nm_tab), 0.0)
+        force = torque * total * car.driveline_efficiency / car.tyre_radius_m
+        best = np.maximum(best, force / mass)
+    return best
+
+
+def racing_speed_profile(
+    curvature: np.ndarray, edge_m: np.ndarray, car: CarParams, config: RacingLineConfig
+) -> np.ndarray:
+    """Planned speed [m/s] at each point of a closed path of ``curvature`` (M,) [1/m] whose
+    edges from each point to the next are ``edge_m`` (M,) [m] long (see the module
+    docstring)."""
+    kappa = np.abs(np.asarray(curvature, dtype=np.float64))
+    m = kappa.size
+    g = car.gravity_mps2
+    mu = config.grip_scale * car.tyre_mu
+    q = 0.5 * car.air_density_kgm3 * config.downforce_scale
+    q_down = q * (car.lift_area_front_m2 + car.lift_area_rear_m2) / car.mass_kg  # [1/m]
+    q_rear = q * car.lift_area_rear_m2 / car.mass_kg
+    q_drag = 0.5 * car.air_density_kgm3 * car.drag_area_m2 / car.mass_kg
+    rear_share = car.cg_to_front_m / car.wheelbase_m
+    v_top = config.top_speed_kmh / 3.6
+    denom = kappa - mu * q_down
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = np.where(denom > 0, np.sqrt(mu * g / np.where(denom > 0, denom, 1.0)), v_top)
+    v = np.minimum(v, v_top)
+
+    def spare(speed: float, k: float) -> float:
+        """Longitudinal grip [m/s^2] left by the lateral acceleration at ``speed``."""
+        total = mu * (g + q_down * speed * speed)
+        lateral = speed * speed * k
+        return math.sqrt(max(total * total - lateral * lateral, 0.0))
+
+    for _ in range(2):  # forward: accelerate out of the bends (twice: round the line)
+        for i in range(m):
+            j = (i + 1) % m
+            u = v[i]
+            drive = min(
+                config.accel_scale * float(engine_accel_mps2(car, np.array([u]))[0]),
+                mu * (rear_share * g + q_rear * u * u),
+                spare(u, kappa[i]),
+            )
+            reach = math.sqrt(max(u * u + 2.0 * (drive - q_drag * u * u) * edge_m[i], 0.0))
+            if v[j] > reach:
+                v[j] = reach
+    for _ in range(2):  # backward: brake into them
+        for i in range(m - 1, -1, -1):
+            j = (i + 1) % m
+            u = v[j]
+            brake = min(config.brake_decel_mps2, spare(u, kappa[j])) + q_drag * u * u
+            reach = math.sqrt(u * u + 2.0 * brake * edge_m[i])
+            if v[i] > reach:
+                v[i] = reach
+    return v
+
+
+@dataclass(frozen=True)
+class RacingLine:
+    """A racing line on a grid of centreline distances and its speed profile."""
+
+    grid_m: np.ndarray
+    """Centreline distances of the grid (M,) [m]."""
+    offset_m: np.ndarray
+    """The line's offset from the centreline (M,) [m, + left]."""
+    half_width_m: np.ndarray
+    """The road's half width (M,) [m]."""
+    heading_rel_rad: np.ndarray
+    """The line's heading minus the centreline's (M,) [rad, + left]."""
+    curvature: np.ndarray
+    """The line's curvature (M,) [1/m, + left]."""
+    speed_mps: np.ndarray
+    """The planned speed (M,) [m/s]."""
+    lap_time_s: float
+    """The profile's lap time on the line [s]."""
+
+
+def racing_line(track: Track, car: CarParams, config: RacingLineConfig) -> RacingLine:
+    """The minimum-curvature line of ``track`` and its speed profile for ``car``."""
+    s, n = min_curvature_offsets(track, config.step_m, config.margin_m, config.iterations)
+    cx, cy, h = track.pose(s)
+    k, heading, edge = path_curvature(cx - n * np.sin(h), cy + n * np.cos(h))
+    v = racing_speed_profile(k, edge, car, config)
+    lap = float(np.sum(2.0 * edge / (v + np.roll(v, -1))))
+    return RacingLine(
+        grid_m=s,
+        offset_m=n,
+        half_width_m=np.asarray(track.width_at(s), dtype=np.float64) / 2.0,
+        heading_rel_rad=_wrap(heading - h),
+        curvature=k,
+        speed_mps=v,
+        lap_time_s=lap,
+    )
+
+
+class RacingLineDriver:
+    """Follow :func:`racing_line` of ``track`` for ``car`` (default: kerb's own) from SCR sensor
+    rows (see the module docstring)."""
+
+    def __init__(
+        self, track: Track, config: RacingLineConfig | None = None, car: CarParams | None = None
+    ) -> None:
+        self.config = config or RacingLineConfig()
+        self.track = track
+        self.car = car or CarParams()
+        self.line = racing_line(track, self.car, self.config)
+
+    def _at(self, s: np.ndarray, values: np.ndarray) -> np.ndarray:
+        return np.interp(s % self.track.length, self.line.grid_m, values, period=self.track.length)
+
+    def target_speed_kmh(self, sensors: np.ndarray) -> np.ndarray:
+        """The profile's speed [km/h] ``lookahead_s`` ahead of each car of rows (G, 79)."""
+        speed = np.maximum(sensors[:, COL["speedX"]], 0.0) / 3.6
+        ahead = sensors[:, COL["distFromStart"]] + speed * self.config.lookahead_s
+        return self._at(ahead, self.line.speed_mps) * 3.6
+
+    def target_track_pos(self, sensors: np.ndarray) -> np.ndarray:
+        """The line's trackPos (SCR's: + left, +-1 the edges) under each car of rows (G, 79)."""
+        s = sensors[:, COL["distFromStart"]]
+        return self._at(s, self.line.offset_m / self.line.half_width_m)
+
+    def act(self, sensors: np.ndarray) -> np.ndarray:
+        """Actions (G, 3) [steer, accel, brake] from SCR sensor rows (G, 79) or one row (79,)."""
+        rows = np.atleast_2d(np.asarray(sensors, dtype=np.float64))
+        cfg, line = self.config, self.line
+        speed = np.maximum(rows[:, COL["speedX"]], 0.0) / 3.6
+        s = rows[:, COL["distFromStart"]] + speed * cfg.preview_s
+        half = self._at(s, line.half_width_m)
+        error = rows[:, COL["trackPos"]] * half - self._at(s, line.offset_m)  # [m, + left]
+        # SCR's angle is the track's heading minus the car's: the car's heading error to the
+        # line is angle + the line's heading relative to the track.
+        heading_error = rows[:, COL["angle"]] + self._at(s, line.heading_rel_rad)
+        feedforward = np.arctan(self.car.wheelbase_m * self._at(s, line.curvature))
+        wheel = (
+            cfg.k_feedforward * feedforward
+            + cfg.k_heading * heading_error
+            - np.arctan(cfg.k_offset_mps * error / (speed + 1.0))
+        )
+        steer = np.clip(wheel / STEER_LOCK_RAD, -1.0, 1.0)
+        err = self.target_speed_kmh(rows) - rows[:, COL["speedX"]]
+        accel = np.clip(cfg.k_speed * err, 0.0, 1.0)
+        brake = np.clip(-cfg.k_speed * err, 0.0, 1.0)
+        out = np.stack([steer, accel, brake], axis=1)
+        return out if np.ndim(sensors) == 2 else out[0]
