@@ -7,12 +7,14 @@
   linearised round the current offsets (its Jacobian is tridiagonal, periodic) and each
   Gauss-Newton step is a box-constrained sparse quadratic programme (:func:`box_qp`, a
   primal-dual active-set method); a few steps converge.
-* **Speed.** On the line's curvature ``k``, grip rises with the downforce:
-  ``a_max(v) = mu (g + q v^2 / m)`` with ``mu = grip_scale * tyre_mu`` and
-  ``q = 0.5 rho (ClA_front + ClA_rear)`` of the car, so the corner speed solves
-  ``v^2 k = a_max(v)``. A forward pass accelerates by the engine's force in the best gear
-  (capped by the driven axle's grip), a backward pass brakes by ``brake_decel_mps2`` at most,
-  both within the friction circle left by the lateral acceleration ``v^2 k`` and with the
+* **Speed.** On the line's curvature ``k``, grip rises with the downforce: per axle
+  ``grip_scale * tyre_mu`` times the tyres' load sensitivity times the axle's load (its share
+  of the weight plus ``0.5 rho ClA v^2``), over the mass, gives ``a_max(v)``
+  (:func:`lateral_grip_mps2`; ``mu g`` for a car without wings or load sensitivity), and the
+  corner speed solves ``v^2 k = a_max(v)``. A forward pass accelerates by the engine's force
+  in the best gear (capped by the driven axle's grip), a backward pass brakes by
+  ``brake_decel_mps2`` at most, both within the friction circle left by the lateral
+  acceleration ``v^2 k`` and with the
   aerodynamic drag.
 * **Driver.** From ``distFromStart`` (privileged map knowledge) it reads the line's offset,
   heading and curvature a short preview ahead and steers by curvature feed-forward
@@ -31,7 +33,7 @@ from scipy import sparse
 from scipy.sparse.linalg import spsolve
 
 from kerb.sim.car import STEER_LOCK_RAD, CarParams
-from kerb.sim.scr_fields import COL
+from kerb.sim.scr_fields import COL, SLICES
 from kerb.sim.track import Track
 
 
@@ -45,7 +47,7 @@ class RacingLineConfig:
     """Grid spacing of the line along the centreline [m]."""
     iterations: int = 30
     """Gauss-Newton steps of the minimum-curvature solve."""
-    grip_scale: float = 0.55
+    grip_scale: float = 0.8
     """Share of the car's peak tyre friction the profile plans with [-]."""
     downforce_scale: float = 1.0
     """Share of the car's downforce the profile counts on [-]."""
@@ -67,6 +69,11 @@ class RacingLineConfig:
     """Stanley gain on the lateral error to the line: ``atan(k e / v)`` [m/s per m]."""
     k_feedforward: float = 1.0
     """Gain on the curvature feed-forward ``atan(wheelbase k)`` [-]."""
+    traction_slip: float = 0.05
+    """Traction control: the throttle is cut from this slip of the rear wheels over the front
+    ones (``wheelSpinVel``) [-]..."""
+    traction_band: float = 0.1
+    """...to none at this much more slip [-]."""
 
     def __post_init__(self) -> None:
         for name in ("step_m", "grip_scale", "brake_decel_mps2", "top_speed_kmh", "accel_scale"):
@@ -194,6 +201,51 @@ def engine_accel_mps2(car: CarParams, v: np.ndarray) -> np.ndarray:
     return best
 
 
+def lateral_grip_mps2(car: CarParams, v: np.ndarray, config: RacingLineConfig) -> np.ndarray:
+    """The acceleration [m/s^2] the tyres of ``car`` hold at speeds ``v`` [m/s]: per axle
+    ``grip_scale * tyre_mu`` times TORCS's load sensitivity (:meth:`CarParams.load_factor`)
+    times the axle's load, its static share of the weight plus its downforce (scaled by
+    ``downforce_scale``), over the share of the mass the axle turns (the static one); the
+    axle that saturates first (the front one of a car with more downforce at the rear) sets
+    the limit."""
+    v2 = np.asarray(v, dtype=np.float64) ** 2
+    q = 0.5 * car.air_density_kgm3 * config.downforce_scale
+    weight = car.mass_kg * car.gravity_mps2
+    rear_share = car.cg_to_front_m / car.wheelbase_m
+    limit = np.full_like(v2, np.inf)
+    for front, share, area in (
+        (True, 1.0 - rear_share, car.lift_area_front_m2),
+        (False, rear_share, car.lift_area_rear_m2),
+    ):
+        load = weight * share + q * area * v2
+        limit = np.minimum(limit, _load_factor(car, load, front) * load / (car.mass_kg * share))
+    return config.grip_scale * car.tyre_mu * limit
+
+
+def _load_factor(car: CarParams, load_n: np.ndarray, front: bool) -> np.ndarray:
+    """:meth:`CarParams.load_factor` over an array of loads [N]."""
+    lf_min, lf_max = car.tyre_load_factor_min, car.tyre_load_factor_max
+    if lf_max <= lf_min:
+        return np.full_like(load_n, lf_min)
+    ref = car.tyre_ref_load_front_n if front else car.tyre_ref_load_rear_n
+    k = math.log((1.0 - lf_min) / (lf_max - lf_min))
+    return lf_min + (lf_max - lf_min) * np.exp(k * load_n / ref)
+
+
+def corner_speed_mps(curvature: np.ndarray, car: CarParams, config: RacingLineConfig) -> np.ndarray:
+    """The speed [m/s] at which ``v^2 |k|`` reaches :func:`lateral_grip_mps2` on curvatures
+    ``k`` [1/m] (bisection), capped at ``top_speed_kmh``."""
+    kappa = np.abs(np.asarray(curvature, dtype=np.float64))
+    v_top = config.top_speed_kmh / 3.6
+    lo, hi = np.zeros_like(kappa), np.full_like(kappa, v_top)
+    fits_top = lateral_grip_mps2(car, hi, config) >= v_top**2 * kappa
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        holds = lateral_grip_mps2(car, mid, config) >= mid**2 * kappa
+        lo, hi = np.where(holds, mid, lo), np.where(holds, hi, mid)
+    return np.where(fits_top, v_top, lo)
+
+
 def racing_speed_profile(
     curvature: np.ndarray, edge_m: np.ndarray, car: CarParams, config: RacingLineConfig
 ) -> np.ndarray:
@@ -202,22 +254,28 @@ def racing_speed_profile(
     docstring)."""
     kappa = np.abs(np.asarray(curvature, dtype=np.float64))
     m = kappa.size
-    g = car.gravity_mps2
-    mu = config.grip_scale * car.tyre_mu
-    q = 0.5 * car.air_density_kgm3 * config.downforce_scale
-    q_down = q * (car.lift_area_front_m2 + car.lift_area_rear_m2) / car.mass_kg  # [1/m]
-    q_rear = q * car.lift_area_rear_m2 / car.mass_kg
     q_drag = 0.5 * car.air_density_kgm3 * car.drag_area_m2 / car.mass_kg
+    v = corner_speed_mps(kappa, car, config)
+    # Tables over speed of the grip, the driven (rear) axle's grip and the engine's force.
+    speeds = np.linspace(0.0, config.top_speed_kmh / 3.6 + 1.0, 400)
+    grip_tab = lateral_grip_mps2(car, speeds, config)
     rear_share = car.cg_to_front_m / car.wheelbase_m
-    v_top = config.top_speed_kmh / 3.6
-    denom = kappa - mu * q_down
-    with np.errstate(divide="ignore", invalid="ignore"):
-        v = np.where(denom > 0, np.sqrt(mu * g / np.where(denom > 0, denom, 1.0)), v_top)
-    v = np.minimum(v, v_top)
+    rear_weight = car.mass_kg * car.gravity_mps2 * rear_share
+    rear_load = rear_weight + 0.5 * car.air_density_kgm3 * config.downforce_scale * (
+        car.lift_area_rear_m2 * speeds**2
+    )
+    traction_tab = (
+        config.grip_scale
+        * car.tyre_mu
+        * _load_factor(car, rear_load, front=False)
+        * rear_load
+        / car.mass_kg
+    )
+    engine_tab = config.accel_scale * engine_accel_mps2(car, speeds)
 
     def spare(speed: float, k: float) -> float:
         """Longitudinal grip [m/s^2] left by the lateral acceleration at ``speed``."""
-        total = mu * (g + q_down * speed * speed)
+        total = float(np.interp(speed, speeds, grip_tab))
         lateral = speed * speed * k
         return math.sqrt(max(total * total - lateral * lateral, 0.0))
 
@@ -226,8 +284,8 @@ def racing_speed_profile(
             j = (i + 1) % m
             u = v[i]
             drive = min(
-                config.accel_scale * float(engine_accel_mps2(car, np.array([u]))[0]),
-                mu * (rear_share * g + q_rear * u * u),
+                float(np.interp(u, speeds, engine_tab)),
+                float(np.interp(u, speeds, traction_tab)),
                 spare(u, kappa[i]),
             )
             reach = math.sqrt(max(u * u + 2.0 * (drive - q_drag * u * u) * edge_m[i], 0.0))
@@ -313,12 +371,18 @@ class RacingLineDriver:
         rows = np.atleast_2d(np.asarray(sensors, dtype=np.float64))
         cfg, line = self.config, self.line
         speed = np.maximum(rows[:, COL["speedX"]], 0.0) / 3.6
-        s = rows[:, COL["distFromStart"]] + speed * cfg.preview_s
-        half = self._at(s, line.half_width_m)
-        error = rows[:, COL["trackPos"]] * half - self._at(s, line.offset_m)  # [m, + left]
+        here = rows[:, COL["distFromStart"]]
+        ahead = speed * cfg.preview_s  # [m]
+        s = here + ahead
+        angle = rows[:, COL["angle"]]
+        # How much the centreline turns over the preview [rad]: the car, straight on, ends up
+        # that much more to the outside (half of it times the distance, to first order).
+        turn = _wrap(self.track.heading(s) - self.track.heading(here))
+        offset = rows[:, COL["trackPos"]] * self._at(here, line.half_width_m)  # [m, + left]
+        error = offset - ahead * (np.sin(angle) + 0.5 * turn) - self._at(s, line.offset_m)
         # SCR's angle is the track's heading minus the car's: the car's heading error to the
-        # line is angle + the line's heading relative to the track.
-        heading_error = rows[:, COL["angle"]] + self._at(s, line.heading_rel_rad)
+        # line ahead is angle + the track's turn + the line's heading relative to the track.
+        heading_error = angle + turn + self._at(s, line.heading_rel_rad)
         feedforward = np.arctan(self.car.wheelbase_m * self._at(s, line.curvature))
         wheel = (
             cfg.k_feedforward * feedforward
@@ -327,7 +391,17 @@ class RacingLineDriver:
         )
         steer = np.clip(wheel / STEER_LOCK_RAD, -1.0, 1.0)
         err = self.target_speed_kmh(rows) - rows[:, COL["speedX"]]
-        accel = np.clip(cfg.k_speed * err, 0.0, 1.0)
+        accel = np.clip(cfg.k_speed * err, 0.0, 1.0) * self.traction(rows)
         brake = np.clip(-cfg.k_speed * err, 0.0, 1.0)
         out = np.stack([steer, accel, brake], axis=1)
         return out if np.ndim(sensors) == 2 else out[0]
+
+    def traction(self, rows: np.ndarray) -> np.ndarray:
+        """Share of the throttle the traction control leaves (G,) [0, 1] from the slip of the
+        rear wheels over the front ones (SCR's ``wheelSpinVel``: FL, FR, RL, RR [rad/s])."""
+        spin = rows[:, SLICES["wheelSpinVel"]]
+        front = np.maximum(0.5 * (spin[:, 0] + spin[:, 1]), 1.0)
+        slip = 0.5 * (spin[:, 2] + spin[:, 3]) / front - 1.0
+        cfg = self.config
+        band = max(cfg.traction_band, 1e-9)
+        return 1.0 - np.clip((slip - cfg.traction_slip) / band, 0.0, 1.0)
