@@ -86,7 +86,9 @@ from kerb.train.torcs_race import held_at_start, scr_env  # noqa: E402
 SPEED_LIMIT_KMH = 90.0
 EXPERT = "pcontroller"
 """The fidelity part's controller (``--expert``): the P-controller at ``--speed-limit``, or the
-speed-profile driver (:mod:`kerb.agents.speed_profile`, near the grip limit; no limit)."""
+speed-profile driver (:mod:`kerb.agents.speed_profile`, near the grip limit; no limit), or its
+sibling on a racing line (``racingline``, :mod:`kerb.agents.racing_line`, planned for
+car1-stock1, the car the bridge drives; no limit)."""
 CAR = "kerb"
 """kerb's side of the fidelity part (``--car``): its own car, or a TORCS car (``car1-stock1``,
 the car the bridge drives in TORCS) mapped by :mod:`kerb.sim.torcs_car`."""
@@ -159,17 +161,19 @@ def _expert() -> PController:
 
 def _fidelity_expert(track: str) -> Any:
     """The fidelity part's controller on ``track`` (:data:`EXPERT`)."""
-    if EXPERT == "speedprofile":
-        from kerb.agents.speed_profile import SpeedProfileDriver
+    if EXPERT in ("speedprofile", "racingline"):
+        from kerb.agents.speed_profile import map_driver
+        from kerb.sim.torcs_car import resolve_car
         from kerb.sim.track import Track
 
-        return SpeedProfileDriver(Track.load(track))
+        car = resolve_car("car1-stock1") if EXPERT == "racingline" else None
+        return map_driver(EXPERT, Track.load(track), car)
     return _expert()
 
 
 def _fidelity_limit() -> float | None:
     """The speed limit of the fidelity part's envs: none for the speed-profile driver."""
-    return None if EXPERT == "speedprofile" else SPEED_LIMIT_KMH
+    return None if EXPERT in ("speedprofile", "racingline") else SPEED_LIMIT_KMH
 
 
 hold_until_start = held_at_start
@@ -1078,9 +1082,10 @@ def main() -> None:
     )
     parser.add_argument(
         "--expert",
-        choices=("pcontroller", "speedprofile"),
+        choices=("pcontroller", "speedprofile", "racingline"),
         default=EXPERT,
-        help="the fidelity part's controller (speedprofile: no limit, --speed-limit unused)",
+        help="the fidelity part's controller (speedprofile, racingline: no limit, "
+        "--speed-limit unused)",
     )
     parser.add_argument(
         "--car",

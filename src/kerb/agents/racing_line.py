@@ -47,7 +47,7 @@ class RacingLineConfig:
     """Grid spacing of the line along the centreline [m]."""
     iterations: int = 30
     """Gauss-Newton steps of the minimum-curvature solve."""
-    grip_scale: float = 0.8
+    grip_scale: float = 0.7
     """Share of the car's peak tyre friction the profile plans with [-]."""
     downforce_scale: float = 1.0
     """Share of the car's downforce the profile counts on [-]."""
@@ -65,8 +65,11 @@ class RacingLineConfig:
     """Throttle/brake gain on the speed error [1 per km/h]."""
     k_heading: float = 1.0
     """Steering gain on the heading error to the line [rad of wheel angle per rad]."""
-    k_offset_mps: float = 2.0
-    """Stanley gain on the lateral error to the line: ``atan(k e / v)`` [m/s per m]."""
+    k_offset_mps: float = 5.0
+    """Stanley gain on the lateral error to the line: ``atan(k e / (v + 5 m/s))`` [m/s per
+    m]..."""
+    max_offset_steer_rad: float = 0.15
+    """...capped at this wheel angle (no full lock from rest towards a line metres away) [rad]."""
     k_feedforward: float = 1.0
     """Gain on the curvature feed-forward ``atan(wheelbase k)`` [-]."""
     traction_slip: float = 0.05
@@ -74,6 +77,14 @@ class RacingLineConfig:
     ones (``wheelSpinVel``) [-]..."""
     traction_band: float = 0.1
     """...to none at this much more slip [-]."""
+    abs_slip: float = 0.03
+    """Anti-lock: the brake is eased from this slip of the front wheels under the rear ones
+    (``wheelSpinVel``; the front axle takes most of the braking and locks first) [-]..."""
+    abs_band: float = 0.05
+    """...to released at this much more slip [-]."""
+    traction_min_kmh: float = 40.0
+    """The traction control acts from this speed on (a launch from rest spins the rear wheels
+    against still front ones) [km/h]."""
 
     def __post_init__(self) -> None:
         for name in ("step_m", "grip_scale", "brake_decel_mps2", "top_speed_kmh", "accel_scale"):
@@ -383,25 +394,38 @@ class RacingLineDriver:
         # SCR's angle is the track's heading minus the car's: the car's heading error to the
         # line ahead is angle + the track's turn + the line's heading relative to the track.
         heading_error = angle + turn + self._at(s, line.heading_rel_rad)
+        cap = cfg.max_offset_steer_rad
         feedforward = np.arctan(self.car.wheelbase_m * self._at(s, line.curvature))
         wheel = (
             cfg.k_feedforward * feedforward
             + cfg.k_heading * heading_error
-            - np.arctan(cfg.k_offset_mps * error / (speed + 1.0))
+            - np.clip(np.arctan(cfg.k_offset_mps * error / (speed + 5.0)), -cap, cap)
         )
         steer = np.clip(wheel / STEER_LOCK_RAD, -1.0, 1.0)
         err = self.target_speed_kmh(rows) - rows[:, COL["speedX"]]
         accel = np.clip(cfg.k_speed * err, 0.0, 1.0) * self.traction(rows)
-        brake = np.clip(-cfg.k_speed * err, 0.0, 1.0)
+        brake = np.clip(-cfg.k_speed * err, 0.0, 1.0) * self.anti_lock(rows)
         out = np.stack([steer, accel, brake], axis=1)
         return out if np.ndim(sensors) == 2 else out[0]
 
+    def anti_lock(self, rows: np.ndarray) -> np.ndarray:
+        """Share of the brake the anti-lock leaves (G,) [0, 1] from the slip of the front
+        wheels under the rear ones (``wheelSpinVel``); all of it below ``traction_min_kmh``."""
+        spin = rows[:, SLICES["wheelSpinVel"]]
+        rear = np.maximum(0.5 * (spin[:, 2] + spin[:, 3]), 1.0)
+        slip = 1.0 - 0.5 * (spin[:, 0] + spin[:, 1]) / rear
+        cfg = self.config
+        cut = np.clip((slip - cfg.abs_slip) / max(cfg.abs_band, 1e-9), 0.0, 1.0)
+        return np.where(rows[:, COL["speedX"]] < cfg.traction_min_kmh, 1.0, 1.0 - cut)
+
     def traction(self, rows: np.ndarray) -> np.ndarray:
         """Share of the throttle the traction control leaves (G,) [0, 1] from the slip of the
-        rear wheels over the front ones (SCR's ``wheelSpinVel``: FL, FR, RL, RR [rad/s])."""
+        rear wheels over the front ones (SCR's ``wheelSpinVel``: FL, FR, RL, RR [rad/s]); all of
+        it below ``traction_min_kmh``."""
         spin = rows[:, SLICES["wheelSpinVel"]]
         front = np.maximum(0.5 * (spin[:, 0] + spin[:, 1]), 1.0)
         slip = 0.5 * (spin[:, 2] + spin[:, 3]) / front - 1.0
         cfg = self.config
         band = max(cfg.traction_band, 1e-9)
-        return 1.0 - np.clip((slip - cfg.traction_slip) / band, 0.0, 1.0)
+        cut = np.clip((slip - cfg.traction_slip) / band, 0.0, 1.0)
+        return np.where(rows[:, COL["speedX"]] < cfg.traction_min_kmh, 1.0, 1.0 - cut)
