@@ -299,7 +299,8 @@ def racing_speed_profile(
                 float(np.interp(u, speeds, traction_tab)),
                 spare(u, kappa[i]),
             )
-            reach = math.sqrt(max(u * u + 2.0 * (drive - q_drag * u * u) * edge_m[i], 0.0))
+            # (The engine covers the drag at the grip limit: no forward-pass deceleration.)
+            reach = math.sqrt(u * u + 2.0 * max(drive - q_drag * u * u, 0.0) * edge_m[i])
             if v[j] > reach:
                 v[j] = reach
     for _ in range(2):  # backward: brake into them

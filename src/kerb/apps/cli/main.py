@@ -515,7 +515,14 @@ def build_parser() -> argparse.ArgumentParser:
         nargs="?",
         const="pcontroller",
         default=None,
-        choices=("pcontroller", "speedprofile", "racingline", "traffic", "follower", "convoy"),
+        choices=(  # EXPERTS
+            "pcontroller",
+            "speedprofile",
+            "racingline",
+            "traffic",
+            "follower",
+            "convoy",
+        ),  # fmt: skip
         help="the demonstrator: pcontroller (SCR sensors only, the default), speedprofile (a "
         "speed profile of the track near the grip limit, on the centre line), racingline (the "
         "same on a minimum-curvature line, with the car's grip and downforce), traffic "
