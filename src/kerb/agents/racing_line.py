@@ -14,13 +14,16 @@
   corner speed solves ``v^2 k = a_max(v)``. A forward pass accelerates by the engine's force
   in the best gear (capped by the driven axle's grip), a backward pass brakes by
   ``brake_decel_mps2`` at most, both within the friction circle left by the lateral
-  acceleration ``v^2 k`` and with the
-  aerodynamic drag.
+  acceleration ``v^2 k`` and with the aerodynamic drag.
 * **Driver.** From ``distFromStart`` (privileged map knowledge) it reads the line's offset,
   heading and curvature a short preview ahead and steers by curvature feed-forward
-  (``atan(wheelbase k)``), the heading error to the line and ``atan(k_offset e / v)`` of the
-  lateral error ``e`` [m] to it (Stanley's law); it throttles or brakes to the profile
-  ``lookahead_s`` ahead as :class:`kerb.agents.speed_profile.SpeedProfileDriver` does.
+  (``atan(wheelbase k)``), the heading error to the line and ``atan(k_offset e / (v + 5))``
+  of the lateral error ``e`` [m] to it (Stanley's law, capped); it throttles or brakes to the
+  profile ``lookahead_s`` ahead as :class:`kerb.agents.speed_profile.SpeedProfileDriver` does,
+  with traction control and anti-lock from ``wheelSpinVel``. It is deterministic and batched
+  over sensor rows. Defaults: in TORCS's car1-stock1 it laps g-track-1, aalborg, e-track-2,
+  alpine-1 and forza in kerb and in real TORCS without leaving the road (``grip_scale`` 0.75
+  leaves e-track-2's road in TORCS; 0.8 laps all five in kerb).
 """
 
 from __future__ import annotations
@@ -83,8 +86,8 @@ class RacingLineConfig:
     abs_band: float = 0.05
     """...to released at this much more slip [-]."""
     traction_min_kmh: float = 40.0
-    """The traction control acts from this speed on (a launch from rest spins the rear wheels
-    against still front ones) [km/h]."""
+    """Traction control and anti-lock act from this speed on (a launch from rest spins the rear
+    wheels against still front ones) [km/h]."""
 
     def __post_init__(self) -> None:
         for name in ("step_m", "grip_scale", "brake_decel_mps2", "top_speed_kmh", "accel_scale"):
@@ -134,10 +137,10 @@ def box_qp(
     c = float(hessian.diagonal().mean())
     at_up = np.zeros(m, dtype=bool)
     at_lo = np.zeros(m, dtype=bool)
-    for _ in range(max_iter):
+    for it in range(max_iter):
         new_up = mult + c * (x - upper) > 0
         new_lo = (mult + c * (x - lower) < 0) & ~new_up
-        if _ > 0 and np.array_equal(new_up, at_up) and np.array_equal(new_lo, at_lo):
+        if it > 0 and np.array_equal(new_up, at_up) and np.array_equal(new_lo, at_lo):
             break
         at_up, at_lo = new_up, new_lo
         held = at_up | at_lo
