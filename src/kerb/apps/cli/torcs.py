@@ -319,7 +319,8 @@ def add_torcs_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser
         nargs=2,
         default=(0.6, 0.8),
         metavar=("LOW", "HIGH"),
-        help="range of the opponents' speed limits, shares of the policy's limit",
+        help="range of the opponents' speed limits, shares of the policy's limit (of 90 km/h "
+        "for a policy without one)",
     )
     race.add_argument("--seed", type=int, default=0, help="seeds the opponents' speeds")
     race.add_argument("--port", type=int, default=bridge.DEFAULT_PORT, help="UDP port of car 0")
