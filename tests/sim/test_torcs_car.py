@@ -8,10 +8,13 @@ from pathlib import Path
 
 import pytest
 
-from kerb.sim import car
+from kerb.sim import car, torcs_car
 from kerb.sim.torcs_car import (
     TorcsCarError,
+    builtin_car,
+    car_from_snapshot,
     car_params_from_torcs_xml,
+    car_snapshot,
     find_torcs_car,
     read_torcs_car,
     resolve_car,
@@ -300,3 +303,30 @@ def test_installed_car1_stock1() -> None:
     # drag-limited top speed beyond the kerb car's (TORCS reaches 283 km/h on forza's straight)
     assert car.closed_form_top_speed_mps(p) * 3.6 > 300.0
     assert car.max_lateral_accel_mps2(p, 1.0, 60.0) > car.max_lateral_accel_mps2(p, 1.0, 0.0)
+
+
+def test_builtin_snapshot_is_the_installed_mapping() -> None:
+    """kerb's car1-stock1 snapshot holds what the mapping of the installed TORCS data gives."""
+    if find_torcs_car("car1-stock1") is None:
+        pytest.skip("torcs-data is not installed")
+    assert builtin_car("car1-stock1") == car_params_from_torcs_xml("car1-stock1")
+
+
+def test_without_torcs_data_the_snapshot_stands_in(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(torcs_car, "find_torcs_car", lambda name: None)
+    p = resolve_car("car1-stock1")
+    assert p == builtin_car("car1-stock1")
+    assert p.mass_kg == 1610.0 and p.gear_ratios == (3.82, 2.15, 1.56, 1.21, 0.97, 0.8)
+    with pytest.raises(TorcsCarError, match="no TORCS car 'car9-none'"):
+        resolve_car("car9-none")
+
+
+def test_snapshot_round_trip_and_errors() -> None:
+    p = car.CarParams(mass_kg=1234.0, gear_ratios=(3.0, 2.0, 1.5, 1.2, 1.0, 0.9))
+    assert car_from_snapshot(car_snapshot(p, "test"), "x") == p
+    with pytest.raises(TorcsCarError, match="unknown car parameters wings"):
+        car_from_snapshot({"params": {"wings": 2}}, "x")
+    with pytest.raises(TorcsCarError, match="no 'params'"):
+        car_from_snapshot({}, "x")
+    with pytest.raises(TorcsCarError, match="x: "):
+        car_from_snapshot({"params": {"mass_kg": -5.0}}, "x")

@@ -48,11 +48,13 @@ Bad input raises :class:`TorcsCarError` naming the file and the problem.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import xml.etree.ElementTree as ET
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import cast
+from typing import Any, cast
 
 from kerb.errors import KerbError
 from kerb.sim.car import N_GEARS, RAD_PER_S_TO_RPM, CarParams
@@ -455,11 +457,58 @@ def car_params_from_torcs_xml(
         raise TorcsCarError(f"{label}: {exc}") from None
 
 
+BUILTIN_CARS_DIR = Path(__file__).with_name("cars")
+"""Snapshots of TORCS cars as kerb maps them (``<name>.json``, :func:`car_snapshot`), used
+where TORCS's data is not installed."""
+
+
+def car_snapshot(params: CarParams, source: str) -> dict[str, Any]:
+    """``params`` as a JSON-ready document, with where they came from."""
+    return {"source": source, "params": dataclasses.asdict(params)}
+
+
+def car_from_snapshot(doc: Mapping[str, Any], label: str) -> CarParams:
+    """The :class:`CarParams` of a :func:`car_snapshot` document (unknown fields are an error)."""
+    params = doc.get("params")
+    if not isinstance(params, Mapping):
+        raise TorcsCarError(f"{label}: no 'params' mapping")
+    names = {f.name for f in dataclasses.fields(CarParams)}
+    unknown = sorted(set(params) - names)
+    if unknown:
+        raise TorcsCarError(f"{label}: unknown car parameters {', '.join(unknown)}")
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in params.items()}
+    try:
+        return CarParams(**values)
+    except (TypeError, ValueError) as exc:
+        raise TorcsCarError(f"{label}: {exc}") from None
+
+
+def builtin_car(name: str) -> CarParams | None:
+    """kerb's snapshot of the TORCS car ``name`` (``cars/<name>.json``), None without one."""
+    path = BUILTIN_CARS_DIR / f"{name}.json"
+    if not path.is_file():
+        return None
+    return car_from_snapshot(json.loads(path.read_text()), str(path))
+
+
 def resolve_car(spec: str | Path) -> CarParams:
     """The car named ``spec``: :data:`KERB_CAR` is kerb's own (``CarParams()``), anything else
-    a TORCS car name or XML path (:func:`car_params_from_torcs_xml`, its defaults)."""
+    a TORCS car name or XML path (:func:`car_params_from_torcs_xml`, its defaults). A car name
+    that the installed TORCS data lacks (or without TORCS data at all) falls back on kerb's
+    snapshot of that car (:func:`builtin_car`: car1-stock1, mapped from Debian's torcs-data
+    1.3.7), the same parameters."""
     if str(spec) == KERB_CAR:
         return CarParams()
+    name = str(spec)
+    if (
+        isinstance(spec, str)
+        and "/" not in name
+        and not Path(name).exists()
+        and find_torcs_car(name) is None
+    ):
+        snapshot = builtin_car(name)
+        if snapshot is not None:
+            return snapshot
     return car_params_from_torcs_xml(spec)
 
 
