@@ -236,3 +236,17 @@ def test_a_run_saved_by_an_older_kerb_loads_with_its_own_agent_config(run_dirs, 
     agent, _ = load_agent(old)
     assert agent.config.lr == 0.00123 and agent.config.net == "mlp"
     assert evaluate(old, track="oval", max_laps=1)["checkpoint_step"] == 1500
+
+
+def test_eval_budget_grows_with_the_track() -> None:
+    """A lap's step budget: 9,000 steps, or the track's length at 12 m/s where that is more."""
+    from kerb.sim.track import Track
+    from kerb.train.evaluate import EVAL_STEPS_PER_LAP, eval_steps_per_lap
+
+    assert eval_steps_per_lap("random") == EVAL_STEPS_PER_LAP
+    assert eval_steps_per_lap("no-such-track") == EVAL_STEPS_PER_LAP
+    for name in ("test", "oval"):
+        length = Track.load(name).length
+        expected = max(EVAL_STEPS_PER_LAP, int(np.ceil(length / 12.0 / 0.02)))
+        assert eval_steps_per_lap(name) == expected
+    assert eval_steps_per_lap("oval") > EVAL_STEPS_PER_LAP  # 2,205 m: more than 180 s at 12 m/s

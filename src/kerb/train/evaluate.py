@@ -75,7 +75,25 @@ def load_agent(
 
 
 EVAL_STEPS_PER_LAP = 9000
-"""Step budget per lap in evaluation (180 s of simulated time)."""
+"""Least step budget per lap in evaluation (180 s of simulated time)."""
+EVAL_MIN_SPEED_MPS = 12.0
+"""A long track's budget per lap: its length at this mean speed [m/s] (43 km/h; alpine-1's 6.4
+km get 530 s, where a 180 s budget cut a P-controller's 290 s lap short)."""
+
+
+def eval_steps_per_lap(track: str | None, dt_s: float = 0.02) -> int:
+    """Step budget per lap on ``track``: :data:`EVAL_STEPS_PER_LAP`, or the track's length at
+    :data:`EVAL_MIN_SPEED_MPS` where that is more (``dt_s`` [s] per step). A track that cannot
+    be loaded here (a TORCS track without torcs-data) gets the least budget."""
+    from kerb.sim.track import Track, TrackError
+
+    if not track or track in ("random", "training"):
+        return EVAL_STEPS_PER_LAP
+    try:
+        length = Track.load(track).length
+    except (TrackError, ValueError, OSError):
+        return EVAL_STEPS_PER_LAP
+    return max(EVAL_STEPS_PER_LAP, int(np.ceil(length / EVAL_MIN_SPEED_MPS / dt_s)))
 
 
 def make_eval_env(
@@ -101,7 +119,7 @@ def make_eval_env(
         "track": track,
         "start": "start_line",
         "max_laps": max_laps,
-        "max_steps": max_steps or max(15000, max_laps * EVAL_STEPS_PER_LAP),
+        "max_steps": max_steps or max(15000, max_laps * eval_steps_per_lap(track)),
     }
     env_spec_kwargs(env_id)
     env = gym.make(
@@ -288,7 +306,7 @@ def evaluate(
     if env is None and is_many_car(env_id, env_kwargs):
         summary, records = evaluate_cars(
             agent, env_id, env_kwargs, track, seed, max_laps,
-            max_steps or max(15000, max_laps * EVAL_STEPS_PER_LAP),
+            max_steps or max(15000, max_laps * eval_steps_per_lap(track)),
         )  # fmt: skip
         return {**summary, "env_id": env_id, "track": track, "episodes": 1, "seed": seed,
                 "max_laps": max_laps, **info, "per_car": records}  # fmt: skip

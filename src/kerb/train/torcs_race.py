@@ -42,7 +42,7 @@ from kerb.sim.scr_fields import COL, SLICES
 from kerb.torcs import bridge
 from kerb.torcs.robots import STOCK_CAR, Robot, installed_robots, run_robot_race
 from kerb.train.config import env_spec_kwargs
-from kerb.train.evaluate import EVAL_STEPS_PER_LAP, check_observations, load_agent
+from kerb.train.evaluate import check_observations, eval_steps_per_lap, load_agent
 
 SCR_ENV_ID = "kerb/TorcsSCR-v0"
 LANE_TRACK_POS = 0.5
@@ -260,7 +260,7 @@ def _drive_opponent(port: int, limit_kmh: float, log: CarLog, stop: threading.Ev
 
 
 def _policy_driver(
-    run_dir: str | Path, checkpoint: str | int, laps: int
+    run_dir: str | Path, checkpoint: str | int, laps: int, max_steps: int
 ) -> tuple[Act, dict[str, Any], str, dict[str, Any]]:
     """A run's policy: its act, the TorcsSCR options of its observations and actions, the
     driver's name and what the report says of the run."""
@@ -271,7 +271,7 @@ def _policy_driver(
         )
     trained = {**env_spec_kwargs(train_cfg.env_id), **train_cfg.env_options}
     options = {k: v for k, v in trained.items() if k in CLIENT_OPTIONS}
-    options.update(max_laps=laps, max_steps=laps * EVAL_STEPS_PER_LAP)
+    options.update(max_laps=laps, max_steps=max_steps)
     env = scr_env(bridge.DEFAULT_PORT, **options)  # no socket: only its spaces are read
     try:
         check_observations(agent, env, SCR_ENV_ID)
@@ -289,10 +289,12 @@ def _policy_driver(
     return act, options, f"policy {run_dir} ({train_cfg.algo})", about
 
 
-def _pcontroller_driver(laps: int) -> tuple[Act, dict[str, Any], str, dict[str, Any]]:
+def _pcontroller_driver(
+    laps: int, max_steps: int
+) -> tuple[Act, dict[str, Any], str, dict[str, Any]]:
     """The P-controller demonstrator at the full limit on the centre line."""
     pc = PController(PControllerConfig(speed_limit_kmh=DEFAULT_SPEED_LIMIT_KMH))
-    options = {"max_laps": laps, "max_steps": laps * EVAL_STEPS_PER_LAP,
+    options = {"max_laps": laps, "max_steps": max_steps,
                "speed_limit_kmh": DEFAULT_SPEED_LIMIT_KMH}  # fmt: skip
 
     def act(_obs: np.ndarray, env: Any) -> np.ndarray:
@@ -364,10 +366,11 @@ def race_in_torcs(
     """Race kerb's car (a run's policy, or the P-controller without ``run_dir``) among
     ``cfg.opponents`` in real TORCS (see the module docstring); the report as a JSON-ready
     dict, kerb's car first in ``cars``."""
+    max_steps = cfg.laps * eval_steps_per_lap(cfg.track)
     if run_dir is None:
-        drive, options, name, about = _pcontroller_driver(cfg.laps)
+        drive, options, name, about = _pcontroller_driver(cfg.laps, max_steps)
     else:
-        drive, options, name, about = _policy_driver(run_dir, checkpoint, cfg.laps)
+        drive, options, name, about = _policy_driver(run_dir, checkpoint, cfg.laps, max_steps)
     act = held_at_start(drive)
     limit = float(options.get("speed_limit_kmh") or DEFAULT_SPEED_LIMIT_KMH)
     scripted = [o for o in cfg.opponents if o in OPPONENT_DRIVERS]
