@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -69,6 +69,12 @@ class DAggerConfig:
     CPU), ``cpu``, ``cuda`` or ``cuda:N``; the labels stay on the host."""
     expert: str = "pcontroller"
     """The demonstrator (``--expert``)."""
+    expert_grip_scale: float = 0.0
+    """``racingline``: the share of the tyres' peak friction its speed profile plans with (0:
+    the driver's default, :class:`kerb.agents.racing_line.RacingLineConfig`)."""
+    expert_margin_m: float = 0.0
+    """``racingline``: the least distance [m] of its line from the road's edges (0: the
+    driver's default)."""
     teacher: str = ""
     """A kerb run directory whose policy labels instead of ``expert`` (``--teacher RUN_DIR``:
     a privileged teacher reading the state while the student reads its own env, pixels say;
@@ -123,6 +129,12 @@ class DAggerConfig:
         common.check_device(self.device)
         if self.expert not in EXPERTS:
             raise ConfigError(f"unknown expert {self.expert!r}; choose one of {', '.join(EXPERTS)}")
+        for name in ("expert_grip_scale", "expert_margin_m"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ConfigError(f"{name} must be >= 0 (0: the driver's default), got {value}")
+            if value and self.expert != "racingline":
+                raise ConfigError(f"{name} sets the racingline expert's line, not {self.expert}'s")
         if self.teacher and self.expert != "pcontroller":
             raise ConfigError(
                 f"give a teacher run or a demonstrator, not both (teacher={self.teacher!r}, "
@@ -185,11 +197,14 @@ class CloningConfig(DAggerConfig):
     """``expert``: epsilon stays 1 (see :class:`DAggerConfig`)."""
 
 
-def expert_source(name: str, venv: object) -> Callable[[], np.ndarray]:
+def expert_source(
+    name: str, venv: object, line: Mapping[str, float] | None = None
+) -> Callable[[], np.ndarray]:
     """The demonstrator ``name`` driving a kerb vector env: its actions (B, A) in the env's
     action space for the current states (the demonstrator keeps the env's speed limit, 90 km/h
     when the env has none). The P-controller reads the SCR sensors; the traffic driver the
-    simulator's state, of a vector env over one track (``tracks_at_once`` 1)."""
+    simulator's state, of a vector env over one track (``tracks_at_once`` 1). ``line``: the
+    racing-line driver's settings (:class:`kerb.agents.racing_line.RacingLineConfig` fields)."""
     from kerb.agents.demos import DEFAULT_SPEED_LIMIT_KMH, expert_to_env_actions
     from kerb.agents.experts import PController, PControllerConfig
     from kerb.agents.traffic_expert import TrafficExpert, TrafficExpertConfig
@@ -198,7 +213,7 @@ def expert_source(name: str, venv: object) -> Callable[[], np.ndarray]:
         raise ConfigError(f"unknown expert {name!r}; choose one of {', '.join(EXPERTS)}")
     task_config = venv.task.config
     if name in ("speedprofile", "racingline"):
-        return _speed_profile_source(venv, name)
+        return _speed_profile_source(venv, name, line)
     limit = task_config.speed_limit_kmh
     limit = limit if limit and math.isfinite(limit) else DEFAULT_SPEED_LIMIT_KMH
     if name != "pcontroller":
@@ -218,7 +233,9 @@ def expert_source(name: str, venv: object) -> Callable[[], np.ndarray]:
     return actions
 
 
-def _speed_profile_source(venv: object, name: str = "speedprofile") -> Callable[[], np.ndarray]:
+def _speed_profile_source(
+    venv: object, name: str = "speedprofile", line: Mapping[str, float] | None = None
+) -> Callable[[], np.ndarray]:
     """The map driver ``name`` (speedprofile or racingline) on every track of a kerb vector
     env (its profile rebuilt when a task draws a new track), capped at the env's speed limit if
     it has one."""
@@ -236,7 +253,7 @@ def _speed_profile_source(venv: object, name: str = "speedprofile") -> Callable[
             driver = drivers[k]
             if driver is None or driver.track is not task.world.track:
                 driver = drivers[k] = map_driver(
-                    name, task.world.track, task.car_params, limit or None
+                    name, task.world.track, task.car_params, limit or None, **(line or {})
                 )
             rows.append(driver.act(task.world.sensors[task.ego]))
         return expert_to_env_actions(np.concatenate(rows), pedal=pedal)

@@ -117,13 +117,16 @@ def map_driver(
     track: Track,
     car: CarParams | None = None,
     top_speed_kmh: float | None = None,
+    **line: float,
 ) -> SpeedProfileDriver | RacingLineDriver:
     """The map driver ``name`` (:data:`MAP_DRIVERS`) on ``track`` for ``car`` (the racing line
     plans with its grip; None: kerb's own car), capped at ``top_speed_kmh`` (None: its
-    default cap)."""
+    default cap); ``line``: :class:`RacingLineConfig` fields of the racing line."""
     cap = {} if top_speed_kmh is None else {"top_speed_kmh": top_speed_kmh}
     if name == "speedprofile":
+        if line:
+            raise ValueError(f"{', '.join(line)}: settings of the racingline driver only")
         return SpeedProfileDriver(track, SpeedProfileConfig(**cap))
     if name == "racingline":
-        return RacingLineDriver(track, RacingLineConfig(**cap), car)
+        return RacingLineDriver(track, RacingLineConfig(**cap, **line), car)
     raise ValueError(f"unknown map driver {name!r}; choose one of {', '.join(MAP_DRIVERS)}")

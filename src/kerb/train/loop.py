@@ -325,9 +325,17 @@ class _Trainer:
             from kerb.agents.dagger import expert_source
             from kerb.train.teacher import teacher_source
 
-            teacher = self.agent.config.teacher
-            bind_expert(teacher_source(teacher, venv) if teacher else
-                        expert_source(self.agent.config.expert, venv))  # fmt: skip
+            acfg = self.agent.config
+            line = {
+                k: v
+                for k, v in (
+                    ("grip_scale", getattr(acfg, "expert_grip_scale", 0.0)),
+                    ("margin_m", getattr(acfg, "expert_margin_m", 0.0)),
+                )
+                if v
+            }
+            bind_expert(teacher_source(acfg.teacher, venv) if acfg.teacher else
+                        expert_source(acfg.expert, venv, line))  # fmt: skip
         if self.agent.discrete:
             venv = TiledVectorActions(venv, action_tiling(self.agent))
         self.venv = venv
