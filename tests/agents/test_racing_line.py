@@ -164,3 +164,30 @@ def test_dagger_and_the_drives_name_the_racing_line() -> None:
     env = DrivingEnv(track="oval", start="start_line")
     env.reset(seed=0)
     assert demonstrator("racingline", None)(None, env).shape == env.action_space.shape
+
+
+def test_dagger_sets_the_racing_lines_grip_and_margin() -> None:
+    import kerb
+    from kerb.agents.dagger import DAggerConfig, expert_source
+    from kerb.agents.demos import expert_to_env_actions
+    from kerb.errors import ConfigError
+
+    venv = kerb.make_vec("kerb/Racing-v0", 1, track="oval", pedal=True)
+    venv.reset(seed=0)
+    task = venv.tasks[0]
+    line = {"grip_scale": 0.5, "margin_m": 3.0}
+    cautious = RacingLineDriver(task.world.track, RacingLineConfig(**line), task.car_params)
+    assert cautious.line.speed_mps.max() > 0
+    assert np.abs(cautious.line.offset_m).max() <= 0.5 * task.world.track.width - 3.0 + 1e-6
+    sensors = task.world.sensors[task.ego]
+    got = expert_source("racingline", venv, line)()
+    assert np.allclose(got, expert_to_env_actions(cautious.act(sensors), pedal=True))
+    default = RacingLineDriver(task.world.track, car=task.car_params)
+    assert cautious.line.speed_mps.mean() < default.line.speed_mps.mean()
+    assert DAggerConfig(expert="racingline", expert_grip_scale=0.6).expert_grip_scale == 0.6
+    with pytest.raises(ConfigError, match="racingline expert's line, not pcontroller"):
+        DAggerConfig(expert_grip_scale=0.6)
+    with pytest.raises(ConfigError, match="expert_margin_m must be >= 0"):
+        DAggerConfig(expert="racingline", expert_margin_m=-1.0)
+    with pytest.raises(ValueError, match="racingline driver only"):
+        map_driver("speedprofile", OVAL, grip_scale=0.5)

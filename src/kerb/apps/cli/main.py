@@ -682,7 +682,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extra = parser.parse_known_args(argv)
+    # key=value overrides may follow options too (kerb train ... lr=1e-3 --steps N gamma=0.99)
+    if extra and isinstance(getattr(args, "overrides", None), list):
+        stray = [t for t in extra if t.startswith("-") or "=" not in t]
+        if not stray:
+            args.overrides = [*args.overrides, *extra]
+            extra = []
+    if extra:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
     try:
         return int(args.func(args) or 0)
     except KerbError as err:
