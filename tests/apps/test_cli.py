@@ -144,8 +144,9 @@ def test_a_bug_keeps_its_traceback(monkeypatch) -> None:
 def test_overrides_may_follow_options(capsys, tmp_path) -> None:
     """key=value overrides after an option reach the run's config; a stray option is an error."""
     out = tmp_path / "run"
-    code, _, _ = run(capsys, "train", "--algo", "ppo", "--env", "kerb/LaneKeeping-v0", "--out",
-                     str(out), "num_envs=8", "--steps", "64", "hidden=[8,8]", "--no-progress")  # fmt: skip
+    argv = ["train", "--algo", "ppo", "--env", "kerb/LaneKeeping-v0", "--out", str(out),
+            "num_envs=8", "--steps", "64", "hidden=[8,8]", "--no-progress"]  # fmt: skip
+    code, _, _ = run(capsys, *argv)
     assert code == 0
     config = (out / "config.yaml").read_text()
     assert "num_envs: 8" in config and "hidden:\n  - 8\n  - 8\n" in config
