@@ -21,6 +21,7 @@ Run: ``.venv/bin/python benchmarks/torcs_racer.py [--seeds 3] [--tracks g-track-
 from __future__ import annotations
 
 import argparse
+import json
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -28,7 +29,7 @@ from typing import Any
 from ppo_time_to_drive import kerb_cli, write_result
 from torcs_robot_laps import TRACKS, trial_record
 
-from kerb.apps.provenance import Timer, finish, provenance
+from kerb.apps.provenance import finish, provenance
 from kerb.torcs.bridge import find_torcs
 from kerb.torcs.robots import STOCK_CAR, installed_robots, run_robot_race
 
@@ -68,12 +69,23 @@ def flying_lap(lap_times: list[float]) -> float | None:
     return min(lap_times[1:]) if len(lap_times) >= 2 else None
 
 
+def training_wall_s(run_dir: Path) -> float:
+    """The run's training wall time [s], as its metrics log recorded it (also for a run trained
+    before this script, with ``--keep``); SystemExit for a run that did not finish."""
+    config = (run_dir / "config.yaml").read_text()
+    steps = int(config.split("\n  steps: ", 1)[1].split("\n", 1)[0])
+    last = json.loads((run_dir / "metrics.jsonl").read_text().strip().splitlines()[-1])
+    if last["step"] < steps:
+        raise SystemExit(f"{run_dir}: trained {last['step']} of {steps} steps; finish it first")
+    return float(last["wall_time_s"])
+
+
 def one_seed(seed: int, root: Path, tracks: list[str], port: int) -> dict[str, Any]:
     out = root / f"seed{seed}"
-    with Timer() as train_wall:
-        if not (out / "checkpoints" / "latest").is_file():
-            kerb_cli("train", "--env", ENV_ID, "--out", str(out), "--seed", str(seed),
-                     "--no-progress", "--json")  # fmt: skip
+    if not (out / "checkpoints" / "latest").is_file():
+        kerb_cli("train", "--env", ENV_ID, "--out", str(out), "--seed", str(seed),
+                 "--no-progress", "--json")  # fmt: skip
+    train_wall_s = training_wall_s(out)
     per_track = {}
     for track in tracks:
         sim = kerb_cli("eval", str(out), "--track", track, "--json")
@@ -112,7 +124,7 @@ def one_seed(seed: int, root: Path, tracks: list[str], port: int) -> dict[str, A
             "kerb eval DIR --track T --json",
             'kerb torcs race --policy DIR --track T --laps 3 --opponents "" --json',
         ],
-        "train_wall_time_s": train_wall.wall_time_s,
+        "train_wall_time_s": train_wall_s,
         "tracks": per_track,
     }
 

@@ -1,9 +1,9 @@
 # Tuned defaults of `kerb train --env kerb/Racing-v0` (see LaneKeeping-v0.yaml for the layout).
 # Racing: no speed limit, the reward is progress per unit time (kerb.envs.rewards.RACING_WEIGHTS),
-# leaving the road ends the episode. PPO over 4096 cars on procedural circuits, LaneKeeping's
-# PPO default without the limit; checkpoints ranked by laps, then mean speed on the validation
-# layout.
-recommended: ppo
+# leaving the road ends the episode. The racer is DAgger from the racing-line driver in TORCS's
+# car1-stock1 (the car of TORCS's SCR bridge): it laps g-track-1 in real TORCS close to berniw;
+# PPO from scratch (below) learns to go fast and leave the road.
+recommended: dagger
 algos:
   ppo:
     steps: 16000000
@@ -27,17 +27,27 @@ algos:
       lr: 0.001
       gamma: 0.995
   dagger:
-    # The racer from a teacher: DAgger from the speed-profile driver (kerb.agents.speed_profile:
-    # it knows each circuit's map; the student reads only the SCR sensors), 8 rounds of 20,000
-    # labelled steps over 8 cars on procedural circuits. Chosen by hand, not yet shown to race
-    # (no evidence file).
-    steps: 160000
+    # DAgger from the racing-line driver (kerb.agents.racing_line: it knows each circuit's map
+    # and plans for the car's grip; the student reads only SCR sensors, without wheelSpinVel
+    # and rpm, whose readings at wheel slip differ in TORCS: with them a student lapped
+    # g-track-1 in 65 s in kerb and 79 s in TORCS, without them 68 and 69), 10 rounds of 40,000
+    # labelled steps over 8 cars on 4 procedural circuits at once, each driven 60 s (3,000
+    # steps) so that the cars reach racing speeds; 128x128 regression network. Trial runs (not
+    # kept): circuits redrawn every 10 s lapped g-track-1 in one of two seeds; 10-16 m wide
+    # circuits or starts at up to 150 km/h lapped nothing. Evidence:
+    # benchmarks/results/torcs_racer_seeds0-2.json.
+    steps: 400000
     train: {num_envs: 8, eval_every: 0, keep_best: false}
     env:
       track: random
-      new_track_every: 500
+      new_track_every: 3000
+      tracks_at_once: 4
       pedal: true
+      car: car1-stock1
+      obs_keys: [angle, track, trackPos, speedX, speedY, speedZ]
     agent:
-      expert: speedprofile
-      rounds: 8
-      round_steps: 20000
+      expert: racingline
+      rounds: 10
+      round_steps: 40000
+      regression: {hidden: [128, 128]}
+    evidence: benchmarks/results/torcs_racer_seeds0-2.json
