@@ -130,7 +130,9 @@ def one_seed(seed: int, root: Path, tracks: list[str], port: int) -> dict[str, A
 
 
 def judge(run: dict[str, Any], robots: dict[str, Any]) -> dict[str, Any]:
-    """The gap to the fastest robot per track, and whether the seed meets the target."""
+    """The gap of the flying lap to the fastest robot's per track (wherever the racer did a
+    flying lap in TORCS), whether its 3 laps were clean (on the road, damage 0), and whether
+    the seed meets the target (gaps of clean laps only)."""
     gaps: dict[str, float | None] = {}
     clean: dict[str, bool] = {}
     for track, res in run["tracks"].items():
@@ -138,11 +140,11 @@ def judge(run: dict[str, Any], robots: dict[str, Any]) -> dict[str, Any]:
         t = res["torcs"]
         clean[track] = bool(t["laps"] >= 3 and t["off_track_s"] == 0 and t["damage"] == 0)
         lap = t["flying_lap_s"]
-        gaps[track] = round(lap / ref - 1.0, 4) if (lap and ref and clean[track]) else None
+        gaps[track] = round(lap / ref - 1.0, 4) if (lap and ref) else None
 
     def within(track: str, limit: float) -> bool:
         gap = gaps.get(track)
-        return gap is not None and gap <= limit
+        return clean[track] and gap is not None and gap <= limit
 
     main_ok = all(within(t, lim) for t, lim in TARGETS.items() if t in gaps)
     others = [t for t in gaps if t not in TARGETS and within(t, OTHER_TARGET)]
