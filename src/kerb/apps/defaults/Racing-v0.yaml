@@ -1,7 +1,7 @@
 # Tuned defaults of `kerb train --env kerb/Racing-v0` (see LaneKeeping-v0.yaml for the layout).
 # Racing: no speed limit, the reward is progress per unit time (kerb.envs.rewards.RACING_WEIGHTS),
 # leaving the road ends the episode. The racer is DAgger from the racing-line driver in TORCS's
-# car1-stock1 (the car of TORCS's SCR bridge): it laps g-track-1 in real TORCS close to berniw;
+# car1-stock1 (the car of TORCS's SCR bridge): 4-6% behind berniw where it laps real TORCS;
 # PPO from scratch (below) learns to go fast and leave the road.
 recommended: dagger
 algos:
