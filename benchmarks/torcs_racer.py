@@ -26,6 +26,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+import yaml
 from ppo_time_to_drive import kerb_cli, write_result
 from torcs_robot_laps import TRACKS, trial_record
 
@@ -72,8 +73,7 @@ def flying_lap(lap_times: list[float]) -> float | None:
 def training_wall_s(run_dir: Path) -> float:
     """The run's training wall time [s], as its metrics log recorded it (also for a run trained
     before this script, with ``--keep``); SystemExit for a run that did not finish."""
-    config = (run_dir / "config.yaml").read_text()
-    steps = int(config.split("\n  steps: ", 1)[1].split("\n", 1)[0])
+    steps = int(yaml.safe_load((run_dir / "config.yaml").read_text())["train"]["steps"])
     last = json.loads((run_dir / "metrics.jsonl").read_text().strip().splitlines()[-1])
     if last["step"] < steps:
         raise SystemExit(f"{run_dir}: trained {last['step']} of {steps} steps; finish it first")
