@@ -8,6 +8,7 @@ import torch
 
 from kerb.errors import ConfigError
 from kerb.nets.compose import (
+    DASHBOARD_CHANNELS,
     NetSpec,
     RecurrentActor,
     RecurrentCritic,
@@ -86,6 +87,32 @@ def test_the_image_attention_map_carries_each_positions_coordinates() -> None:
         NetSpec(name="soft_attention", hidden=(8,), attention_coords=False), (64, 64, 3)
     )
     assert plain(images).shape == (1, 2, 32, 16)
+
+
+def test_the_attention_dashboard_reaches_the_context_exactly_whatever_the_weights() -> None:
+    """With ``attention_dashboard=6`` every position of the map ends with the same 16
+    channels, the embedding of the bottom 6 rows' column means: any softmax-weighted sum of
+    the positions returns them unchanged, and they follow those rows, not the rest."""
+    torch.manual_seed(0)
+    spec = NetSpec(name="soft_attention", hidden=(8,), attention_dashboard=6)
+    encoder, core = build_recurrent(spec, (64, 64, 3))
+    images = torch.randint(0, 256, (1, 2, 64, 64, 3), dtype=torch.uint8)
+    maps = encoder(images)
+    assert maps.shape == (1, 2, 34 + DASHBOARD_CHANNELS, 16) and core.channels == 50
+    panel = maps[0, :, -DASHBOARD_CHANNELS:]
+    assert torch.equal(panel, panel[:, :, :1].expand_as(panel))
+    rows = images[0, :, -6:].float().div(255.0).mean(dim=(1, 3))
+    assert torch.allclose(panel[:, :, 0], encoder.encoder.dashboard(rows), atol=1e-6)
+    weights = torch.softmax(torch.randn(2, 16), dim=1)
+    mixed = torch.bmm(maps[0], weights.unsqueeze(-1)).squeeze(-1)
+    assert torch.allclose(mixed[:, -DASHBOARD_CHANNELS:], panel[:, :, 0], atol=1e-5)
+    above = images.clone()
+    above[:, :, :-6] = 0
+    assert torch.allclose(encoder(above)[0, :, -DASHBOARD_CHANNELS:], panel, atol=1e-6)
+    with pytest.raises(ConfigError, match="attention_dashboard=70 rows, but the image is 64"):
+        build_recurrent(NetSpec("soft_attention", attention_dashboard=70), (64, 64, 3))
+    with pytest.raises(ConfigError, match="attention_dashboard must be >= 0"):
+        NetSpec("soft_attention", attention_dashboard=-1)
 
 
 def test_a_glimpse_dashboard_is_built_to_the_image_width_and_checked_against_its_height() -> None:

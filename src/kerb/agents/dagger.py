@@ -116,6 +116,9 @@ class DAggerConfig:
     attention_coords: bool = True
     """``net=soft_attention`` on images: the attended context carries the (x, y) of where the
     attention looked (two coordinate channels on the feature map)."""
+    attention_dashboard: int = 0
+    """``net=soft_attention`` on images: bottom rows of the image read whole at every step and
+    carried in the attended context whatever the weights (6: the pixel env's speed bar)."""
     seq: SequenceFit = SequenceFit()
     """A recurrent network's refit: window length, burn-in, and the glimpse locations'
     REINFORCE weight and discount (``seq.KEY=VALUE``)."""
@@ -173,7 +176,8 @@ class DAggerConfig:
                        glimpse_loc_std=self.glimpse_loc_std,
                        glimpse_start=self.glimpse_start,
                        glimpse_dashboard=self.glimpse_dashboard,
-                       attention_coords=self.attention_coords)  # fmt: skip
+                       attention_coords=self.attention_coords,
+                       attention_dashboard=self.attention_dashboard)  # fmt: skip
 
     @property
     def bc(self) -> BCConfig:

@@ -112,6 +112,9 @@ class OffPolicyConfig:
     attention_coords: bool = True
     """``net=soft_attention`` on images: the attended context carries the (x, y) of where the
     attention looked (two coordinate channels on the feature map)."""
+    attention_dashboard: int = 0
+    """``net=soft_attention`` on images: bottom rows of the image read whole at every step and
+    carried in the attended context whatever the weights (6: the pixel env's speed bar)."""
 
     @classmethod
     def implied(cls, values: Mapping[str, Any]) -> dict[str, tuple[Any, str]]:
@@ -168,6 +171,7 @@ class OffPolicyConfig:
             glimpse_start=self.glimpse_start,
             glimpse_dashboard=self.glimpse_dashboard,
             attention_coords=self.attention_coords,
+            attention_dashboard=self.attention_dashboard,
         )
 
 

@@ -55,6 +55,8 @@ from kerb.nets.recurrent import RecurrentCore, SequenceEncoder
 FEEDFORWARD_NETS = ("mlp", "fusion", "cnn")
 RECURRENT_NETS = ("lstm", "gru", "soft_attention", "glimpse")
 NETS = FEEDFORWARD_NETS + RECURRENT_NETS
+DASHBOARD_CHANNELS = 16
+"""Channels of the dashboard embedding a ``soft_attention`` map carries at every position."""
 
 
 @dataclass(frozen=True)
@@ -88,6 +90,11 @@ class NetSpec:
     """``soft_attention`` on images: give every feature vector of the map its (x, y) position
     in [-1, 1] as two more channels, so the attended context says where it looked (the
     weighted sum over positions otherwise keeps only what)."""
+    attention_dashboard: int = 0
+    """``soft_attention`` on images: bottom rows of the image read whole at every step (0:
+    none; 6: the speed bar of kerb/LaneKeepingPixels-v0), their column means embedded in
+    :data:`DASHBOARD_CHANNELS` channels added to every position of the map, so the attended
+    context carries them exactly whatever the weights."""
 
     def __post_init__(self) -> None:
         if self.name not in NETS:
@@ -103,6 +110,10 @@ class NetSpec:
             raise ConfigError(f"glimpse_start must be [x, y] inside (-1, 1), got {list(start)}")
         if self.glimpse_dashboard < 0:
             raise ConfigError(f"glimpse_dashboard must be >= 0 rows, got {self.glimpse_dashboard}")
+        if self.attention_dashboard < 0:
+            raise ConfigError(
+                f"attention_dashboard must be >= 0 rows, got {self.attention_dashboard}"
+            )
 
     @property
     def recurrent(self) -> bool:
@@ -146,23 +157,51 @@ class _ImageFeatures(nn.Module):
 
 class _ImageMap(nn.Module):
     """The CNN feature map (B, C', H' * W') of images (B, H, W, C); with ``coords`` every
-    position also holds its (x, y) in [-1, 1] (two more channels, x the column)."""
+    position also holds its (x, y) in [-1, 1] (two more channels, x the column); with
+    ``dashboard`` > 0 rows, every position also holds the embedding of those bottom rows'
+    column means (:data:`DASHBOARD_CHANNELS` more channels, the same at every position: a
+    softmax-weighted sum over positions passes them through unchanged)."""
 
-    def __init__(self, image_shape: Sequence[int], activation: str, coords: bool = False) -> None:
+    def __init__(
+        self,
+        image_shape: Sequence[int],
+        activation: str,
+        coords: bool = False,
+        dashboard: int = 0,
+    ) -> None:
         super().__init__()
+        height, width = int(image_shape[0]), int(image_shape[1])
+        if not 0 <= int(dashboard) <= height:
+            raise ConfigError(
+                f"attention_dashboard={dashboard} rows, but the image is {height} rows high"
+            )
         self.cnn = ImageCNN(image_shape, activation=activation)
         c, h, w = self.cnn.map_shape
         self.coords = bool(coords)
-        self.channels, self.positions = c + (2 if self.coords else 0), h * w
+        self.dashboard_rows = int(dashboard)
+        self.dashboard = (
+            nn.Sequential(nn.Linear(width, DASHBOARD_CHANNELS), activation_module(activation))
+            if self.dashboard_rows
+            else None
+        )
+        extra = (2 if self.coords else 0) + (DASHBOARD_CHANNELS if self.dashboard_rows else 0)
+        self.channels, self.positions = c + extra, h * w
         self.out_dim = self.channels * h * w
         ys, xs = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w), indexing="ij")
         self.register_buffer("grid", torch.stack([xs, ys]).reshape(1, 2, h * w), persistent=False)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         maps = self.cnn.feature_map(obs).flatten(2)
-        if not self.coords:
-            return maps
-        return torch.cat([maps, self.grid.expand(maps.shape[0], -1, -1)], dim=1)
+        parts = [maps]
+        if self.coords:
+            parts.append(self.grid.expand(maps.shape[0], -1, -1))
+        if self.dashboard is not None:
+            rows = obs[:, -self.dashboard_rows :].float()
+            if obs.dtype == torch.uint8:
+                rows = rows / 255.0
+            panel = self.dashboard(rows.mean(dim=(1, 3)))  # (B, DASHBOARD_CHANNELS)
+            parts.append(panel.unsqueeze(-1).expand(-1, -1, self.positions))
+        return parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
 
 
 class _GroupTokens(nn.Module):
@@ -213,7 +252,7 @@ def build_recurrent(spec: NetSpec, obs_shape: Sequence[int]) -> tuple[nn.Module,
     if spec.name == "soft_attention":
         if is_image(shape):
             mapper: _ImageMap | _GroupTokens = _ImageMap(
-                shape, spec.activation, spec.attention_coords
+                shape, spec.activation, spec.attention_coords, spec.attention_dashboard
             )
         else:
             mapper = _GroupTokens(_fusion(spec, shape[0]))
