@@ -53,6 +53,7 @@ def main() -> None:
     parser.add_argument("--first-seed", type=int, default=0)
     parser.add_argument("--net", default="cnn")
     parser.add_argument("--wait-quiet", type=float, default=None, metavar="LOAD")
+    parser.add_argument("--tag", default="", help="added to the result file's name")
     parser.add_argument("overrides", nargs="*", help="kerb train key=value overrides")
     args = parser.parse_args()
     quiet = wait_for_quiet(args.wait_quiet) if args.wait_quiet else None
@@ -85,7 +86,8 @@ def main() -> None:
         "quiet": quiet,
         "provenance": finish(prov),
     }
-    name = f"pixel_dagger_{args.net}_seeds{seeds[0]}-{seeds[-1]}.json"
+    tag = f"_{args.tag}" if args.tag else ""
+    name = f"pixel_dagger_{args.net}{tag}_seeds{seeds[0]}-{seeds[-1]}.json"
     write_result(name, result)
 
 
