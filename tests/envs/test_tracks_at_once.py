@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import kerb
+from kerb.sim.layouts import procedural_track
 from kerb.sim.track import WIDTH
 
 KW = {"track": "random", "pedal": True}
@@ -90,3 +91,22 @@ def test_the_default_width_is_twelve_metres_and_bad_ranges_are_named() -> None:
     assert {t.track.width for t in venv.tasks} == {12.0}
     with pytest.raises(ValueError, match="track_width_m"):
         kerb.make_vec("kerb/LaneKeeping-v0", 2, track_width_m=(16.0, 10.0), **KW)
+
+
+def test_procedural_sizes_are_drawn_in_the_range_and_make_longer_straights() -> None:
+    """``track_size_m`` draws each circuit's size from its seed; the default range leaves the
+    generator's own draw, so the circuits of every earlier run are unchanged."""
+    default = kerb.make_vec("kerb/LaneKeeping-v0", 1, **KW).tasks[0]
+    large = kerb.make_vec("kerb/LaneKeeping-v0", 1, track_size_m=(700.0, 800.0), **KW).tasks[0]
+    lengths = []
+    for seed in (3, 11):
+        default.use_procedural_track(seed)
+        assert default.track.segments == procedural_track(seed).segments
+        large.use_procedural_track(seed)
+        size = large.procedural_size(seed)["size"]
+        assert 700.0 <= size <= 800.0
+        assert large.track.segments == procedural_track(seed, size=size, max_length=8000).segments
+        lengths.append((default.track.length, large.track.length))
+    assert all(big > 1.4 * small for small, big in lengths)
+    with pytest.raises(ValueError, match="track_size_m"):
+        kerb.make_vec("kerb/LaneKeeping-v0", 2, track_size_m=(500.0, 300.0), **KW)

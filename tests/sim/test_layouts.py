@@ -11,10 +11,12 @@ from PIL import Image
 
 from kerb.sim.layouts import (
     BUILTIN,
+    CLEARANCE_MARGIN,
     builtin_names,
     builtin_track,
     describe,
     fillet_polygon,
+    min_clearance,
     polygon_circuit,
     procedural_track,
     resolve_track,
@@ -227,3 +229,24 @@ def test_plot_track_writes_png(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=r"\(M, 2\)"):
         plot_track(track, tmp_path / "bad.png", trajectory=np.zeros((5, 3)))
     assert not (tmp_path / "bad.png").exists()
+
+
+def _brute_force_clearance(track: Track, margin: float = CLEARANCE_MARGIN) -> float:
+    n = max(8, int(math.ceil(track.length)))
+    s = np.linspace(0.0, track.length, n, endpoint=False)
+    x, y, _ = track.pose(s)
+    w = track.width_at(s)
+    d = np.hypot(x[:, None] - x[None, :], y[:, None] - y[None, :])
+    ds = np.abs(s[:, None] - s[None, :])
+    near = np.minimum(ds, track.length - ds) < 0.5 * math.pi * (w.max() + margin)
+    return float(np.where(near, np.inf, d - np.maximum(w[:, None], w[None, :])).min())
+
+
+def test_min_clearance_is_the_minimum_over_every_pair_of_points() -> None:
+    """The k-d tree search gives the all-pairs minimum, for a pass at 3 m and a far one."""
+    narrow = polygon_circuit("narrow", [(0, 0), (400, 0), (400, 15), (0, 15)], [7.5] * 4, 12.0)
+    assert min_clearance(narrow) == pytest.approx(_brute_force_clearance(narrow), abs=1e-9)
+    assert min_clearance(narrow) == pytest.approx(3.0, abs=0.05)
+    for seed in (0, 5):
+        track = procedural_track(seed)
+        assert min_clearance(track) == pytest.approx(_brute_force_clearance(track), abs=1e-9)

@@ -19,7 +19,7 @@ from kerb.envs.step_kernel import first_bad_action, task_outcome
 from kerb.sim import car as car_model
 from kerb.sim import render as sim_render
 from kerb.sim import traffic
-from kerb.sim.layouts import DEFAULT_TRACK
+from kerb.sim.layouts import DEFAULT_TRACK, PROCEDURAL_SIZE_M
 from kerb.sim.scr_fields import COL
 from kerb.sim.torcs_car import KERB_CAR, resolve_car
 from kerb.sim.track import Track
@@ -105,6 +105,11 @@ class TaskConfig:
     track_width_m: tuple[float, float] = (12.0, 12.0)
     """With ``track="random"``: the width of each procedural track is drawn uniformly in this
     range, from the track's own seed (the same track always has the same width) [m]."""
+    track_size_m: tuple[float, float] = PROCEDURAL_SIZE_M
+    """With ``track="random"``: the size of each procedural circuit (how far its polygon's
+    corners lie from its centre) is drawn uniformly in this range, from the track's own seed
+    [m]. Larger circuits have longer straights: at 250-450 m (the generator's own draw)
+    they are 120-280 m long, while g-track-1 has two of 350-410 m."""
     render_view: str = "chase"
     """``render()`` frames: ``"chase"`` (a camera following the ego car) or ``"scene"`` (the
     whole track from above with every car and the ego's trail)."""
@@ -127,6 +132,16 @@ class TaskConfig:
         width = values.get("track_width_m")
         if values.get("track") != "random" and width is not None and tuple(width) != (12.0, 12.0):
             forced["track_width_m"] = ((12.0, 12.0), f"track={values.get('track')!r} has its own")
+        size = values.get("track_size_m")
+        if (
+            values.get("track") != "random"
+            and size is not None
+            and tuple(size) != PROCEDURAL_SIZE_M
+        ):
+            forced["track_size_m"] = (
+                PROCEDURAL_SIZE_M,
+                f"track={values.get('track')!r} has its own",
+            )
         return forced
 
     def __post_init__(self) -> None:
@@ -156,6 +171,10 @@ class TaskConfig:
         if not (math.isfinite(low) and math.isfinite(high) and 0.0 < low <= high):
             raise ValueError(f"track_width_m must be [low, high] with 0 < low <= high, got "
                              f"{self.track_width_m}")  # fmt: skip
+        low, high = (float(v) for v in self.track_size_m)
+        if not (math.isfinite(low) and math.isfinite(high) and 100.0 <= low <= high <= 2000.0):
+            raise ValueError(f"track_size_m must be [low, high] with 100 <= low <= high <= 2000, "
+                             f"got {self.track_size_m}")  # fmt: skip
         if self.no_progress_steps < 1:
             raise ValueError(f"no_progress_steps must be >= 1, got {self.no_progress_steps}")
         if not self.min_progress_m >= 0:
@@ -230,12 +249,15 @@ class StepResult:
 
 
 TRAIN_ONLY_OPTIONS = frozenset(
-    {"new_track_every", "tracks_at_once", "track_width_m", "initial_speed_kmh"}
+    {"new_track_every", "tracks_at_once", "track_width_m", "track_size_m", "initial_speed_kmh"}
 )
 """Options that shape training only: an evaluation on a fixed track drops them (a held-out
-track is never redrawn, has its own width, and every judged episode starts at rest)."""
+track is never redrawn, has its own width and size, and every judged episode starts at
+rest)."""
 WIDTH_STREAM = 7
 """Second key of the generator that draws a procedural track's width from its seed."""
+SIZE_STREAM = 8
+"""Second key of the generator that draws a procedural track's size from its seed."""
 
 GRID_GAP = 16.0
 """Distance along s between grid rows of a group with several learnt cars [m]."""
@@ -334,7 +356,11 @@ class DrivingTask:
     def _load_track(self, seed: int | None) -> Track:
         if self.config.track == "random":
             self.track_seed = int(self.rng.integers(2**31)) if seed is None else int(seed)
-            return Track.procedural(self.track_seed, width=self.procedural_width(self.track_seed))
+            return Track.procedural(
+                self.track_seed,
+                width=self.procedural_width(self.track_seed),
+                **self.procedural_size(self.track_seed),
+            )
         self.track_seed = -1
         return Track.load(self.config.track)
 
@@ -344,6 +370,20 @@ class DrivingTask:
         if low == high:
             return low
         return float(np.random.default_rng([track_seed, WIDTH_STREAM]).uniform(low, high))
+
+    def procedural_size(self, track_seed: int) -> dict[str, float]:
+        """The generator's keywords for the size of the procedural track of ``track_seed``
+        (``track_size_m``): none at the default range (the generator draws it, as it always
+        has), else ``size`` [m] from the track's seed and a ``max_length`` that admits it."""
+        low, high = (float(v) for v in self.config.track_size_m)
+        if (low, high) == PROCEDURAL_SIZE_M:
+            return {}
+        size = (
+            low
+            if low == high
+            else float(np.random.default_rng([track_seed, SIZE_STREAM]).uniform(low, high))
+        )
+        return {"size": size, "max_length": max(4000.0, 10.0 * size)}
 
     def _make_world(self) -> World:
         angles = self.config.track_angles_deg

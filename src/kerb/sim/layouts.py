@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from kerb.sim.torcs_xml import find_torcs_track, read_torcs_track, torcs_data_dirs
 from kerb.sim.track import Segment, Track, TrackError
@@ -176,24 +177,36 @@ def validate_circuit(
 
 def min_clearance(track: Track, *, margin: float = CLEARANCE_MARGIN, step: float = 1.0) -> float:
     """Smallest distance [m] between road edges of non-neighbouring parts of ``track``
-    (centreline distance minus road width; neighbours as in :func:`validate_circuit`)."""
+    (centreline distance minus road width; neighbours as in :func:`validate_circuit`).
+
+    Exact, without comparing every pair of the ``length / step`` points: a k-d tree gives the
+    pairs within a search radius r, and a gap found among them that is at most
+    ``r - max width`` is the minimum (every pair farther apart has a larger gap); otherwise r
+    doubles, up to the circuit's diameter."""
     n = max(8, int(math.ceil(track.length / step)))
     s = np.linspace(0.0, track.length, n, endpoint=False)
     x, y, _ = track.pose(s)
     pts = np.stack([x, y], axis=1)
     widths = track.width_at(s)
-    window = 0.5 * math.pi * (float(widths.max()) + margin)
-    best = math.inf
-    chunk = max(16, 2_000_000 // n)  # rows per block: about 2 million pairs at a time
-    for a in range(0, n, chunk):
-        b = min(n, a + chunk)
-        d = np.hypot(pts[a:b, None, 0] - pts[None, :, 0], pts[a:b, None, 1] - pts[None, :, 1])
-        ds = np.abs(s[a:b, None] - s[None, :])
-        along = np.minimum(ds, track.length - ds)
-        gap = d - np.maximum(widths[a:b, None], widths[None, :])
-        gap = np.where(along < window, math.inf, gap)
-        best = min(best, float(gap.min()))
-    return best
+    w_max = float(widths.max())
+    window = 0.5 * math.pi * (w_max + margin)
+    tree = cKDTree(pts)
+    extent = float(np.hypot(*(pts.max(axis=0) - pts.min(axis=0))))
+    radius = w_max + margin + 2.0 * step
+    while True:
+        pairs = tree.query_pairs(radius, output_type="ndarray")
+        best = math.inf
+        if len(pairs):
+            i, j = pairs[:, 0], pairs[:, 1]
+            ds = np.abs(s[i] - s[j])
+            far = np.minimum(ds, track.length - ds) >= window
+            if far.any():
+                i, j = i[far], j[far]
+                d = np.hypot(pts[i, 0] - pts[j, 0], pts[i, 1] - pts[j, 1])
+                best = float(np.min(d - np.maximum(widths[i], widths[j])))
+        if best <= radius - w_max or radius > extent:
+            return best
+        radius *= 2.0
 
 
 def _check_clearance(track: Track, *, margin: float, step: float) -> None:
@@ -466,6 +479,10 @@ def _draw_polygon(
     return pts, radii
 
 
+PROCEDURAL_SIZE_M = (250.0, 450.0)
+"""Range of a procedural circuit's size [m] when the caller does not set it."""
+
+
 def procedural_track(
     seed: int,
     *,
@@ -481,19 +498,19 @@ def procedural_track(
     """A closed, non-self-intersecting circuit drawn from ``seed`` (same seed, same track).
 
     A star-shaped polygon of ``corners`` points (random in 6-12 when ``None``) at random angles
-    and distances up to ``size`` [m] (random in 250-450 m when ``None``) from the origin is
-    filleted with log-uniform corner radii in [``min_radius``, ``max_corner_radius``] [m] and
-    run in a random direction; draws are repeated, with the same generator, until one passes
-    :func:`validate_circuit` and is ``min_length``-``max_length`` [m] long. The road is
-    ``width`` [m] wide; the lap starts on the longest straight. Raises :class:`TrackError` if
-    ``max_tries`` draws fail.
+    and distances up to ``size`` [m] (random in :data:`PROCEDURAL_SIZE_M` when ``None``) from
+    the origin is filleted with log-uniform corner radii in [``min_radius``,
+    ``max_corner_radius``] [m] and run in a random direction; draws are repeated, with the
+    same generator, until one passes :func:`validate_circuit` and is
+    ``min_length``-``max_length`` [m] long. The road is ``width`` [m] wide; the lap starts on
+    the longest straight. Raises :class:`TrackError` if ``max_tries`` draws fail.
     """
     if not (math.isfinite(width) and width > 0.0):
         raise TrackError(f"width must be > 0, got {width}")
     rng = np.random.default_rng(seed)
     for _ in range(max_tries):
         n = int(corners) if corners is not None else int(rng.integers(6, 13))
-        radius = float(size) if size is not None else float(rng.uniform(250.0, 450.0))
+        radius = float(size) if size is not None else float(rng.uniform(*PROCEDURAL_SIZE_M))
         drawn = _draw_polygon(rng, n, radius, min_radius, max_corner_radius, 10.0)
         if drawn is None:
             continue
