@@ -35,7 +35,7 @@ def one_seed(seed: int, root: Path, overrides: list[str]) -> dict[str, Any]:
             str(seed), "--no-progress", "--json", *overrides]  # fmt: skip
     with Timer() as wall:
         summary = kerb_cli(*args)
-    evals = eval_held_out(out, EVAL_KEYS)
+    evals = eval_held_out(out, (*EVAL_KEYS, "episode_ends"))
     drives = all(e["laps_mean"] >= 3 and e["off_track_rate"] == 0 for e in evals.values())
     return {
         "seed": seed,
@@ -54,6 +54,7 @@ def main() -> None:
     parser.add_argument("--net", default="cnn")
     parser.add_argument("--wait-quiet", type=float, default=None, metavar="LOAD")
     parser.add_argument("--tag", default="", help="added to the result file's name")
+    parser.add_argument("--keep", type=Path, default=None, help="keep the run dirs (seedN) here")
     parser.add_argument("overrides", nargs="*", help="kerb train key=value overrides")
     args = parser.parse_args()
     quiet = wait_for_quiet(args.wait_quiet) if args.wait_quiet else None
@@ -62,8 +63,9 @@ def main() -> None:
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     runs = []
     with tempfile.TemporaryDirectory(prefix="kerb-pixel-dagger-") as tmp:
+        root = args.keep or Path(tmp)
         for seed in seeds:
-            runs.append(one_seed(seed, Path(tmp), overrides))
+            runs.append(one_seed(seed, root, overrides))
             r = runs[-1]
             print(f"seed {seed}: {r['steps']:,} steps in {r['train_wall_time_s']:.0f} s; "
                   + "; ".join(f"{t} {e['laps_mean']:.0f} laps, off {e['off_track_rate']:.2f}, "
