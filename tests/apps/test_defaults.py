@@ -74,6 +74,22 @@ def test_kerb_train_without_algo_uses_the_recommended_one(tmp_path, capsys) -> N
     assert "gamma: 0.995" in saved
 
 
+def test_tuned_tracks_at_once_beyond_num_envs_is_fitted_and_said(tmp_path, capsys) -> None:
+    """Racing-v0's DAgger drives 4 circuits at once over 8 cars: with 2 cars it drives 2."""
+    base = defaults.tuned("dagger", "kerb/Racing-v0").base
+    run = make_run_config("dagger", "kerb/Racing-v0", ["num_envs=2"], base=base)
+    assert run.train.env_options["tracks_at_once"] == 2
+    assert any("tracks_at_once=2: num_envs=2 drives at most 2" in n for n in run.notes)
+
+
+def test_tracks_at_once_set_by_the_user_beyond_num_envs_is_refused(tmp_path) -> None:
+    with pytest.raises(ConfigError, match="env.tracks_at_once=8 needs num_envs of at least 8"):
+        make_run_config(
+            "ppo", "kerb/LaneKeeping-v0", ["num_envs=4", "env.tracks_at_once=8"],
+            base=defaults.tuned("ppo", "kerb/LaneKeeping-v0").base,
+        )  # fmt: skip
+
+
 def test_a_forced_env_setting_is_chosen_and_said(tmp_path, capsys) -> None:
     tuned = defaults.tuned("ddac", "kerb/LaneKeeping-v0")
     run = make_run_config("ddac", "kerb/LaneKeeping-v0", ["env.track=oval"], base=tuned.base)

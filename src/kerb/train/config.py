@@ -256,8 +256,30 @@ def _train_config(
         env_kwargs=[[k, to_plain(v)] for k, v in sorted(env_kwargs.items())],
     )
     cfg = validate(TrainConfig, plain, "train")
+    notes += _fit_tracks_at_once(env_id, env_kwargs, cfg.num_envs, user_set="tracks_at_once" in env)
     # The env values keep the types the env's fields gave them (tuples, not lists).
     return replace(cfg, env_kwargs=tuple(sorted(env_kwargs.items()))), notes
+
+
+def _fit_tracks_at_once(
+    env_id: str, env_kwargs: dict[str, Any], num_envs: int, *, user_set: bool
+) -> list[str]:
+    """Fewer circuits at once where a tuned ``tracks_at_once`` exceeds the groups of learnt
+    cars that ``num_envs`` makes (each circuit needs one): set in ``env_kwargs`` and said, or a
+    ConfigError when the user asked for that many."""
+    k = int(env_kwargs.get("tracks_at_once", 1))
+    cls = _task_config_cls()
+    cars = cls.from_kwargs(**{**env_spec_kwargs(env_id), **env_kwargs}).learnt_cars
+    groups = max(1, num_envs // cars)
+    if k <= groups:
+        return []
+    if user_set:
+        raise ConfigError(
+            f"env.tracks_at_once={k} needs num_envs of at least {k * cars} (one group of "
+            f"{cars} learnt car(s) per circuit), got num_envs={num_envs}"
+        )
+    env_kwargs["tracks_at_once"] = groups
+    return [f"tracks_at_once={groups}: num_envs={num_envs} drives at most {groups} circuit(s)"]
 
 
 def with_steps(cfg: TrainConfig, steps: int) -> TrainConfig:

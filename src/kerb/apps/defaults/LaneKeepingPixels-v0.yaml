@@ -74,9 +74,14 @@ algos:
       pedal: true
       speed_limit_kmh: 90.0
       speed_bar: true
+    # net=soft_attention reads the speed bar (the bottom 6 rows) whole at every step, carried
+    # in its attended context whatever the weights (attention_dashboard; net=cnn sees the
+    # whole image anyway and ignores it): a probe seed that left the road on `test` without
+    # it lapped both held-out tracks with it.
     agent:
       net: cnn
       warm_start: true
       rounds: 8
       round_steps: 20000
       regression: {epochs: 4, patience: 2}
+      attention_dashboard: 6
