@@ -104,3 +104,13 @@ def test_the_dashboard_rows_are_framed_in_white_at_the_bottom() -> None:
     # 16 px at 4x: the frame spans the whole width and the bottom 2 rows (panel y 56..63).
     assert white[0].min() == 56 and white[0].max() == 63
     assert white[1].min() == 0 and white[1].max() == 63
+
+
+def test_a_soft_attention_dashboard_is_framed_over_the_heat_map() -> None:
+    chase = np.zeros((64, 64, 3), np.uint8)
+    ego = np.zeros((16, 16, 3), np.uint8)
+    layout = AttentionLayout("map", (4, 4), dashboard=3)
+    frame = attention_frame(chase, ego, {"attention": np.full(16, 1 / 16)}, layout)
+    white = np.nonzero((frame[:, 64:] == 255).all(axis=2))
+    assert white[0].min() == 52 and white[0].max() == 63
+    assert white[1].min() == 0 and white[1].max() == 63

@@ -4,7 +4,8 @@ Each frame puts the chase view beside the egocentric image the agent reads (the 
 observation, or the ego view rendered for a sensor-vector agent) with, drawn over it:
 
 - soft attention over a CNN feature map: the weights, upsampled to the image, as a red heat map
-  (brightest = most weight);
+  (brightest = most weight), and a white frame round the bottom rows it reads whole at every
+  step (``attention_dashboard``);
 - soft attention over sensor groups: one bar per group (rangefinders, car state, ...);
 - glimpses: the squares of every glimpse scale at the location the agent glimpsed, and a white
   frame round the bottom rows a glimpse core reads whole at every step (``glimpse_dashboard``).
@@ -35,7 +36,8 @@ class AttentionLayout:
     patch: int = 0
     scales: int = 0
     dashboard: int = 0
-    """Bottom rows a glimpse core reads whole at every step."""
+    """Bottom rows the agent reads whole at every step (a glimpse core's or a soft attention
+    map's dashboard)."""
 
 
 def attention_layout(agent: object) -> AttentionLayout:
@@ -60,7 +62,9 @@ def attention_layout(agent: object) -> AttentionLayout:
     if hasattr(mapper, "fusion"):
         return AttentionLayout("groups", names=tuple(mapper.fusion.branch_names))
     _, rows, cols = mapper.cnn.map_shape
-    return AttentionLayout("map", map_shape=(rows, cols))
+    return AttentionLayout(
+        "map", map_shape=(rows, cols), dashboard=getattr(mapper, "dashboard_rows", 0)
+    )
 
 
 def _upscaled(ego: np.ndarray) -> np.ndarray:
@@ -81,6 +85,14 @@ def _heat(ego: np.ndarray, weights: np.ndarray, map_shape: tuple[int, int]) -> n
     return out.clip(0, 255).astype(np.uint8)
 
 
+def _frame_dashboard(img: Image.Image, dashboard: int) -> None:
+    """A white frame round the bottom ``dashboard`` rows of the upscaled image ``img``."""
+    if dashboard:
+        draw = ImageDraw.Draw(img)
+        top = img.height - dashboard * SCALE
+        draw.rectangle((0, top, img.width - 1, img.height - 1), outline=(255, 255, 255), width=2)
+
+
 def _glimpses(
     ego: np.ndarray, loc: np.ndarray, patch: int, scales: int, dashboard: int = 0
 ) -> np.ndarray:
@@ -88,10 +100,8 @@ def _glimpses(
     frame round its bottom ``dashboard`` rows."""
     h, w = ego.shape[:2]
     img = Image.fromarray(_upscaled(ego))
+    _frame_dashboard(img, dashboard)
     draw = ImageDraw.Draw(img)
-    if dashboard:
-        top = (h - dashboard) * SCALE
-        draw.rectangle((0, top, w * SCALE - 1, h * SCALE - 1), outline=(255, 255, 255), width=2)
     cx = (float(loc[0]) + 1.0) / 2.0 * w * SCALE
     cy = (float(loc[1]) + 1.0) / 2.0 * h * SCALE
     colours = [(255, 40, 40), (255, 170, 0), (255, 255, 80), (80, 200, 255)]
@@ -126,7 +136,9 @@ def attention_frame(
     if layout.kind == "glimpse":
         right = _glimpses(ego, attention["location"], layout.patch, layout.scales, layout.dashboard)
     elif layout.kind == "map":
-        right = _heat(ego, attention["attention"], layout.map_shape)
+        heat = Image.fromarray(_heat(ego, attention["attention"], layout.map_shape))
+        _frame_dashboard(heat, layout.dashboard)
+        right = np.asarray(heat)
     else:
         right = _bars(ego, attention["attention"], layout.names)
     height = chase.shape[0]
