@@ -9,16 +9,19 @@ laps both held-out tracks 3 times without leaving the road, with at most 30 minu
 per seed on 2 cores (the teacher, a scripted controller, needs no training). Writes
 ``benchmarks/results/pixel_dagger_<net>_seeds<a>-<b>.json`` with the time per phase.
 
-Run: ``.venv/bin/python benchmarks/pixel_dagger.py [--seeds 5] [--net cnn] [key=value ...]``.
+Run: ``.venv/bin/python benchmarks/pixel_dagger.py [--seeds 5] [--net cnn] [--keep DIR] [key=value
+...]`` (with ``--keep``, a seed whose run already finished there is evaluated, not retrained).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import tempfile
 from pathlib import Path
 from typing import Any
 
+import yaml
 from ppo_time_to_drive import EVAL_KEYS, eval_held_out, kerb_cli, train_fields, write_result
 
 from kerb.apps.protocol import held_out_tracks
@@ -29,18 +32,37 @@ TARGET_TRAIN_S = 1800.0
 """Most training wall time per seed of the pixel issue's target [s]."""
 
 
+def finished_run(run_dir: Path) -> dict[str, Any]:
+    """The training summary of a run that finished before this script ran (``--keep``), from
+    its metrics log: steps, training wall time and steps/s (no time per phase); SystemExit
+    for a run that did not finish."""
+    steps = int(yaml.safe_load((run_dir / "config.yaml").read_text())["train"]["steps"])
+    last = json.loads((run_dir / "metrics.jsonl").read_text().strip().splitlines()[-1])
+    if last["step"] < steps:
+        raise SystemExit(f"{run_dir}: trained {last['step']} of {steps} steps; finish it first")
+    wall = float(last["wall_time_s"])
+    return {"wall_time_s": wall, "steps": last["step"], "steps_per_s": last["step"] / wall,
+            "phases_s": None}  # fmt: skip
+
+
 def one_seed(seed: int, root: Path, overrides: list[str]) -> dict[str, Any]:
     out = root / f"seed{seed}"
     args = ["train", "--algo", "dagger", "--env", ENV_ID, "--out", str(out), "--seed",
             str(seed), "--no-progress", "--json", *overrides]  # fmt: skip
-    with Timer() as wall:
-        summary = kerb_cli(*args)
+    reused = (out / "checkpoints" / "latest").is_file()
+    if reused:
+        summary, wall_s = finished_run(out), None
+    else:
+        with Timer() as wall:
+            summary = kerb_cli(*args)
+        wall_s = wall.wall_time_s
     evals = eval_held_out(out, (*EVAL_KEYS, "episode_ends"))
     drives = all(e["laps_mean"] >= 3 and e["off_track_rate"] == 0 for e in evals.values())
     return {
         "seed": seed,
         "command": " ".join(["kerb", *args[:5], "--out DIR", "--seed", str(seed), *overrides]),
-        **train_fields(summary, wall.wall_time_s),
+        **train_fields(summary, wall_s),
+        "reused": reused,
         "eval": evals,
         "drives_3_laps_both": drives,
         "meets_target": drives and summary["wall_time_s"] <= TARGET_TRAIN_S,
@@ -54,7 +76,9 @@ def main() -> None:
     parser.add_argument("--net", default="cnn")
     parser.add_argument("--wait-quiet", type=float, default=None, metavar="LOAD")
     parser.add_argument("--tag", default="", help="added to the result file's name")
-    parser.add_argument("--keep", type=Path, default=None, help="keep the run dirs (seedN) here")
+    parser.add_argument(
+        "--keep", type=Path, default=None, help="keep the run dirs here (a finished one is reused)"
+    )
     parser.add_argument("overrides", nargs="*", help="kerb train key=value overrides")
     args = parser.parse_args()
     quiet = wait_for_quiet(args.wait_quiet) if args.wait_quiet else None
