@@ -129,19 +129,10 @@ class TaskConfig:
             forced["new_track_every"] = (0, f"track={values.get('track')!r} is not redrawn")
         if values.get("track") != "random" and (values.get("tracks_at_once") or 1) > 1:
             forced["tracks_at_once"] = (1, f"track={values.get('track')!r} is one track")
-        width = values.get("track_width_m")
-        if values.get("track") != "random" and width is not None and tuple(width) != (12.0, 12.0):
-            forced["track_width_m"] = ((12.0, 12.0), f"track={values.get('track')!r} has its own")
-        size = values.get("track_size_m")
-        if (
-            values.get("track") != "random"
-            and size is not None
-            and tuple(size) != PROCEDURAL_SIZE_M
-        ):
-            forced["track_size_m"] = (
-                PROCEDURAL_SIZE_M,
-                f"track={values.get('track')!r} has its own",
-            )
+        for key, default in (("track_width_m", (12.0, 12.0)), ("track_size_m", PROCEDURAL_SIZE_M)):
+            given = values.get(key)
+            if values.get("track") != "random" and given is not None and tuple(given) != default:
+                forced[key] = (default, f"track={values.get('track')!r} has its own")
         return forced
 
     def __post_init__(self) -> None:
