@@ -16,13 +16,18 @@ Run: ``.venv/bin/python benchmarks/pixel_dagger.py [--seeds 5] [--net cnn] [--ke
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 from pathlib import Path
 from typing import Any
 
-import yaml
-from ppo_time_to_drive import EVAL_KEYS, eval_held_out, kerb_cli, train_fields, write_result
+from ppo_time_to_drive import (
+    EVAL_KEYS,
+    eval_held_out,
+    finished_run,
+    kerb_cli,
+    train_fields,
+    write_result,
+)
 
 from kerb.apps.protocol import held_out_tracks
 from kerb.apps.provenance import Timer, finish, provenance, wait_for_quiet
@@ -32,14 +37,10 @@ TARGET_TRAIN_S = 1800.0
 """Most training wall time per seed of the pixel issue's target [s]."""
 
 
-def finished_run(run_dir: Path) -> dict[str, Any]:
+def finished_summary(run_dir: Path) -> dict[str, Any]:
     """The training summary of a run that finished before this script ran (``--keep``), from
-    its metrics log: steps, training wall time and steps/s (no time per phase); SystemExit
-    for a run that did not finish."""
-    steps = int(yaml.safe_load((run_dir / "config.yaml").read_text())["train"]["steps"])
-    last = json.loads((run_dir / "metrics.jsonl").read_text().strip().splitlines()[-1])
-    if last["step"] < steps:
-        raise SystemExit(f"{run_dir}: trained {last['step']} of {steps} steps; finish it first")
+    its metrics log: steps, training wall time and steps/s (no time per phase)."""
+    last = finished_run(run_dir)
     wall = float(last["wall_time_s"])
     return {"wall_time_s": wall, "steps": last["step"], "steps_per_s": last["step"] / wall,
             "phases_s": None}  # fmt: skip
@@ -51,7 +52,7 @@ def one_seed(seed: int, root: Path, overrides: list[str]) -> dict[str, Any]:
             str(seed), "--no-progress", "--json", *overrides]  # fmt: skip
     reused = (out / "checkpoints" / "latest").is_file()
     if reused:
-        summary, wall_s = finished_run(out), None
+        summary, wall_s = finished_summary(out), None
     else:
         with Timer() as wall:
             summary = kerb_cli(*args)

@@ -26,6 +26,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import yaml
+
 from kerb.apps.protocol import held_out_tracks
 from kerb.apps.provenance import Timer, finish, provenance, wait_for_quiet
 from kerb.fileio import atomic_write_text
@@ -53,6 +55,16 @@ def eval_held_out(run_dir: Path, keys: Sequence[str]) -> dict[str, dict[str, Any
         ev = kerb_cli("eval", str(run_dir), "--track", track, "--json")
         evals[track] = {k: ev[k] for k in keys}
     return evals
+
+
+def finished_run(run_dir: Path) -> dict[str, Any]:
+    """The last line of the metrics log of a run that finished before the script ran (a
+    benchmark's ``--keep``); SystemExit for a run that did not reach its step budget."""
+    steps = int(yaml.safe_load((run_dir / "config.yaml").read_text())["train"]["steps"])
+    last = json.loads((run_dir / "metrics.jsonl").read_text().strip().splitlines()[-1])
+    if last["step"] < steps:
+        raise SystemExit(f"{run_dir}: trained {last['step']} of {steps} steps; finish it first")
+    return last
 
 
 def write_result(name: str, result: dict[str, Any]) -> Path:

@@ -21,13 +21,11 @@ Run: ``.venv/bin/python benchmarks/torcs_racer.py [--seeds 3] [--tracks g-track-
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 from pathlib import Path
 from typing import Any
 
-import yaml
-from ppo_time_to_drive import kerb_cli, write_result
+from ppo_time_to_drive import finished_run, kerb_cli, write_result
 from torcs_robot_laps import TRACKS, trial_record
 
 from kerb.apps.provenance import finish, provenance
@@ -73,11 +71,7 @@ def flying_lap(lap_times: list[float]) -> float | None:
 def training_wall_s(run_dir: Path) -> float:
     """The run's training wall time [s], as its metrics log recorded it (also for a run trained
     before this script, with ``--keep``); SystemExit for a run that did not finish."""
-    steps = int(yaml.safe_load((run_dir / "config.yaml").read_text())["train"]["steps"])
-    last = json.loads((run_dir / "metrics.jsonl").read_text().strip().splitlines()[-1])
-    if last["step"] < steps:
-        raise SystemExit(f"{run_dir}: trained {last['step']} of {steps} steps; finish it first")
-    return float(last["wall_time_s"])
+    return float(finished_run(run_dir)["wall_time_s"])
 
 
 def one_seed(seed: int, root: Path, tracks: list[str], port: int) -> dict[str, Any]:
