@@ -102,3 +102,30 @@ def test_dagger_labels_every_track_of_a_vector_env_with_its_own_profile() -> Non
         own = SpeedProfileDriver(task.world.track).act(task.world.sensors[task.ego])
         assert np.allclose(rows, expert_to_env_actions(own, pedal=True))
     assert np.all(actions[:, 1] > 0.0)  # at rest at the start: every car accelerates
+
+
+def test_a_pool_track_that_comes_back_keeps_its_plan(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A ``track_pool`` track is loaded once and shared: when a task draws it again, the
+    demonstrator reuses its profile instead of planning it again."""
+    import kerb
+    from kerb.agents import speed_profile
+    from kerb.agents.dagger import expert_source
+
+    venv = kerb.make_vec("kerb/Racing-v0", 4, track="random", tracks_at_once=2, pedal=True,
+                         track_pool=["oval"], track_pool_share=1.0)  # fmt: skip
+    venv.reset(seed=0)
+    plans: list[int] = []
+    real = speed_profile.map_driver
+
+    def counted(*args: object, **kwargs: object) -> object:
+        plans.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(speed_profile, "map_driver", counted)
+    label = expert_source("speedprofile", venv)
+    assert label().shape == (4, 2)
+    for task in venv.tasks:
+        task.new_track()
+    label()
+    assert venv.tasks[0].world.track is venv.tasks[1].world.track
+    assert len(plans) == 1

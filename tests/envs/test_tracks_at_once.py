@@ -110,3 +110,48 @@ def test_procedural_sizes_are_drawn_in_the_range_and_make_longer_straights() -> 
     assert all(big > 1.4 * small for small, big in lengths)
     with pytest.raises(ValueError, match="track_size_m"):
         kerb.make_vec("kerb/LaneKeeping-v0", 2, track_size_m=(500.0, 300.0), **KW)
+
+
+def test_a_track_pool_is_drawn_among_the_circuits_by_each_draws_seed() -> None:
+    """``track_pool``: a draw is a named track with probability ``track_pool_share``, else a
+    procedural circuit; the track seed alone decides, so a redraw of the same seed (a resume)
+    gives the same track."""
+    from kerb.sim.track import Track
+
+    pool = ("sweeper", "hairpins")
+    task = kerb.make_vec(
+        "kerb/LaneKeeping-v0", 1, track_pool=list(pool), track_pool_share=0.5, **KW
+    ).tasks[0]
+    named = 0
+    for seed in range(200):
+        choice = task.pool_track(seed)
+        task.use_procedural_track(seed)
+        if choice is None:
+            assert task.track.segments == procedural_track(seed).segments
+        else:
+            assert choice in pool
+            assert task.track is Track.load(choice)
+            named += 1
+        assert task.pool_track(seed) == choice
+    assert 70 <= named <= 130  # binomial(200, 0.5): mean 100, sd 7
+    assert task.config.track_pool == pool
+    every = kerb.make_vec("kerb/LaneKeeping-v0", 1, track_pool=["esses"], track_pool_share=1.0,
+                          **KW).tasks[0]  # fmt: skip
+    every.use_procedural_track(5)
+    assert every.track is Track.load("esses")
+
+
+def test_a_track_pool_is_checked_and_dropped_on_a_fixed_track() -> None:
+    with pytest.raises(ValueError, match="track_pool: .*no-such-track"):
+        kerb.make_vec("kerb/LaneKeeping-v0", 1, track_pool=["no-such-track"], **KW)
+    with pytest.raises(ValueError, match="track_pool_share"):
+        kerb.make_vec("kerb/LaneKeeping-v0", 1, track_pool=["oval"], track_pool_share=0.0, **KW)
+    with pytest.raises(ValueError, match="named tracks"):
+        kerb.make_vec("kerb/LaneKeeping-v0", 1, track_pool=["random:3"], **KW)
+    with pytest.raises(ValueError, match="track_pool needs track='random'"):
+        kerb.make_vec("kerb/LaneKeeping-v0", 1, track="test", track_pool=["oval"])
+    from kerb.envs.core import TRAIN_ONLY_OPTIONS, TaskConfig
+
+    assert {"track_pool", "track_pool_share"} <= TRAIN_ONLY_OPTIONS
+    forced = TaskConfig.implied({"track": "test", "track_pool": ["oval"]})
+    assert forced["track_pool"][0] == ()

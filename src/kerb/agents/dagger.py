@@ -18,9 +18,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections import OrderedDict
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -49,6 +50,8 @@ the grip limit, for racing), its sibling on a racing line (``racingline``:
 (:class:`kerb.agents.traffic_expert.TrafficExpert`: privileged simulator state) and the traffic
 driver kept in its lane (``follower``: it follows, never passes) and on the centre
 line (``convoy``, for cars in single file); see :meth:`TrafficExpertConfig.named`."""
+PLANNED_TRACKS = 32
+"""How many tracks' map-driver plans a DAgger run keeps for tracks that come back."""
 SCHEDULES = ("linear", "exponential", "expert")
 
 
@@ -250,15 +253,28 @@ def _speed_profile_source(
     limit = task_config.speed_limit_kmh
     pedal = bool(task_config.pedal)
     drivers: list = [None] * len(venv.tasks)
+    # The drivers (stateless) of the last PLANNED_TRACKS tracks by identity: a track_pool
+    # track, loaded once and shared, comes back, and its plan (seconds of work for a long
+    # circuit's racing line) is reused.
+    planned: OrderedDict[int, Any] = OrderedDict()
+
+    def driver_on(task: Any) -> Any:
+        track = task.world.track
+        driver = planned.get(id(track))
+        if driver is None or driver.track is not track:
+            driver = map_driver(name, track, task.car_params, limit or None, **(line or {}))
+            planned[id(track)] = driver
+            while len(planned) > PLANNED_TRACKS:
+                planned.popitem(last=False)
+        planned.move_to_end(id(track))
+        return driver
 
     def actions() -> np.ndarray:
         rows = []
         for k, task in enumerate(venv.tasks):
             driver = drivers[k]
             if driver is None or driver.track is not task.world.track:
-                driver = drivers[k] = map_driver(
-                    name, task.world.track, task.car_params, limit or None, **(line or {})
-                )
+                driver = drivers[k] = driver_on(task)
             rows.append(driver.act(task.world.sensors[task.ego]))
         return expert_to_env_actions(np.concatenate(rows), pedal=pedal)
 

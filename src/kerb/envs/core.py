@@ -110,6 +110,13 @@ class TaskConfig:
     corners lie from its centre) is drawn uniformly in this range, from the track's own seed
     [m]. Larger circuits have longer straights: at 250-450 m (the generator's own draw)
     they are 120-280 m long, while g-track-1 has two of 350-410 m."""
+    track_pool: tuple[str, ...] = ()
+    """With ``track="random"``: named tracks (built-in layouts, TORCS track names or XML paths)
+    drawn among the procedural circuits: each draw is one of them, chosen uniformly, with
+    probability ``track_pool_share``, else a procedural circuit, both decided by the draw's
+    own track seed (so a seed always gives the same track)."""
+    track_pool_share: float = 0.5
+    """With ``track_pool``: the probability that a draw is a pool track, in (0, 1]."""
     render_view: str = "chase"
     """``render()`` frames: ``"chase"`` (a camera following the ego car) or ``"scene"`` (the
     whole track from above with every car and the ego's trail)."""
@@ -129,6 +136,8 @@ class TaskConfig:
             forced["new_track_every"] = (0, f"track={values.get('track')!r} is not redrawn")
         if values.get("track") != "random" and (values.get("tracks_at_once") or 1) > 1:
             forced["tracks_at_once"] = (1, f"track={values.get('track')!r} is one track")
+        if values.get("track") != "random" and values.get("track_pool"):
+            forced["track_pool"] = ((), f"track={values.get('track')!r} is one track")
         for key, default in (("track_width_m", (12.0, 12.0)), ("track_size_m", PROCEDURAL_SIZE_M)):
             given = values.get(key)
             if values.get("track") != "random" and given is not None and tuple(given) != default:
@@ -166,6 +175,7 @@ class TaskConfig:
         if not (math.isfinite(low) and math.isfinite(high) and 100.0 <= low <= high <= 2000.0):
             raise ValueError(f"track_size_m must be [low, high] with 100 <= low <= high <= 2000, "
                              f"got {self.track_size_m}")  # fmt: skip
+        self._check_track_pool()
         if self.no_progress_steps < 1:
             raise ValueError(f"no_progress_steps must be >= 1, got {self.no_progress_steps}")
         if not self.min_progress_m >= 0:
@@ -202,6 +212,27 @@ class TaskConfig:
         if not isinstance(self.car, str) or not self.car:
             raise ValueError(f"car must be 'kerb', a TORCS car name or a path, got {self.car!r}")
 
+    def _check_track_pool(self) -> None:
+        """ValueError unless ``track_pool`` names loadable tracks (and needs procedural draws)
+        and ``track_pool_share`` is in (0, 1]."""
+        if not self.track_pool:
+            return
+        if self.track != "random":
+            raise ValueError("track_pool needs track='random' (it is drawn among the circuits)")
+        if isinstance(self.track_pool, str) or not all(
+            isinstance(n, str) and n for n in self.track_pool
+        ):
+            raise ValueError(f"track_pool must be a list of track names, got {self.track_pool!r}")
+        if not 0.0 < float(self.track_pool_share) <= 1.0:
+            raise ValueError(f"track_pool_share must be in (0, 1], got {self.track_pool_share}")
+        for name in self.track_pool:
+            if name == "random" or name.startswith("random:"):
+                raise ValueError(f"track_pool holds named tracks, got {name!r}")
+            try:
+                Track.load(name)
+            except ValueError as err:
+                raise ValueError(f"track_pool: {err}") from None
+
     @classmethod
     def from_kwargs(cls, **kwargs: Any) -> TaskConfig:
         """A config from env keywords, with clear errors for unknown or malformed ones."""
@@ -221,6 +252,9 @@ class TaskConfig:
             kwargs.get("obs_keys"), str
         ):
             kwargs["obs_keys"] = tuple(kwargs["obs_keys"])
+        pool = kwargs.get("track_pool")
+        if isinstance(pool, Sequence) and not isinstance(pool, str):
+            kwargs["track_pool"] = tuple(str(name) for name in pool)
         if kwargs.get("track_angles_deg") is not None:
             kwargs["track_angles_deg"] = tuple(float(a) for a in kwargs["track_angles_deg"])
         return cls(**kwargs)
@@ -240,7 +274,15 @@ class StepResult:
 
 
 TRAIN_ONLY_OPTIONS = frozenset(
-    {"new_track_every", "tracks_at_once", "track_width_m", "track_size_m", "initial_speed_kmh"}
+    {
+        "new_track_every",
+        "tracks_at_once",
+        "track_width_m",
+        "track_size_m",
+        "track_pool",
+        "track_pool_share",
+        "initial_speed_kmh",
+    }
 )
 """Options that shape training only: an evaluation on a fixed track drops them (a held-out
 track is never redrawn, has its own width and size, and every judged episode starts at
@@ -249,6 +291,8 @@ WIDTH_STREAM = 7
 """Second key of the generator that draws a procedural track's width from its seed."""
 SIZE_STREAM = 8
 """Second key of the generator that draws a procedural track's size from its seed."""
+POOL_STREAM = 9
+"""Second key of the generator that decides whether a draw is a pool track, and which."""
 
 GRID_GAP = 16.0
 """Distance along s between grid rows of a group with several learnt cars [m]."""
@@ -347,6 +391,9 @@ class DrivingTask:
     def _load_track(self, seed: int | None) -> Track:
         if self.config.track == "random":
             self.track_seed = int(self.rng.integers(2**31)) if seed is None else int(seed)
+            named = self.pool_track(self.track_seed)
+            if named is not None:
+                return Track.load(named)
             return Track.procedural(
                 self.track_seed,
                 width=self.procedural_width(self.track_seed),
@@ -354,6 +401,17 @@ class DrivingTask:
             )
         self.track_seed = -1
         return Track.load(self.config.track)
+
+    def pool_track(self, track_seed: int) -> str | None:
+        """The ``track_pool`` track the draw of ``track_seed`` gives, None for a procedural
+        circuit (always None without a pool)."""
+        pool = self.config.track_pool
+        if not pool:
+            return None
+        draw = np.random.default_rng([track_seed, POOL_STREAM])
+        if draw.random() >= float(self.config.track_pool_share):
+            return None
+        return pool[int(draw.integers(len(pool)))]
 
     def procedural_width(self, track_seed: int) -> float:
         """The width of the procedural track of ``track_seed`` (``track_width_m``) [m]."""
