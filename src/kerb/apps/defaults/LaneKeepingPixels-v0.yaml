@@ -76,8 +76,8 @@ algos:
       speed_bar: true
     # net=soft_attention reads the speed bar (the bottom 6 rows) whole at every step, carried
     # in its attended context whatever the weights (attention_dashboard; net=cnn sees the
-    # whole image anyway and ignores it): seeds 0, 1 and 3 lap both held-out tracks with it,
-    # seeds 1 and 3 had left the road without it (pixel_dagger_soft_attention_dashboard6_*).
+    # whole image anyway and ignores it): 5 of 5 seeds lap both held-out tracks with it, 2 of
+    # 5 without (pixel_dagger_soft_attention_dashboard6_seeds0-4.json, ..._seeds0-4.json).
     agent:
       net: cnn
       warm_start: true
