@@ -63,6 +63,22 @@ def test_render_attention_draws_the_sensor_group_weights(capsys, runs, tmp_path)
         assert img.size[0] > 256
 
 
+def test_render_window_keeps_the_frames_of_that_part_of_the_drive(capsys, runs, tmp_path):
+    """Frames every 4 decisions of 0.02 s: a window of 0-0.2 s keeps those at 0, 0.08 and
+    0.16 s; a window after the episode's end is a clear error, and no GIF is written."""
+    gif = tmp_path / "window.gif"
+    code, _, err = run(capsys, "render", runs["darqn"], "--attention", "--out", gif,
+                       "--track", "oval", "--window", "0", "0.2")  # fmt: skip
+    assert code == 0, err
+    with Image.open(gif) as img:
+        assert img.n_frames == 3
+    late = tmp_path / "late.gif"
+    code, _, err = run(capsys, "render", runs["dqn"], "--out", late, "--track", "oval",
+                       "--window", "100000", "100001")  # fmt: skip
+    assert code == 2 and "before the window 100000-100001 s" in err
+    assert not late.exists()
+
+
 def test_render_attention_of_a_run_without_attention_is_a_clear_error(capsys, runs, tmp_path):
     code, _, err = run(capsys, "render", runs["dqn"], "--attention", "--out",
                        tmp_path / "a.gif")  # fmt: skip

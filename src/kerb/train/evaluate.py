@@ -404,14 +404,19 @@ def render_episode(
     frame_every: int = 4,
     fps: float = 12.0,
     attention: bool = False,
+    window_s: tuple[float, float] | None = None,
 ) -> dict[str, Any]:
     """Drive one deterministic episode of a run's checkpoint and write it as a GIF (the env's
     ``rgb_array`` frames, every ``frame_every``-th step); the episode record plus ``out``.
     ``attention``: each frame also shows the egocentric image with what the agent attended to
-    (:mod:`kerb.viz.attention`; ValueError for a run without attention)."""
+    (:mod:`kerb.viz.attention`; ConfigError for a run without attention). ``window_s`` (start,
+    end) [s of simulated time]: the GIF keeps only the frames of that part of the drive (the
+    whole episode is still driven and summarised)."""
     from kerb.sim.render import write_gif
     from kerb.viz.attention import attention_frame, attention_layout
 
+    if window_s is not None and not 0.0 <= float(window_s[0]) < float(window_s[1]):
+        raise ConfigError(f"window_s must be (start, end) with 0 <= start < end, got {window_s}")
     agent, cfg, step = _load(run_dir, checkpoint)
     layout = attention_layout(agent) if attention else None
     overlays: list[np.ndarray] = []
@@ -439,6 +444,15 @@ def render_episode(
         else:
             record, _ = run_episode(agent, env, seed, after_act=draw_attention)
             frames = overlays
+        if window_s is not None:
+            period = frame_every * env.unwrapped.task.world.config.dt_s
+            start, end = (float(v) for v in window_s)
+            frames = [f for k, f in enumerate(frames) if start <= k * period <= end]
+            if not frames:
+                raise ConfigError(
+                    f"the episode ended at {record['steps'] * period / frame_every:.1f} s, "
+                    f"before the window {start:g}-{end:g} s"
+                )
         if not frames:
             frames = [env.unwrapped.render()]
     finally:

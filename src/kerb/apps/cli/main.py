@@ -440,6 +440,7 @@ def cmd_render(args: argparse.Namespace) -> int:
         seed=args.seed,
         max_laps=args.max_laps,
         attention=args.attention,
+        window_s=None if args.window is None else tuple(args.window),
     )
     if args.json:
         print_json(result)
@@ -645,6 +646,14 @@ def build_parser() -> argparse.ArgumentParser:
     rnd.add_argument("--max-laps", type=_positive_int, default=1)
     rnd.add_argument(
         "--attention", action="store_true", help="show the soft attention or glimpse locations"
+    )
+    rnd.add_argument(
+        "--window",
+        type=float,
+        nargs=2,
+        metavar=("START", "END"),
+        default=None,
+        help="keep only this part of the drive in the GIF [s of simulated time]",
     )
     rnd.add_argument("--seed", type=int, default=0)
     rnd.add_argument("--json", action="store_true")
