@@ -81,6 +81,29 @@ def test_only_reinforce_trains_where_the_glimpses_look() -> None:
         assert float(net.core.what.weight.grad.abs().sum()) > 0
 
 
+def test_a_backprop_glimpse_student_is_refit_by_the_imitation_loss_alone() -> None:
+    """``glimpse_learn=backprop``: the refit adds no REINFORCE (the baseline gets no gradient)
+    and the imitation loss moves where the glimpses look."""
+    spec = NetSpec("glimpse", hidden=(16,), rnn_hidden=16, glimpse_patch=4, glimpse_scales=2,
+                   glimpse_learn="backprop")  # fmt: skip
+    net = build_actor(spec, (16, 16, 3), *ONE)
+    assert net.core.backprop_location
+    net.core.generator = torch.Generator().manual_seed(0)
+    rng = np.random.default_rng(0)
+    obs = torch.as_tensor(rng.integers(0, 255, (6, 3, 16, 16, 3)).astype(np.uint8))
+    labels = torch.as_tensor(rng.uniform(-1, 1, (6, 3, 1)).astype(np.float32))
+    starts = torch.zeros(6, 3, dtype=torch.bool)
+    loss, _ = _windows_loss(net, obs, labels, starts, SequenceFit(seq_len=6, burn_in=0),
+                            glimpse=False)  # fmt: skip
+    loss.backward()
+    assert float(net.core.location.weight.grad.abs().sum()) > 0
+    assert net.core.baseline.weight.grad is None
+    cfg = DAggerConfig(net="glimpse", glimpse_learn="backprop")
+    assert cfg.spec.glimpse_learn == "backprop"
+    with pytest.raises(ConfigError, match="glimpse_learn"):
+        DAggerConfig(net="glimpse", glimpse_learn="gradient")
+
+
 def make_recurrent(seed: int = 0) -> tuple[DAggerAgent, Steer1D]:
     cfg = DAggerConfig(net="lstm", seed=seed, rounds=3, round_steps=320, rnn_hidden=8,
                        regression=BCConfig(hidden=(8,), epochs=3, patience=3),

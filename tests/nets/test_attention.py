@@ -294,6 +294,36 @@ def test_glimpse_core_main_loss_skips_the_location_network_and_baseline() -> Non
         assert param.grad is None or not bool(param.grad.any())
 
 
+def test_a_backprop_location_takes_the_main_loss_through_the_bilinear_retina() -> None:
+    """``backprop_location``: the main loss reaches the location network, and its gradient is
+    the loss's true derivative through the bilinear sampling (central differences in float64,
+    deterministic locations: the loss is piecewise smooth in them)."""
+    torch.manual_seed(12)
+    core = _core(backprop_location=True).double().set_stochastic(False)
+    images = _images(4, 2).double() / 255.0
+
+    def loss() -> torch.Tensor:
+        y, _, _ = core(images, core.initial_state(2).double(), _starts(4, 2))
+        return (y**2).sum()
+
+    loss().backward()
+    grad = core.location.bias.grad.clone()
+    assert float(grad.abs().sum()) > 0 and core.baseline.weight.grad is None
+    eps = 1e-6
+    for i in range(2):
+        with torch.no_grad():
+            core.location.bias[i] += eps
+            up = float(loss())
+            core.location.bias[i] -= 2 * eps
+            down = float(loss())
+            core.location.bias[i] += eps
+        assert abs((up - down) / (2 * eps) - float(grad[i])) < 1e-5 * max(1.0, abs(float(grad[i])))
+    stochastic = _core(backprop_location=True).set_stochastic(True)
+    y, _, _ = stochastic(_images(4, 2), None, _starts(4, 2))
+    y.sum().backward()
+    assert float(stochastic.location.weight.grad.abs().sum()) > 0
+
+
 def test_glimpse_core_never_sees_pixels_outside_its_patches() -> None:
     torch.manual_seed(11)
     core = _core(image_shape=(64, 64, 3), patch=8, scales=3).set_stochastic(False)

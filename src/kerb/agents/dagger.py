@@ -116,6 +116,11 @@ class DAggerConfig:
     glimpse_dashboard: int = 0
     """Bottom rows of the image the glimpse core reads whole at every step (``net=glimpse``;
     6 reads the pixel env's speed bar, which a glimpse up the road would otherwise miss)."""
+    glimpse_learn: str = "reinforce"
+    """How the glimpse location network learns (``net=glimpse``): ``reinforce`` (REINFORCE on
+    the negative imitation error of the following steps, against a baseline: RAM's signal) or
+    ``backprop`` (the imitation loss's gradient through the retina's bilinear sampling, as a
+    spatial transformer; no REINFORCE then)."""
     attention_coords: bool = True
     """``net=soft_attention`` on images: the attended context carries the (x, y) of where the
     attention looked (two coordinate channels on the feature map)."""
@@ -179,6 +184,7 @@ class DAggerConfig:
                        glimpse_loc_std=self.glimpse_loc_std,
                        glimpse_start=self.glimpse_start,
                        glimpse_dashboard=self.glimpse_dashboard,
+                       glimpse_learn=self.glimpse_learn,
                        attention_coords=self.attention_coords,
                        attention_dashboard=self.attention_dashboard)  # fmt: skip
 

@@ -8,13 +8,15 @@ start inside it resets the state there, as in driving); its first ``burn_in`` st
 state up and count in the loss only once an episode started inside the window (the state is
 then the one the policy has when it drives). The loss is the mean squared error of the actions.
 
-A glimpse network's location policy cannot be reached by that loss (the patches are read at a
-sampled location, which has no gradient), so it learns by REINFORCE, as RAM does, with the
+A glimpse network's location policy is not reached by that loss by default (the patches are
+read at a sampled location, detached), so it learns by REINFORCE, as RAM does, with the
 imitation error as its negative reward: the location chosen at step t is credited with the
 discounted negative errors from step t + 1 on, against the network's learnt baseline
 (:func:`~kerb.agents.losses.glimpse_reinforce_loss`). The reward is dense and needs no critic:
 a glimpse that shows the road edge lowers the next steps' error at once. Training samples the
-locations (``loc_std``); validation and driving follow the mean.
+locations (``loc_std``); validation and driving follow the mean. With ``glimpse_learn=backprop``
+the location keeps its gradient through the retina's bilinear sampling, and the imitation loss
+trains the location network directly (no REINFORCE).
 """
 
 from __future__ import annotations
@@ -135,6 +137,7 @@ def train_sequence_regression(
     model = copy.deepcopy(model).to(dev)
     core = getattr(model, "core", None)
     glimpse = hasattr(core, "set_stochastic")
+    reinforce = glimpse and not getattr(core, "backprop_location", False)
     if glimpse:
         core.generator = torch.Generator().manual_seed(int(config.seed))
     obs_t, act_t = torch.as_tensor(obs_a, device=dev), torch.as_tensor(act_a, device=dev)
@@ -159,7 +162,7 @@ def train_sequence_regression(
         total = 0.0
         for i in range(0, len(train_w), per_batch):
             loss, mse = _windows_loss(model, *batch(train_w[order[i : i + per_batch]]), fit,
-                                      glimpse)  # fmt: skip
+                                      reinforce)  # fmt: skip
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

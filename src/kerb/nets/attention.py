@@ -215,6 +215,12 @@ class GlimpseCore(nn.Module):
     ``l_t = mu_t``); the baseline is ``b_t = W_b h_t``. The location network and baseline read
     h_t detached: only the REINFORCE loss trains them, and the main loss never reaches them.
 
+    ``backprop_location``: the location network learns from the main loss instead, through the
+    retina's bilinear sampling (as a spatial transformer does): l_{t-1} and mu_t keep their
+    gradients (the sample is mu_t plus noise, reparameterised), so the loss of every later step
+    reaches the location network through the patches it chose; ``log_prob`` is then that of
+    the detached sample and not meant for REINFORCE.
+
     ``start`` (x, y) is where the first glimpse of an episode looks (the centre by default; on an
     ego view, the ego car's surroundings); the location network's bias starts there too, so an
     untrained core keeps looking there.
@@ -243,6 +249,7 @@ class GlimpseCore(nn.Module):
         generator: torch.Generator | None = None,
         start: Sequence[float] = (0.0, 0.0),
         dashboard: int = 0,
+        backprop_location: bool = False,
     ) -> None:
         super().__init__()
         if len(image_shape) != 3 or min(image_shape) < 1:
@@ -262,6 +269,7 @@ class GlimpseCore(nn.Module):
         self.loc_std = float(loc_std)
         self.generator = generator
         self.stochastic = True
+        self.backprop_location = bool(backprop_location)
         channels = self.image_shape[2]
         height, width = self.image_shape[:2]
         points, self._retina_per_cell = retina_offsets(
@@ -328,7 +336,8 @@ class GlimpseCore(nn.Module):
                 f"got {tuple(x.shape)}"
             )
         scale = 1.0 / 255.0 if x.dtype == torch.uint8 else 1.0
-        return x.permute(0, 1, 4, 2, 3).float(), scale
+        images = x.permute(0, 1, 4, 2, 3)
+        return (images if images.is_floating_point() else images.float()), scale
 
     def forward(
         self,
@@ -357,7 +366,9 @@ class GlimpseCore(nn.Module):
         for t in range(steps):
             state = reset_where(state, None if starts is None else starts[t])
             h, c, offset = state.split([self.hidden, self.hidden, 2], dim=-1)
-            loc = offset.detach() + self.start if self._offset else offset.detach()
+            if not self.backprop_location:
+                offset = offset.detach()
+            loc = offset + self.start if self._offset else offset
             patches = glimpse(images[t], loc, self.patch, self.scales, self._retina) * scale
             what = self.what(torch.relu(self.conv(patches)).flatten(1))
             g = what + self.where(loc)
@@ -366,15 +377,18 @@ class GlimpseCore(nn.Module):
                 g = g + self.dashboard(panel)
             g = torch.relu(g)
             h, c = self.cell(g, (h, c))
-            mu = torch.tanh(self.location(h.detach()))
+            mu = torch.tanh(self.location(h if self.backprop_location else h.detach()))
+            mean = mu if self.backprop_location else mu.detach()
             if locations is not None:
                 sample = next_loc = locations[t].detach().to(mu.dtype)
             elif self.stochastic:
-                sample = mu.detach() + self.loc_std * self._noise(mu)
+                sample = mean + self.loc_std * self._noise(mu)
                 next_loc = sample.clamp(-1.0, 1.0)
             else:
-                sample = next_loc = mu.detach()
-            log_prob = torch.distributions.Normal(mu, self.loc_std).log_prob(sample).sum(-1)
+                sample = next_loc = mean
+            log_prob = (
+                torch.distributions.Normal(mu, self.loc_std).log_prob(sample.detach()).sum(-1)
+            )
             stored = next_loc - self.start if self._offset else next_loc
             state = torch.cat([h, c, stored], dim=-1)
             outputs.append(h)

@@ -59,6 +59,10 @@ DASHBOARD_CHANNELS = 16
 """Channels of the dashboard embedding a ``soft_attention`` map carries at every position."""
 
 
+GLIMPSE_LEARNING: tuple[str, ...] = ("reinforce", "backprop")
+"""How a glimpse location network can learn (``NetSpec.glimpse_learn``)."""
+
+
 @dataclass(frozen=True)
 class NetSpec:
     """What a composition needs besides the observation shape."""
@@ -86,6 +90,10 @@ class NetSpec:
     glimpse_dashboard: int = 0
     """Bottom rows of the image a glimpse core reads whole at every step (0: none; 6: the
     speed bar of kerb/LaneKeepingPixels-v0)."""
+    glimpse_learn: str = "reinforce"
+    """How the glimpse location network learns: ``reinforce`` (RAM's REINFORCE, which the
+    agent's loss adds) or ``backprop`` (the main loss's gradient through the retina's bilinear
+    sampling, as a spatial transformer; DAgger's refit)."""
     attention_coords: bool = True
     """``soft_attention`` on images: give every feature vector of the map its (x, y) position
     in [-1, 1] as two more channels, so the attended context says where it looked (the
@@ -113,6 +121,11 @@ class NetSpec:
         if self.attention_dashboard < 0:
             raise ConfigError(
                 f"attention_dashboard must be >= 0 rows, got {self.attention_dashboard}"
+            )
+        if self.glimpse_learn not in GLIMPSE_LEARNING:
+            raise ConfigError(
+                f"glimpse_learn must be one of {', '.join(GLIMPSE_LEARNING)}, "
+                f"got {self.glimpse_learn!r}"
             )
 
     @property
@@ -275,6 +288,7 @@ def build_recurrent(spec: NetSpec, obs_shape: Sequence[int]) -> tuple[nn.Module,
             loc_std=spec.glimpse_loc_std,
             start=spec.glimpse_start,
             dashboard=spec.glimpse_dashboard,
+            backprop_location=spec.glimpse_learn == "backprop",
         )
         return nn.Identity(), core
     raise ValueError(f"net={spec.name} is feed-forward; use build_encoder")
