@@ -85,3 +85,12 @@ algos:
       round_steps: 20000
       regression: {epochs: 4, patience: 2}
       attention_dashboard: 6
+      # net=glimpse (net=cnn and soft_attention ignore these): the first glimpse at the image's
+      # centre, 4 scales of 8x8 (8 to 64 px), the speed bar read whole, and the location
+      # network trained by the imitation loss through the retina (glimpse_learn: backprop;
+      # REINFORCE's left the road): 2 of 5 seeds lap both held-out tracks, 3 of 5 g-track-1
+      # (pixel_dagger_glimpse_centre_dashboard6_scales4_backprop_seeds0-4.json)
+      glimpse_start: [0.0, 0.0]
+      glimpse_scales: 4
+      glimpse_dashboard: 6
+      glimpse_learn: backprop
