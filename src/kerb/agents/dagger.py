@@ -51,7 +51,8 @@ the grip limit, for racing), its sibling on a racing line (``racingline``:
 driver kept in its lane (``follower``: it follows, never passes) and on the centre
 line (``convoy``, for cars in single file); see :meth:`TrafficExpertConfig.named`."""
 PLANNED_TRACKS = 32
-"""How many tracks' map-driver plans a DAgger run keeps for tracks that come back."""
+"""How many plans of tracks no longer driven a DAgger map driver keeps, for ones that come
+back."""
 SCHEDULES = ("linear", "exponential", "expert")
 
 
@@ -258,11 +259,11 @@ def _speed_profile_source(
     task_config = venv.task.config
     limit = task_config.speed_limit_kmh
     pedal = bool(task_config.pedal)
-    drivers: list = [None] * len(venv.tasks)
-    # The drivers (stateless) of the last PLANNED_TRACKS tracks by identity: a track_pool
-    # track, loaded once and shared, comes back, and its plan (seconds of work for a long
-    # circuit's racing line) is reused.
+    # The drivers (stateless) of the tracks driven now and of the last PLANNED_TRACKS before
+    # them, by identity: a track_pool track, loaded once and shared, comes back, and its plan
+    # (seconds of work for a long circuit's racing line) is reused.
     planned: OrderedDict[int, Any] = OrderedDict()
+    keep = PLANNED_TRACKS + len(venv.tasks)
 
     def driver_on(task: Any) -> Any:
         track = task.world.track
@@ -270,18 +271,13 @@ def _speed_profile_source(
         if driver is None or driver.track is not track:
             driver = map_driver(name, track, task.car_params, limit or None, **(line or {}))
             planned[id(track)] = driver
-            while len(planned) > PLANNED_TRACKS:
+            while len(planned) > keep:
                 planned.popitem(last=False)
         planned.move_to_end(id(track))
         return driver
 
     def actions() -> np.ndarray:
-        rows = []
-        for k, task in enumerate(venv.tasks):
-            driver = drivers[k]
-            if driver is None or driver.track is not task.world.track:
-                driver = drivers[k] = driver_on(task)
-            rows.append(driver.act(task.world.sensors[task.ego]))
+        rows = [driver_on(task).act(task.world.sensors[task.ego]) for task in venv.tasks]
         return expert_to_env_actions(np.concatenate(rows), pedal=pedal)
 
     return actions
