@@ -219,3 +219,44 @@ def test_keep_best_saves_the_best_evaluation(tmp_path) -> None:
     assert ckpt.step == best["step"]
     again = evaluate(run, "kerb/LaneKeeping-v0", "oval", 1, seed=0, max_laps=1, checkpoint="best")
     assert again["mean_return"] == pytest.approx(best["eval/mean_return"])
+
+
+def test_a_ppo_population_is_evaluated_member_by_member_and_keeps_the_best(tmp_path) -> None:
+    """Each evaluation scores every member; the logged evaluation is the best member's, which
+    becomes the policy that ``kerb eval`` of the best checkpoint drives."""
+    from kerb.train.config import make_train_config
+    from kerb.train.evaluate import evaluate
+    from kerb.train.loop import train
+
+    cfg = make_train_config(
+        "ppo",
+        "kerb/LaneKeeping-v0",
+        {
+            "steps": 1536,
+            "seed": 0,
+            "num_envs": 4,
+            "eval_every": 512,
+            "keep_best": True,
+            "eval_track": "oval",
+            "eval_max_laps": 1,
+            "checkpoint_every_s": 0,
+        },  # fmt: skip
+        {"track": "oval"},
+    )
+    run = tmp_path / "run"
+    train(cfg, {"population": "2", "hidden": "16,16", "n_steps": "32"}, run, progress=False)
+    evals = [r for r in read_metrics(run) if "eval/mean_return" in r]
+    assert [r["step"] for r in evals] == [512, 1024, 1536]
+    # Before any copy the two members are two learners: they drive differently.
+    first = evals[0]
+    assert first["eval/member0/mean_speed_kmh"] != first["eval/member1/mean_speed_kmh"]
+    for r in evals:
+        best = int(r["eval/best_member"])
+        assert {f"eval/member{k}/off_track_rate" for k in range(2)} <= set(r)
+        assert r["eval/laps_mean"] == r[f"eval/member{best}/laps_mean"]
+        assert r["eval/mean_speed_kmh"] == r[f"eval/member{best}/mean_speed_kmh"]
+    ckpt = load_checkpoint(run, "best", with_buffer=False)
+    chosen = next(r for r in evals if r["step"] == ckpt.step)
+    assert int(ckpt.agent_state["population.current"][0]) == int(chosen["eval/best_member"])
+    again = evaluate(run, "kerb/LaneKeeping-v0", "oval", 1, seed=0, max_laps=1, checkpoint="best")
+    assert again["mean_return"] == pytest.approx(chosen["eval/mean_return"])

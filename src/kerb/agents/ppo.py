@@ -135,6 +135,9 @@ class PPOConfig:
     """Initial log std of the Gaussian policy, in half-range units."""
     initial_action: tuple[float, ...] = ()
     """Action (env units) the untrained policy's mean gives; empty: the centre of the box."""
+    population: int = 1
+    """K learners over K equal blocks of the cars; at each evaluation the best becomes the
+    policy and the others copy it (:mod:`kerb.agents.ppo_population`). 1: one learner."""
 
     def __post_init__(self) -> None:
         common.check_device(self.device)
@@ -151,7 +154,7 @@ class PPOConfig:
             raise ConfigError(
                 f"actions must be one of {', '.join(ACTION_MODES)}, got {self.actions!r}"
             )
-        for name in ("n_steps", "minibatches", "epochs"):
+        for name in ("n_steps", "minibatches", "epochs", "population"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         for name in ("lr", "clip", "max_grad_norm", "obs_clip", "reward_clip"):
@@ -284,6 +287,11 @@ class PPOAgent:
             raise ConfigError(
                 f"actions={cfg.actions} needs {other}: build the agent with "
                 "kerb.agents.registry (--algo ppo picks it)"
+            )
+        if cfg.population != 1:
+            raise ConfigError(
+                f"population={cfg.population} needs PPOPopulation: build the agent with "
+                "kerb.agents.ppo.ppo_agent (--algo ppo picks it)"
             )
         if not isinstance(obs_space, gym.spaces.Box):
             raise ConfigError(f"ppo needs a Box observation space, got {obs_space}")
@@ -652,7 +660,12 @@ class PPOTiledAgent(PPOAgent):
 def ppo_agent(
     obs_space: gym.Space, action_space: gym.Space, config: PPOConfig, num_envs: int = 1
 ) -> Any:
-    """The PPO agent of ``config.actions``: :class:`PPOTiledAgent` for tiles, else
-    :class:`PPOAgent`."""
+    """The PPO agent of ``config``: a population of learners for ``population`` >= 2
+    (:class:`kerb.agents.ppo_population.PPOPopulation`), else :class:`PPOTiledAgent` for tiles
+    and :class:`PPOAgent` otherwise."""
+    if config.population >= 2:
+        from kerb.agents.ppo_population import PPOPopulation  # it builds on this module
+
+        return PPOPopulation(obs_space, action_space, config, num_envs)
     cls = PPOTiledAgent if config.actions == "tiles" else PPOAgent
     return cls(obs_space, action_space, config, num_envs)

@@ -60,6 +60,9 @@ from kerb.train.evaluate_cars import is_many_car
 from kerb.train.logger import Logger
 from kerb.train.write_errors import concerns, dir_identity, run_dir_gone, write_failure
 
+MEMBER_KEYS = ("laps_mean", "off_track_rate", "mean_speed_kmh")
+"""Evaluation metrics logged per member of a population (``eval/member<k>/...``)."""
+
 LOCK_FILE = ".lock"
 RECENT_EPISODES = 100
 _CHECK_EVERY = 32
@@ -317,6 +320,12 @@ class _Trainer:
         self.agent: Agent = build_agent(cfg, run.agent, obs_space, action_space, cfg.num_envs)
         if init_agent is not None:
             init_agent(self.agent)
+        if getattr(self.agent, "population", 1) > 1 and not cfg.eval_every and not resumed:
+            print(
+                "kerb train: a population without evaluations (eval_every=0) never chooses: "
+                "member 0 stays the policy and no member copies another",
+                file=sys.stderr,
+            )
         self.eval_agent: Agent | None = None
         if cfg.eval_every:
             self.eval_agent = build_agent(cfg, run.agent, obs_space, action_space, cfg.num_envs)
@@ -591,7 +600,9 @@ class _Trainer:
 
     def _evaluate(self, t0: float, wall0: float) -> float:
         """Evaluate a copy of the agent (so evaluation leaves the training agent's generators
-        alone) on ``eval_track``; seconds spent."""
+        alone) on ``eval_track``; seconds spent. A population (``population`` K > 1) has each
+        member evaluated, the best made its policy and the lower-scored ones copy it
+        (``exploit``); the logged and kept evaluation is the best member's."""
         start = time.perf_counter()
         cfg = self.cfg
         assert self.eval_agent is not None
@@ -604,17 +615,30 @@ class _Trainer:
                 max_laps=cfg.eval_max_laps,
                 agent=self.eval_agent,
             )
-        result = evaluate(
-            self.eval_agent,
-            cfg.env_id,
-            cfg.eval_track,
-            cfg.eval_episodes,
-            seed=cfg.seed,
-            max_laps=cfg.eval_max_laps,
-            env=self.eval_env,
-            env_kwargs=cfg.env_options,
-        )
-        scalars = {k: float(result[k]) for k in METRIC_KEYS}
+        size = int(getattr(self.agent, "population", 1))
+        members = []
+        for k in range(size):
+            if size > 1:
+                self.eval_agent.select_member(k)  # type: ignore[attr-defined]
+            result = evaluate(
+                self.eval_agent,
+                cfg.env_id,
+                cfg.eval_track,
+                cfg.eval_episodes,
+                seed=cfg.seed,
+                max_laps=cfg.eval_max_laps,
+                env=self.eval_env,
+                env_kwargs=cfg.env_options,
+            )
+            members.append({k: float(result[k]) for k in METRIC_KEYS})
+        logged: dict[str, float] = {}
+        best = 0
+        if size > 1:
+            best = self.agent.exploit([self._score(m) for m in members])  # type: ignore[attr-defined]
+            logged["best_member"] = float(best)
+            for k, m in enumerate(members):
+                logged.update({f"member{k}/{key}": m[key] for key in MEMBER_KEYS})
+        scalars = members[best]
         self.state.last_eval = scalars
         self.state.last_eval_step = self.state.step
         score = self._score(scalars)
@@ -622,7 +646,8 @@ class _Trainer:
             self.state.best_score = score
             save_best(self.out, self.state.step, self.agent, {"eval": scalars})
         now = time.perf_counter()
-        self.logger.log(self.state.step, {f"eval/{k}": v for k, v in scalars.items()},
+        logged.update(scalars)
+        self.logger.log(self.state.step, {f"eval/{k}": v for k, v in logged.items()},
                         wall0 + now - t0)  # fmt: skip
         return now - start
 
