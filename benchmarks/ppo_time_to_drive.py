@@ -11,7 +11,7 @@ candidate default) go to every ``kerb train``. Writes
 of the run.
 
 Run: ``.venv/bin/python benchmarks/ppo_time_to_drive.py [--env kerb/LaneKeeping-v0]
-[--seeds 5] [--wait-quiet 1.0] [--tag NAME key=value ...]``.
+[--seeds 5] [--first-seed 0] [--wait-quiet 1.0] [--tag NAME key=value ...]``.
 """
 
 from __future__ import annotations
@@ -131,6 +131,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--env", default="kerb/LaneKeeping-v0")
     parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--first-seed", type=int, default=0)
     parser.add_argument("--wait-quiet", type=float, default=None, metavar="LOAD")
     parser.add_argument("--tag", default="", help="added to the result file's name")
     parser.add_argument("overrides", nargs="*", help="kerb train key=value overrides")
@@ -139,7 +140,8 @@ def main() -> None:
     prov = provenance()
     runs = []
     with tempfile.TemporaryDirectory(prefix="kerb-ppo-") as tmp:
-        for seed in range(args.seeds):
+        seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+        for seed in seeds:
             runs.append(one_seed(args.env, seed, Path(tmp), args.overrides))
             r = runs[-1]
             print(f"seed {seed}: {r['steps']:,} steps in {r['train_wall_time_s']:.0f} s "
@@ -169,7 +171,7 @@ def main() -> None:
     }
     env_name = args.env.split("/")[-1]
     tag = f"_{args.tag}" if args.tag else ""
-    write_result(f"ppo_time_to_drive_{env_name}{tag}_seeds0-{args.seeds - 1}.json", result)
+    write_result(f"ppo_time_to_drive_{env_name}{tag}_seeds{seeds[0]}-{seeds[-1]}.json", result)
 
 
 if __name__ == "__main__":
