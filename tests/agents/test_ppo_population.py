@@ -145,18 +145,3 @@ def test_bad_sizes_and_states_are_clear_errors() -> None:
         pop.load_state_dict(three.state_dict())
     with pytest.raises(ValueError, match="need 2 scores"):
         pop.exploit([[1.0]])
-
-
-def test_only_members_below_the_best_fitness_copy() -> None:
-    pop, env = make(small_config(population=3), num_envs=12)
-    run(pop, env, 6)  # at a rollout's end: copies are immediate
-    before = [m.policy()(torch.tensor([[0.3]])) for m in pop.members]
-    # Member 2 scores best; member 0 lapped as it did (same fitness, slower): it keeps its own
-    # weights; member 1 left the road: it copies member 2.
-    best = pop.exploit([[3.0, 0.0, 80.0], [2.0, -0.5, 90.0], [3.0, 0.0, 85.0]],
-                       [[3.0, 0.0], [2.0, -0.5], [3.0, 0.0]])  # fmt: skip
-    assert best == 2 and pop.current == 2
-    after = [m.policy()(torch.tensor([[0.3]])) for m in pop.members]
-    torch.testing.assert_close(after[0], before[0])
-    torch.testing.assert_close(after[1], before[2])
-    assert not torch.allclose(after[1], before[1])

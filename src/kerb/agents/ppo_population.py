@@ -8,15 +8,13 @@ passes.
 
 At each evaluation the training loop scores every member on the validation track
 (:meth:`PPOPopulation.select_member`), and :meth:`PPOPopulation.exploit` makes the best one the
-population's policy (what ``kerb eval``, ``kerb export`` and the best checkpoint use). Every
-member that failed where the best did not (the loop's fitness: fewer laps, or more of the
-episode off the road; a slower lap is no failure, so members that drive stay apart) copies it:
-networks, optimiser and observation and reward statistics, keeping its own generators and its
-cars' running returns. A copy waits for the end of the rollout being collected, so no rollout
-mixes two policies' samples; a pending copy is part of the state dict, so a run killed in
-between resumes exactly. This is population-based training's exploit step by truncation
-selection, without its hyper-parameter perturbation: the members' own sampling noise makes
-them part again.
+population's policy (what ``kerb eval``, ``kerb export`` and the best checkpoint use) and has
+every member that scored lower copy it: networks, optimiser and observation and reward
+statistics, keeping its own generators and its cars' running returns. A copy waits for the end
+of the rollout being collected, so no rollout mixes two policies' samples; a pending copy is
+part of the state dict, so a run killed in between resumes exactly. This is population-based
+training's exploit step by truncation selection, without its hyper-parameter perturbation: the
+members' own sampling noise and circuits make them part again.
 
 Why: PPO's spread between seeds on lane keeping (some seeds learn to crawl through tight bends
 and never unlearn it) outlasted every single-learner change tried; K learners whose losers
@@ -157,19 +155,16 @@ class PPOPopulation:
             raise ValueError(f"member {k} does not exist in a population of {self.population}")
         self.current = int(k)
 
-    def exploit(self, scores: list[list[float]], fitness: list[list[float]] | None = None) -> int:
+    def exploit(self, scores: list[list[float]]) -> int:
         """Given each member's evaluation score (higher is better, compared as lists), make
-        the best member current and have every member whose ``fitness`` (default: its score)
-        is below the best's copy it at the end of the rollout; the best member's index."""
-        fitness = scores if fitness is None else fitness
-        if len(scores) != self.population or len(fitness) != self.population:
-            raise ValueError(
-                f"need {self.population} scores and fitnesses, got {len(scores)}, {len(fitness)}"
-            )
+        the best member current and have every member that scored lower copy it at the end of
+        the rollout; the best member's index."""
+        if len(scores) != self.population:
+            raise ValueError(f"need {self.population} scores, got {len(scores)}")
         best = max(range(self.population), key=lambda i: scores[i])
         self.select_member(best)
-        for i, fit in enumerate(fitness):
-            self.copy_from[i] = best if fit < fitness[best] else -1
+        for i, score in enumerate(scores):
+            self.copy_from[i] = best if score < scores[best] else -1
         if self.members[0].t == 0:
             self._apply_copies()
         return best

@@ -601,9 +601,8 @@ class _Trainer:
     def _evaluate(self, t0: float, wall0: float) -> float:
         """Evaluate a copy of the agent (so evaluation leaves the training agent's generators
         alone) on ``eval_track``; seconds spent. A population (``population`` K > 1) has each
-        member evaluated, the best made its policy, and those that lapped less or left the
-        road more than the best copy it (``exploit``); the logged and kept evaluation is the
-        best member's."""
+        member evaluated, the best made its policy and the lower-scored ones copy it
+        (``exploit``); the logged and kept evaluation is the best member's."""
         start = time.perf_counter()
         cfg = self.cfg
         assert self.eval_agent is not None
@@ -635,9 +634,7 @@ class _Trainer:
         logged: dict[str, float] = {}
         best = 0
         if size > 1:
-            scores = [self._score(m) for m in members]
-            fitness = [[m["laps_mean"], -m["off_track_rate"]] for m in members]
-            best = self.agent.exploit(scores, fitness)  # type: ignore[attr-defined]
+            best = self.agent.exploit([self._score(m) for m in members])  # type: ignore[attr-defined]
             logged["best_member"] = float(best)
             for k, m in enumerate(members):
                 logged.update({f"member{k}/{key}": m[key] for key in MEMBER_KEYS})
