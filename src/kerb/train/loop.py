@@ -630,7 +630,7 @@ class _Trainer:
                 env=self.eval_env,
                 env_kwargs=cfg.env_options,
             )
-            members.append({k: float(result[k]) for k in METRIC_KEYS})
+            members.append({key: float(result[key]) for key in METRIC_KEYS})
         logged: dict[str, float] = {}
         best = 0
         if size > 1:
