@@ -18,7 +18,9 @@ members' own sampling noise and circuits make them part again.
 
 Why: PPO's spread between seeds on lane keeping (some seeds learn to crawl through tight bends
 and never unlearn it) outlasted every single-learner change tried; K learners whose losers
-restart from the best one turn one seed's luck into the best of K.
+restart from the best one give a seed K draws instead of one. Measured on the two slow seeds
+with K = 2 (the README's learning section): both faster, neither fast enough; after one copy
+the members drive almost alike.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ import torch
 from torch import nn
 
 from kerb import rng
-from kerb.agents.ppo import PPOAgent, PPOConfig, PPOTiledAgent
+from kerb.agents.ppo import PPOAgent, PPOConfig, ppo_agent
 from kerb.errors import ConfigError
 
 POPULATION_STREAM = 1000
@@ -80,10 +82,8 @@ class PPOPopulation:
         self.config = config
         self.num_envs = int(num_envs)
         self.block = self.num_envs // k
-        cls = PPOTiledAgent if config.actions == "tiles" else PPOAgent
-        self.discrete = cls.discrete
-        self.members = [
-            cls(
+        self.members: list[PPOAgent] = [
+            ppo_agent(
                 obs_space,
                 action_space,
                 dataclasses.replace(config, seed=member_seed(config.seed, i), population=1),
@@ -91,6 +91,7 @@ class PPOPopulation:
             )
             for i in range(k)
         ]
+        self.discrete = self.members[0].discrete
         self.device = self.members[0].device
         self.current = 0
         """The member whose policy is the population's (the best at the last evaluation)."""
