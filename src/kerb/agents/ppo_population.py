@@ -13,8 +13,8 @@ every member that scored lower copy it: networks, optimiser and observation and 
 statistics, keeping its own generators and its cars' running returns. A copy waits for the end
 of the rollout being collected, so no rollout mixes two policies' samples; a pending copy is
 part of the state dict, so a run killed in between resumes exactly. This is population-based
-training's exploit step by truncation selection, without its hyper-parameter perturbation: the
-members' own sampling noise and circuits make them part again.
+training's exploit step by truncation selection, without its hyper-parameter perturbation:
+only the members' own sampling noise sets a copy apart from its source again.
 
 Why: PPO's spread between seeds on lane keeping (some seeds learn to crawl through tight bends
 and never unlearn it) outlasted every single-learner change tried; K learners whose losers
@@ -26,7 +26,7 @@ the members drive almost alike.
 from __future__ import annotations
 
 import dataclasses
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -51,6 +51,17 @@ def member_seed(seed: int, k: int) -> int:
 
 def _prefix(k: int) -> str:
     return f"member{k}."
+
+
+def _joined(parts: list[dict[str, Any]]) -> dict[str, Any]:
+    """Member k's entries under ``member<k>.``, in one flat dict."""
+    return {_prefix(k) + key: v for k, part in enumerate(parts) for key, v in part.items()}
+
+
+def _member_entries(state: dict[str, Any], k: int) -> dict[str, Any]:
+    """Member k's entries of a :func:`_joined` dict, without their prefix."""
+    prefix = _prefix(k)
+    return {key[len(prefix) :]: v for key, v in state.items() if key.startswith(prefix)}
 
 
 class PPOPopulation:
@@ -192,9 +203,7 @@ class PPOPopulation:
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         """Every member's state under ``member<k>.``, the current member and pending copies."""
-        state: dict[str, torch.Tensor] = {}
-        for i, member in enumerate(self.members):
-            state.update({_prefix(i) + key: v for key, v in member.state_dict().items()})
+        state = _joined([member.state_dict() for member in self.members])
         state["population.current"] = torch.tensor([self.current], dtype=torch.int64)
         state["population.copy_from"] = torch.tensor(self.copy_from, dtype=torch.int64)
         return state
@@ -216,26 +225,17 @@ class PPOPopulation:
         if not 0 <= current < k or any(not -1 <= v < k for v in copy_from):
             raise ValueError(f"population entries out of range: {current}, {copy_from}")
         for i, member in enumerate(self.members):
-            prefix = _prefix(i)
-            member.load_state_dict(
-                {key[len(prefix) :]: v for key, v in state.items() if key.startswith(prefix)}
-            )
+            member.load_state_dict(_member_entries(state, i))
         self.current, self.copy_from = current, copy_from
 
     def buffer_state(self) -> dict[str, np.ndarray]:
         """Every member's partial rollout under ``member<k>.``."""
-        out: dict[str, np.ndarray] = {}
-        for i, member in enumerate(self.members):
-            out.update({_prefix(i) + key: v for key, v in member.buffer_state().items()})
-        return out
+        return _joined([member.buffer_state() for member in self.members])
 
     def load_buffer_state(self, state: dict[str, np.ndarray]) -> None:
         """Restore :meth:`buffer_state`."""
         for i, member in enumerate(self.members):
-            prefix = _prefix(i)
-            member.load_buffer_state(
-                {key[len(prefix) :]: v for key, v in state.items() if key.startswith(prefix)}
-            )
+            member.load_buffer_state(_member_entries(state, i))
 
     def __repr__(self) -> str:
         return f"PPOPopulation(members={self.population}, each={self.members[0]!r})"
